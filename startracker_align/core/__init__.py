@@ -1,0 +1,1 @@
+"""ROS-free estimation core of startracker_align (numpy + scipy only)."""

@@ -1,0 +1,240 @@
+"""Quaternion and rotation conventions: the one module that owns them.
+
+Conventions (stated once, used everywhere; see ``docs/conventions.md``):
+
+* Quaternions are stored in ROS order ``(x, y, z, w)``: vector part first, scalar last,
+  the same as ``geometry_msgs/msg/Quaternion`` and ``scipy.spatial.transform.Rotation``
+  (``scalar_first=False``).
+* Products are Hamilton products: ``i*j = k``; ``quat_multiply(p, q)`` is ``p ∘ q``.
+* ``R(q)`` is the *active* rotation matrix of ``q``: ``R(q) v = q ∘ v ∘ q̄``.
+  "Orientation of frame B in frame A" is the ``q`` with ``v_A = R(q) v_B``
+  (components in B mapped to components in A; ROS / tf2 meaning).
+  Composition: if ``q_AB`` is B in A and ``q_BC`` is C in B, then ``q_AC = q_AB ∘ q_BC``.
+* A rotation vector ``θ`` (rad) is the axis times the angle, ``R = exp([θ]×)``.
+* The double cover ``q ~ -q`` is resolved by :func:`quat_canonical` (``w >= 0``) wherever a
+  quaternion leaves the library.
+
+Only numpy is used; scipy's ``Rotation`` serves as an independent reference in the tests.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+ARCSEC_PER_RAD: float = 180.0 * 3600.0 / np.pi
+"""Arcseconds in one radian (≈ 206264.806)."""
+ARCMIN_PER_RAD: float = 180.0 * 60.0 / np.pi
+"""Arcminutes in one radian."""
+
+#: Quaternions whose norm differs from 1 by more than this are refused by the validators.
+UNIT_QUAT_TOLERANCE: float = 1e-6
+
+
+def _as_array(x: ArrayLike, last: int, name: str) -> FloatArray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 0 or a.shape[-1] != last:
+        raise ValueError(f"Expected `{name}` to have shape (..., {last}), got {a.shape}.")
+    return a
+
+
+def arcsec_to_rad(x_arcsec: ArrayLike) -> FloatArray:
+    """Arcseconds to radians."""
+    return np.asarray(x_arcsec, dtype=np.float64) / ARCSEC_PER_RAD
+
+
+def rad_to_arcsec(x_rad: ArrayLike) -> FloatArray:
+    """Radians to arcseconds."""
+    return np.asarray(x_rad, dtype=np.float64) * ARCSEC_PER_RAD
+
+
+def skew(v: ArrayLike) -> FloatArray:
+    """Cross-product matrix ``[v]×`` with ``[v]× y = v × y``.
+
+    Shape ``(..., 3)`` -> ``(..., 3, 3)``. This is the true operator the paper calls
+    ``F(x)``; its printed first row ``(0, x3, x2)`` has a sign typo, the right one is
+    ``(0, -x3, x2)``.
+    """
+    a = _as_array(v, 3, "v")
+    x, y, z = a[..., 0], a[..., 1], a[..., 2]
+    o = np.zeros_like(x)
+    return np.stack(
+        [np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2
+    )
+
+
+def quat_identity() -> FloatArray:
+    """The identity quaternion ``(0, 0, 0, 1)``."""
+    return np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def quat_norm(q: ArrayLike) -> FloatArray:
+    """Euclidean norm of ``q``, shape ``(..., 4)`` -> ``(...)``."""
+    return np.linalg.norm(_as_array(q, 4, "q"), axis=-1)
+
+
+def quat_normalize(q: ArrayLike) -> FloatArray:
+    """``q / |q|``; raises ``ValueError`` for a zero or non-finite quaternion."""
+    a = _as_array(q, 4, "q")
+    n = np.linalg.norm(a, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(a)) or np.any(n < 1e-12):
+        raise ValueError("Expected a finite quaternion of non-zero norm.")
+    return a / n
+
+
+def quat_canonical(q: ArrayLike) -> FloatArray:
+    """The member of ``{q, -q}`` with ``w >= 0`` (for ``w == 0``, first non-zero of x, y, z > 0)."""
+    a = np.array(_as_array(q, 4, "q"), dtype=np.float64)
+    flat = a.reshape(-1, 4)
+    for row in flat:
+        key = row[[3, 0, 1, 2]]
+        nz = np.flatnonzero(key)
+        if nz.size and key[nz[0]] < 0:
+            row *= -1.0
+    return flat.reshape(a.shape)
+
+
+def quat_conjugate(q: ArrayLike) -> FloatArray:
+    """Conjugate ``q̄ = (-x, -y, -z, w)``: the inverse of a unit quaternion."""
+    a = _as_array(q, 4, "q")
+    return np.concatenate([-a[..., :3], a[..., 3:]], axis=-1)
+
+
+def quat_multiply(p: ArrayLike, q: ArrayLike) -> FloatArray:
+    """Hamilton product ``p ∘ q`` (x, y, z, w order), shapes broadcast over ``(..., 4)``."""
+    a = _as_array(p, 4, "p")
+    b = _as_array(q, 4, "q")
+    pv, pw = a[..., :3], a[..., 3:]
+    qv, qw = b[..., :3], b[..., 3:]
+    w = pw * qw - np.sum(pv * qv, axis=-1, keepdims=True)
+    v = pw * qv + qw * pv + np.cross(pv, qv)
+    return np.concatenate([v, w], axis=-1)
+
+
+def quat_to_matrix(q: ArrayLike) -> FloatArray:
+    """Active rotation matrix ``R(q)`` of a unit quaternion, ``(..., 4)`` -> ``(..., 3, 3)``.
+
+    ``R(q) v`` equals the vector part of ``q ∘ (v, 0) ∘ q̄``.
+    """
+    a = _as_array(q, 4, "q")
+    x, y, z, w = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def matrix_to_quat(m: ArrayLike) -> FloatArray:
+    """Unit quaternion (canonical, ``w >= 0``) of a rotation matrix ``(3, 3)`` (Shepperd)."""
+    r = np.asarray(m, dtype=np.float64)
+    if r.shape != (3, 3):
+        raise ValueError(f"Expected `m` to have shape (3, 3), got {r.shape}.")
+    tr = np.trace(r)
+    cands = np.array([r[0, 0], r[1, 1], r[2, 2], tr])
+    i = int(np.argmax(cands))
+    if i == 3:
+        w = 0.5 * np.sqrt(1.0 + tr)
+        q = np.array([(r[2, 1] - r[1, 2]), (r[0, 2] - r[2, 0]), (r[1, 0] - r[0, 1]), 0.0]) / (4 * w)
+        q[3] = w
+    else:
+        j, k = (i + 1) % 3, (i + 2) % 3
+        qi = 0.5 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
+        q = np.empty(4)
+        q[i] = qi
+        q[j] = (r[j, i] + r[i, j]) / (4 * qi)
+        q[k] = (r[k, i] + r[i, k]) / (4 * qi)
+        q[3] = (r[k, j] - r[j, k]) / (4 * qi)
+    return quat_canonical(q / np.linalg.norm(q))
+
+
+def quat_rotate(q: ArrayLike, v: ArrayLike) -> FloatArray:
+    """``R(q) v`` for unit ``q`` ``(4,)`` and vectors ``v`` ``(..., 3)``."""
+    return np.asarray(v, dtype=np.float64) @ quat_to_matrix(q).T
+
+
+def rotvec_to_quat(theta_rad: ArrayLike) -> FloatArray:
+    """Quaternion of rotation vector ``θ`` (rad): ``(sin(|θ|/2) θ/|θ|, cos(|θ|/2))``.
+
+    Shape ``(..., 3)`` -> ``(..., 4)``; exact near zero (series for ``sin(x/2)/x``).
+    """
+    t = _as_array(theta_rad, 3, "theta_rad")
+    angle = np.linalg.norm(t, axis=-1, keepdims=True)
+    small = angle < 1e-6
+    safe = np.where(small, 1.0, angle)
+    k = np.where(small, 0.5 - angle**2 / 48.0, np.sin(0.5 * safe) / safe)
+    return np.concatenate([k * t, np.cos(0.5 * angle)], axis=-1)
+
+
+def quat_to_rotvec(q: ArrayLike) -> FloatArray:
+    """Rotation vector (rad) of unit ``q``, angle in ``[0, π]`` (uses the ``w >= 0`` member)."""
+    a = _as_array(q, 4, "q")
+    a = np.where(a[..., 3:] < 0, -a, a)
+    v, w = a[..., :3], a[..., 3:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, w)
+    small = s < 1e-9
+    safe_s = np.where(small, 1.0, s)
+    # near zero, angle/s -> 2/w (w ~ 1 there, since w >= 0 and |q| = 1)
+    k = np.where(small, 2.0 / np.maximum(w, 1e-300), angle / safe_s)
+    return k * v
+
+
+def rotvec_to_matrix(theta_rad: ArrayLike) -> FloatArray:
+    """``exp([θ]×)``, shape ``(..., 3)`` -> ``(..., 3, 3)``."""
+    return quat_to_matrix(rotvec_to_quat(theta_rad))
+
+
+def left_jacobian(theta_rad: ArrayLike) -> FloatArray:
+    """Left Jacobian ``J_l(θ)`` of SO(3), shape ``(3,)`` -> ``(3, 3)``.
+
+    ``exp([θ + dθ]×) ≈ exp([J_l(θ) dθ]×) exp([θ]×)`` to first order in ``dθ``:
+    ``J_l = I + (1 - cos a)/a² [θ]× + (a - sin a)/a³ [θ]×²``, ``a = |θ|``.
+    (The right Jacobian is ``J_r(θ) = J_l(-θ)``.)
+    """
+    t = _as_array(theta_rad, 3, "theta_rad")
+    a = float(np.linalg.norm(t))
+    k = skew(t)
+    if a < 1e-5:
+        c1 = 0.5 - a * a / 24.0
+        c2 = 1.0 / 6.0 - a * a / 120.0
+    else:
+        c1 = (1.0 - np.cos(a)) / (a * a)
+        c2 = (a - np.sin(a)) / (a**3)
+    return np.eye(3) + c1 * k + c2 * (k @ k)
+
+
+def angle_between_quats_rad(p: ArrayLike, q: ArrayLike) -> FloatArray:
+    """Angle (rad) of the rotation ``p̄ ∘ q``, in ``[0, π]``."""
+    d = quat_multiply(quat_conjugate(p), q)
+    return np.linalg.norm(quat_to_rotvec(d), axis=-1)
+
+
+def unit_vectors_from_polar(azimuth_rad: ArrayLike, off_axis_rad: ArrayLike) -> FloatArray:
+    """Unit vectors ``(cos α sin β, sin α sin β, cos β)`` of the paper's tracker model.
+
+    ``α`` is the azimuth about +z, ``β`` the angle from the boresight +z; shapes broadcast,
+    result ``(..., 3)``.
+    """
+    a = np.asarray(azimuth_rad, dtype=np.float64)
+    b = np.asarray(off_axis_rad, dtype=np.float64)
+    return np.stack([np.cos(a) * np.sin(b), np.sin(a) * np.sin(b), np.cos(b)], axis=-1)
+
+
+def validate_unit_quat(q: ArrayLike, name: str = "quaternion",
+                       tol: float = UNIT_QUAT_TOLERANCE) -> FloatArray:
+    """Return ``q`` as a float array ``(4,)`` or raise ``ValueError`` saying what is wrong."""
+    a = np.asarray(q, dtype=np.float64)
+    if a.shape != (4,):
+        raise ValueError(f"Expected `{name}` to have shape (4,), got {a.shape}.")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"`{name}` has a non-finite component: {a.tolist()}.")
+    n = float(np.linalg.norm(a))
+    if abs(n - 1.0) > tol:
+        raise ValueError(f"`{name}` is not unit: norm {n:.9g} (tolerance {tol:g}).")
+    return a

@@ -1,0 +1,70 @@
+"""Plain data types shared by the core, the nodes and the offline tools (numpy only)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class StarFrame:
+    """The identified stars of one exposure of one tracker.
+
+    Attributes:
+        measured_unit: ``(m, 3)`` measured unit vectors to the stars, tracker frame.
+        catalog_unit: ``(m, 3)`` catalogue unit vectors of the same stars, ``icrf`` frame.
+        star_id: ``(m,)`` uint32 catalogue ids (HR number; 0 = unknown).
+        magnitude: ``(m,)`` float32 visual magnitudes (NaN = unknown).
+    """
+
+    measured_unit: FloatArray
+    catalog_unit: FloatArray
+    star_id: NDArray[np.uint32] = field(default_factory=lambda: np.zeros(0, np.uint32))
+    magnitude: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
+
+    def __post_init__(self) -> None:
+        m = np.asarray(self.measured_unit, dtype=np.float64).reshape(-1, 3)
+        c = np.asarray(self.catalog_unit, dtype=np.float64).reshape(-1, 3)
+        if m.shape != c.shape:
+            raise ValueError(
+                f"measured_unit {m.shape} and catalog_unit {c.shape} must have the same shape"
+            )
+        n = m.shape[0]
+        sid = np.asarray(self.star_id, dtype=np.uint32).reshape(-1)
+        mag = np.asarray(self.magnitude, dtype=np.float32).reshape(-1)
+        if sid.size == 0:
+            sid = np.zeros(n, np.uint32)
+        if mag.size == 0:
+            mag = np.full(n, np.nan, np.float32)
+        if sid.shape != (n,) or mag.shape != (n,):
+            raise ValueError(f"star_id {sid.shape} and magnitude {mag.shape} must be ({n},)")
+        object.__setattr__(self, "measured_unit", m)
+        object.__setattr__(self, "catalog_unit", c)
+        object.__setattr__(self, "star_id", sid)
+        object.__setattr__(self, "magnitude", mag)
+
+    @property
+    def count(self) -> int:
+        """Number of stars ``m``."""
+        return int(self.measured_unit.shape[0])
+
+
+@dataclass(frozen=True)
+class TrackerExposure:
+    """One exposure of one tracker: what its two topics carry for one ``header.stamp``.
+
+    Attributes:
+        tracker: tracker (and frame) name, e.g. ``"st1"``.
+        stamp_ns: exposure mid-time, integer nanoseconds (``header.stamp``).
+        attitude_xyzw: ``(4,)`` orientation of the tracker in ``icrf`` (paper: Q̂_IP).
+        stars: the identified stars.
+    """
+
+    tracker: str
+    stamp_ns: int
+    attitude_xyzw: FloatArray
+    stars: StarFrame

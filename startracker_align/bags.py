@@ -55,39 +55,39 @@ from typing import Any, Literal, NamedTuple
 import yaml
 
 __all__ = [
-    "ATTITUDE_MSGTYPE",
-    "BagError",
-    "BagMessage",
-    "BagReader",
-    "BagWriter",
-    "JAZZY_METADATA_VERSION",
-    "STARS_MSGTYPE",
-    "STORAGES",
-    "TrackerTopics",
-    "deserialize",
-    "discover_trackers",
-    "jazzy_typestore",
-    "message_class",
-    "open_bag",
-    "qos_to_rosbags",
-    "serialize",
-    "type_description_hash",
+    'ATTITUDE_MSGTYPE',
+    'BagError',
+    'BagMessage',
+    'BagReader',
+    'BagWriter',
+    'JAZZY_METADATA_VERSION',
+    'STARS_MSGTYPE',
+    'STORAGES',
+    'TrackerTopics',
+    'deserialize',
+    'discover_trackers',
+    'jazzy_typestore',
+    'message_class',
+    'open_bag',
+    'qos_to_rosbags',
+    'serialize',
+    'type_description_hash',
 ]
 
-Storage = Literal["mcap", "sqlite3"]
+Storage = Literal['mcap', 'sqlite3']
 
 #: Storage identifiers understood by :class:`BagWriter` and :func:`open_bag`.
-STORAGES: tuple[str, ...] = ("mcap", "sqlite3")
+STORAGES: tuple[str, ...] = ('mcap', 'sqlite3')
 
 #: rosbag2 metadata version written by Jazzy's rosbag2 (0.26.x) and by :class:`BagWriter`.
 JAZZY_METADATA_VERSION: int = 9
 
 #: Message type of ``/<name>/attitude`` (contract).
-ATTITUDE_MSGTYPE: str = "geometry_msgs/msg/QuaternionStamped"
+ATTITUDE_MSGTYPE: str = 'geometry_msgs/msg/QuaternionStamped'
 #: Message type of ``/<name>/stars`` (contract).
-STARS_MSGTYPE: str = "sensor_msgs/msg/PointCloud2"
+STARS_MSGTYPE: str = 'sensor_msgs/msg/PointCloud2'
 
-_STORAGE_SUFFIX: dict[str, str] = {"mcap": ".mcap", "sqlite3": ".db3"}
+_STORAGE_SUFFIX: dict[str, str] = {'mcap': '.mcap', 'sqlite3': '.db3'}
 _NS_PER_S: int = 1_000_000_000
 _INT64_MAX: int = 2**63 - 1
 
@@ -96,7 +96,7 @@ class BagError(Exception):
     """A bag cannot be written or read; ``str(err)`` is one line naming the problem."""
 
     def __init__(self, message: str) -> None:
-        super().__init__(" ".join(str(message).split()))
+        super().__init__(' '.join(str(message).split()))
 
 
 class BagMessage(NamedTuple):
@@ -130,8 +130,8 @@ def type_description_hash(msgtype: str) -> str:
     store = jazzy_typestore()
     if msgtype not in store.types:
         raise BagError(
-            f"unknown message type {msgtype!r}: expected a ROS 2 Jazzy standard type "
-            "(pkg/msg/Type)"
+            f'unknown message type {msgtype!r}: expected a ROS 2 Jazzy standard type '
+            '(pkg/msg/Type)'
         )
     return str(store.hash_rihs01(msgtype))
 
@@ -142,14 +142,14 @@ def message_class(msgtype: str) -> type:
     Raises:
         BagError: malformed name, or the Python package of the type is not installed.
     """
-    parts = msgtype.split("/")
-    if len(parts) != 3 or parts[1] != "msg" or not all(parts):
+    parts = msgtype.split('/')
+    if len(parts) != 3 or parts[1] != 'msg' or not all(parts):
         raise BagError(f"malformed message type {msgtype!r}: expected 'pkg/msg/Type'")
     try:
-        module = importlib.import_module(f"{parts[0]}.msg")
+        module = importlib.import_module(f'{parts[0]}.msg')
         cls = getattr(module, parts[2])
     except (ImportError, AttributeError) as exc:
-        raise BagError(f"message type {msgtype!r} is not installed: {exc}") from None
+        raise BagError(f'message type {msgtype!r} is not installed: {exc}') from None
     return cls
 
 
@@ -161,7 +161,7 @@ def serialize(msg: Any) -> bytes:
 
 
 def deserialize(
-    msgtype: str, cdr_bytes: bytes, decoder: Literal["rclpy", "rosbags"] = "rclpy"
+    msgtype: str, cdr_bytes: bytes, decoder: Literal['rclpy', 'rosbags'] = 'rclpy'
 ) -> Any:
     """Decode CDR bytes of ``msgtype`` into an instance of its rclpy message class.
 
@@ -175,21 +175,21 @@ def deserialize(
         BagError: unknown type or decoder, or bytes that do not decode as ``msgtype``.
     """
     cls = message_class(msgtype)
-    if decoder == "rclpy":
+    if decoder == 'rclpy':
         from rclpy.serialization import deserialize_message
 
         try:
             return deserialize_message(bytes(cdr_bytes), cls)
         except Exception as exc:  # the C deserializer raises bare RuntimeError/ValueError
-            raise BagError(f"cannot decode a {msgtype} message: {exc}") from None
-    if decoder == "rosbags":
+            raise BagError(f'cannot decode a {msgtype} message: {exc}') from None
+    if decoder == 'rosbags':
         store = jazzy_typestore()
         if msgtype not in store.types:
-            raise BagError(f"message type {msgtype!r} is unknown to the rosbags typestore")
+            raise BagError(f'message type {msgtype!r} is unknown to the rosbags typestore')
         try:
             obj = store.deserialize_cdr(bytes(cdr_bytes), msgtype)
         except Exception as exc:  # rosbags raises struct.error, IndexError, ...
-            raise BagError(f"cannot decode a {msgtype} message: {exc}") from None
+            raise BagError(f'cannot decode a {msgtype} message: {exc}') from None
         return _rosbags_to_rclpy(obj, cls)
     raise BagError(f"unknown decoder {decoder!r}: expected 'rclpy' or 'rosbags'")
 
@@ -211,13 +211,13 @@ def _rosbags_to_rclpy(obj: Any, cls: type) -> Any:
             setattr(out, name, np.asarray(value, dtype=current.dtype))
         elif isinstance(current, list):  # sequence of messages, strings or bools
             items = list(value)
-            if items and hasattr(items[0], "__msgtype__"):
+            if items and hasattr(items[0], '__msgtype__'):
                 sub_cls = message_class(items[0].__msgtype__)
                 items = [_rosbags_to_rclpy(v, sub_cls) for v in items]
             elif isinstance(value, np.ndarray):
                 items = value.tolist()
             setattr(out, name, items)
-        elif hasattr(value, "__msgtype__"):  # nested message
+        elif hasattr(value, '__msgtype__'):  # nested message
             setattr(out, name, _rosbags_to_rclpy(value, type(current)))
         elif isinstance(current, bytes):  # 'byte' / 'char' fields
             setattr(out, name, bytes([int(value)]) if not isinstance(value, bytes) else value)
@@ -267,45 +267,45 @@ def qos_to_rosbags(profile: Any) -> Any:
                 return enum[value.upper()]
             return enum(int(value))
         except (KeyError, ValueError, TypeError):
-            names = ", ".join(m.name.lower() for m in enum)
-            raise BagError(f"unknown QoS {what} {value!r}: expected one of {names}") from None
+            names = ', '.join(m.name.lower() for m in enum)
+            raise BagError(f'unknown QoS {what} {value!r}: expected one of {names}') from None
 
     if isinstance(profile, Mapping):
         try:
 
             def qtime(key: str) -> Any:
-                t = profile.get(key, {"sec": 0, "nsec": 0})
-                return QosTime(int(t["sec"]), int(t["nsec"]))
+                t = profile.get(key, {'sec': 0, 'nsec': 0})
+                return QosTime(int(t['sec']), int(t['nsec']))
 
             return Qos(
-                policy(QosHistory, profile.get("history", 0), "history"),
-                int(profile.get("depth", 0)),
-                policy(QosReliability, profile.get("reliability", 0), "reliability"),
-                policy(QosDurability, profile.get("durability", 0), "durability"),
-                qtime("deadline"),
-                qtime("lifespan"),
-                policy(QosLiveliness, profile.get("liveliness", 0), "liveliness"),
-                qtime("liveliness_lease_duration"),
-                bool(profile.get("avoid_ros_namespace_conventions", False)),
+                policy(QosHistory, profile.get('history', 0), 'history'),
+                int(profile.get('depth', 0)),
+                policy(QosReliability, profile.get('reliability', 0), 'reliability'),
+                policy(QosDurability, profile.get('durability', 0), 'durability'),
+                qtime('deadline'),
+                qtime('lifespan'),
+                policy(QosLiveliness, profile.get('liveliness', 0), 'liveliness'),
+                qtime('liveliness_lease_duration'),
+                bool(profile.get('avoid_ros_namespace_conventions', False)),
             )
         except (KeyError, TypeError, ValueError) as exc:
-            raise BagError(f"malformed QoS mapping {dict(profile)!r}: {exc}") from None
+            raise BagError(f'malformed QoS mapping {dict(profile)!r}: {exc}') from None
     try:
         return Qos(
-            policy(QosHistory, profile.history, "history"),
+            policy(QosHistory, profile.history, 'history'),
             int(profile.depth),
-            policy(QosReliability, profile.reliability, "reliability"),
-            policy(QosDurability, profile.durability, "durability"),
+            policy(QosReliability, profile.reliability, 'reliability'),
+            policy(QosDurability, profile.durability, 'durability'),
             _split_ns(profile.deadline.nanoseconds),
             _split_ns(profile.lifespan.nanoseconds),
-            policy(QosLiveliness, profile.liveliness, "liveliness"),
+            policy(QosLiveliness, profile.liveliness, 'liveliness'),
             _split_ns(profile.liveliness_lease_duration.nanoseconds),
             bool(profile.avoid_ros_namespace_conventions),
         )
     except AttributeError:
         raise BagError(
-            f"cannot use {type(profile).__name__} as a QoS profile: expected rclpy QoSProfile, "
-            "rosbags Qos or a mapping"
+            f'cannot use {type(profile).__name__} as a QoS profile: expected rclpy QoSProfile, '
+            'rosbags Qos or a mapping'
         ) from None
 
 
@@ -340,10 +340,10 @@ class _FileInfo:
     def as_metadata(self) -> dict[str, Any]:
         start = self.start_ns if self.message_count else 0
         return {
-            "path": self.path,
-            "starting_time": {"nanoseconds_since_epoch": start},
-            "duration": {"nanoseconds": max(0, self.end_ns - start) if self.message_count else 0},
-            "message_count": self.message_count,
+            'path': self.path,
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'duration': {'nanoseconds': max(0, self.end_ns - start) if self.message_count else 0},
+            'message_count': self.message_count,
         }
 
 
@@ -376,7 +376,7 @@ class BagWriter:
     def __init__(
         self,
         path: str | os.PathLike[str],
-        storage: Storage = "mcap",
+        storage: Storage = 'mcap',
         split_size_bytes: int | None = None,
         split_duration_s: float | None = None,
         *,
@@ -385,18 +385,18 @@ class BagWriter:
         if storage not in _STORAGE_SUFFIX:
             raise BagError(f"unknown storage {storage!r}: expected one of {', '.join(STORAGES)}")
         if split_size_bytes is not None and not split_size_bytes > 0:
-            raise BagError(f"split_size_bytes must be > 0 or None, got {split_size_bytes!r}")
+            raise BagError(f'split_size_bytes must be > 0 or None, got {split_size_bytes!r}')
         if split_duration_s is not None and not split_duration_s > 0:
-            raise BagError(f"split_duration_s must be > 0 or None, got {split_duration_s!r}")
+            raise BagError(f'split_duration_s must be > 0 or None, got {split_duration_s!r}')
         self.path = Path(path)
         if self.path.exists():
-            raise BagError(f"bag path {str(self.path)!r} exists already; not overwriting")
+            raise BagError(f'bag path {str(self.path)!r} exists already; not overwriting')
         self.storage: str = storage
         self.split_size_bytes = None if split_size_bytes is None else int(split_size_bytes)
         self.split_duration_ns = (
             None if split_duration_s is None else int(round(split_duration_s * _NS_PER_S))
         )
-        self.ros_distro = ros_distro or os.environ.get("ROS_DISTRO") or "jazzy"
+        self.ros_distro = ros_distro or os.environ.get('ROS_DISTRO') or 'jazzy'
         self._topics: dict[str, _Topic] = {}
         self._files: list[_FileInfo] = []
         self._part: _Part | None = None
@@ -449,15 +449,15 @@ class BagWriter:
     def open(self) -> None:
         """Create the bag directory and the first storage file."""
         if self._opened:
-            raise BagError(f"bag {str(self.path)!r} is already open")
+            raise BagError(f'bag {str(self.path)!r} is already open')
         try:
             self.path.mkdir(parents=True)
         except FileExistsError:
             raise BagError(
-                f"bag path {str(self.path)!r} exists already; not overwriting"
+                f'bag path {str(self.path)!r} exists already; not overwriting'
             ) from None
         except OSError as exc:
-            raise BagError(f"cannot create bag directory {str(self.path)!r}: {exc}") from None
+            raise BagError(f'cannot create bag directory {str(self.path)!r}: {exc}') from None
         self._opened = True
         self._start_part()
 
@@ -483,20 +483,20 @@ class BagWriter:
                 already registered with another type.
         """
         self._check_open()
-        if not isinstance(name, str) or not name.startswith("/") or name.endswith("/"):
+        if not isinstance(name, str) or not name.startswith('/') or name.endswith('/'):
             raise BagError(f"topic name must be absolute like '/ns/topic', got {name!r}")
         known_hash = type_description_hash(msgtype)
         if type_hash and type_hash != known_hash:
             raise BagError(
-                f"topic {name}: type hash {type_hash} of {msgtype} differs from the Jazzy "
-                f"definition {known_hash}"
+                f'topic {name}: type hash {type_hash} of {msgtype} differs from the Jazzy '
+                f'definition {known_hash}'
             )
         qos = [qos_to_rosbags(p) for p in (offered_qos or [])]
         if name in self._topics:
             if self._topics[name].msgtype != msgtype:
                 raise BagError(
-                    f"topic {name} already registered with type {self._topics[name].msgtype}, "
-                    f"got {msgtype}"
+                    f'topic {name} already registered with type {self._topics[name].msgtype}, '
+                    f'got {msgtype}'
                 )
             return
         topic = _Topic(name, msgtype, qos, known_hash)
@@ -523,13 +523,13 @@ class BagWriter:
         """
         self._check_open()
         if topic not in self._topics:
-            raise BagError(f"topic {topic!r} was not added; call add_topic first")
+            raise BagError(f'topic {topic!r} was not added; call add_topic first')
         if not isinstance(cdr_bytes, (bytes, bytearray, memoryview)):
-            raise BagError(f"cdr_bytes must be bytes, got {type(cdr_bytes).__name__}")
+            raise BagError(f'cdr_bytes must be bytes, got {type(cdr_bytes).__name__}')
         if isinstance(log_time_ns, bool) or not isinstance(log_time_ns, int):
-            raise BagError(f"log_time_ns must be an int (ns), got {type(log_time_ns).__name__}")
+            raise BagError(f'log_time_ns must be an int (ns), got {type(log_time_ns).__name__}')
         if not 0 <= log_time_ns <= _INT64_MAX:
-            raise BagError(f"log_time_ns must be in [0, 2^63), got {log_time_ns}")
+            raise BagError(f'log_time_ns must be in [0, 2^63), got {log_time_ns}')
         data = bytes(cdr_bytes)
         if self._should_split(len(data), log_time_ns):
             self._roll()
@@ -538,7 +538,7 @@ class BagWriter:
         try:
             part.writer.write(part.connections[topic], log_time_ns, data)
         except Exception as exc:
-            raise BagError(f"cannot write to bag {str(self.path)!r}: {exc}") from None
+            raise BagError(f'cannot write to bag {str(self.path)!r}: {exc}') from None
         info = part.info
         info.message_count += 1
         info.payload_bytes += len(data)
@@ -562,7 +562,7 @@ class BagWriter:
         if not self._opened:
             raise BagError(f"bag {str(self.path)!r} is not open; use 'with BagWriter(...)'")
         if self._closed:
-            raise BagError(f"bag {str(self.path)!r} is closed")
+            raise BagError(f'bag {str(self.path)!r} is closed')
 
     def _all_files(self) -> list[_FileInfo]:
         return self._files + ([self._part.info] if self._part is not None else [])
@@ -583,14 +583,14 @@ class BagWriter:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         index = len(self._files)
-        stem = f"{self.path.name}_{index}"
+        stem = f'{self.path.name}_{index}'
         staging = self.path / stem
-        plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
+        plugin = StoragePlugin.MCAP if self.storage == 'mcap' else StoragePlugin.SQLITE3
         writer = Writer(staging, version=JAZZY_METADATA_VERSION, storage_plugin=plugin)
         try:
             writer.open()
         except Exception as exc:
-            raise BagError(f"cannot create storage file in {str(self.path)!r}: {exc}") from None
+            raise BagError(f'cannot create storage file in {str(self.path)!r}: {exc}') from None
         part = _Part(writer, staging, _FileInfo(stem + _STORAGE_SUFFIX[self.storage]))
         self._part = part
         for topic in self._topics.values():
@@ -605,7 +605,7 @@ class BagWriter:
                 offered_qos_profiles=topic.qos,
             )
         except Exception as exc:
-            raise BagError(f"cannot add topic {topic.name} to the bag: {exc}") from None
+            raise BagError(f'cannot add topic {topic.name} to the bag: {exc}') from None
 
     def _finish_part(self) -> None:
         part, self._part = self._part, None
@@ -627,37 +627,37 @@ class BagWriter:
         start = min((f.start_ns for f in counted), default=0)
         end = max((f.end_ns for f in counted), default=0)
         info = {
-            "version": JAZZY_METADATA_VERSION,
-            "storage_identifier": self.storage,
-            "duration": {"nanoseconds": max(0, end - start)},
-            "starting_time": {"nanoseconds_since_epoch": start},
-            "message_count": sum(f.message_count for f in files),
-            "topics_with_message_count": [
+            'version': JAZZY_METADATA_VERSION,
+            'storage_identifier': self.storage,
+            'duration': {'nanoseconds': max(0, end - start)},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': sum(f.message_count for f in files),
+            'topics_with_message_count': [
                 {
-                    "topic_metadata": {
-                        "name": t.name,
-                        "type": t.msgtype,
-                        "serialization_format": "cdr",
-                        "offered_qos_profiles": _qos_v9(t.qos),
-                        "type_description_hash": t.type_hash,
+                    'topic_metadata': {
+                        'name': t.name,
+                        'type': t.msgtype,
+                        'serialization_format': 'cdr',
+                        'offered_qos_profiles': _qos_v9(t.qos),
+                        'type_description_hash': t.type_hash,
                     },
-                    "message_count": t.message_count,
+                    'message_count': t.message_count,
                 }
                 for t in self._topics.values()
             ],
-            "compression_format": "",
-            "compression_mode": "",
-            "relative_file_paths": [f.path for f in files],
-            "files": [f.as_metadata() for f in files],
-            "custom_data": None,
-            "ros_distro": self.ros_distro,
+            'compression_format': '',
+            'compression_mode': '',
+            'relative_file_paths': [f.path for f in files],
+            'files': [f.as_metadata() for f in files],
+            'custom_data': None,
+            'ros_distro': self.ros_distro,
         }
         text = yaml.safe_dump(
-            {"rosbag2_bagfile_information": info}, sort_keys=False, default_flow_style=False
+            {'rosbag2_bagfile_information': info}, sort_keys=False, default_flow_style=False
         )
-        tmp = self.path / "metadata.yaml.tmp"
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(self.path / "metadata.yaml")
+        tmp = self.path / 'metadata.yaml.tmp'
+        tmp.write_text(text, encoding='utf-8')
+        tmp.replace(self.path / 'metadata.yaml')
 
 
 # --------------------------------------------------------------------------------------------
@@ -666,7 +666,7 @@ class BagWriter:
 
 
 def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
+    text = ' '.join(str(exc).split())
     return text or type(exc).__name__
 
 
@@ -696,20 +696,20 @@ class BagReader:
         try:
             self._meta = self._read_metadata_file(path) if path.is_dir() else None
             if self._meta is not None:
-                self.metadata_version = int(self._meta.get("version", 0)) or None
-                storage = self._meta.get("storage_identifier")
+                self.metadata_version = int(self._meta.get('version', 0)) or None
+                storage = self._meta.get('storage_identifier')
                 if storage not in STORAGES:
                     raise BagError(
-                        f"unknown storage {storage!r} in {str(path)!r}: expected one of "
+                        f'unknown storage {storage!r} in {str(path)!r}: expected one of '
                         f"{', '.join(STORAGES)}"
                     )
                 self.storage: str = str(storage)
             else:
-                suffix = {".mcap": "mcap", ".db3": "sqlite3"}.get(path.suffix)
+                suffix = {'.mcap': 'mcap', '.db3': 'sqlite3'}.get(path.suffix)
                 if suffix is None:
                     raise BagError(
-                        f"not a rosbag2 bag: {str(path)!r} is neither a bag directory nor a "
-                        ".mcap/.db3 file"
+                        f'not a rosbag2 bag: {str(path)!r} is neither a bag directory nor a '
+                        '.mcap/.db3 file'
                     )
                 self.storage = suffix
             main = Reader(path)
@@ -721,8 +721,8 @@ class BagReader:
             for conn in main.connections:
                 if conn.topic in self.topics and self.topics[conn.topic] != conn.msgtype:
                     raise BagError(
-                        f"topic {conn.topic} has two types in the bag: "
-                        f"{self.topics[conn.topic]} and {conn.msgtype}"
+                        f'topic {conn.topic} has two types in the bag: '
+                        f'{self.topics[conn.topic]} and {conn.msgtype}'
                     )
                 self.topics[conn.topic] = conn.msgtype
                 self.message_counts[conn.topic] = (
@@ -733,32 +733,32 @@ class BagReader:
             self.duration_ns: int = max(0, int(main.duration) - 1) if self.message_count else 0
             self.ros_distro: str | None = main.ros_distro
             if self._meta is not None:
-                self.files = [Path(p).name for p in self._meta.get("relative_file_paths", [])]
+                self.files = [Path(p).name for p in self._meta.get('relative_file_paths', [])]
             else:
                 self.files = [path.name]
             if not allow_empty and self.message_count == 0:
-                raise BagError(f"bag {str(path)!r} is empty (no messages)")
+                raise BagError(f'bag {str(path)!r} is empty (no messages)')
             self._file_readers = self._open_file_readers()
         except BagError:
             self.close()
             raise
         except FileNotFoundError as exc:
             self.close()
-            raise BagError(f"not a rosbag2 bag: {_one_line(exc)}") from None
+            raise BagError(f'not a rosbag2 bag: {_one_line(exc)}') from None
         except Exception as exc:  # rosbags ReaderError, OSError, sqlite3, struct.error ...
             self.close()
-            raise BagError(f"cannot read bag {str(path)!r}: {_one_line(exc)}") from None
+            raise BagError(f'cannot read bag {str(path)!r}: {_one_line(exc)}') from None
 
     @staticmethod
     def _read_metadata_file(path: Path) -> dict[str, Any]:
-        meta_path = path / "metadata.yaml"
+        meta_path = path / 'metadata.yaml'
         if not meta_path.is_file():
-            raise BagError(f"not a rosbag2 bag: {str(path)!r} has no metadata.yaml")
+            raise BagError(f'not a rosbag2 bag: {str(path)!r} has no metadata.yaml')
         try:
-            doc = yaml.safe_load(meta_path.read_text(encoding="utf-8"))
+            doc = yaml.safe_load(meta_path.read_text(encoding='utf-8'))
         except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-            raise BagError(f"corrupt bag metadata {str(meta_path)!r}: {_one_line(exc)}") from None
-        info = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
+            raise BagError(f'corrupt bag metadata {str(meta_path)!r}: {_one_line(exc)}') from None
+        info = doc.get('rosbag2_bagfile_information') if isinstance(doc, dict) else None
         if not isinstance(info, dict):
             raise BagError(
                 f"not a rosbag2 bag: {str(meta_path)!r} lacks 'rosbag2_bagfile_information'"
@@ -811,7 +811,7 @@ class BagReader:
                 when fewer messages can be read than the metadata promises).
         """
         if not self._readers:
-            raise BagError(f"bag {str(self.path)!r} is closed")
+            raise BagError(f'bag {str(self.path)!r} is closed')
         wanted = set(self.topics) if topics is None else set(topics)
         if unknown := sorted(wanted - set(self.topics)):
             raise BagError(f"topics not in the bag: {', '.join(unknown)}")
@@ -828,11 +828,11 @@ class BagReader:
         except BagError:
             raise
         except Exception as exc:
-            raise BagError(f"corrupt bag {str(self.path)!r}: {_one_line(exc)}") from None
+            raise BagError(f'corrupt bag {str(self.path)!r}: {_one_line(exc)}') from None
         if self._meta is not None and read < expected:
             raise BagError(
-                f"truncated bag {str(self.path)!r}: read {read} of {expected} messages the "
-                "metadata lists"
+                f'truncated bag {str(self.path)!r}: read {read} of {expected} messages the '
+                'metadata lists'
             )
 
     @staticmethod
@@ -849,7 +849,7 @@ class BagReader:
     def offered_qos(self, topic: str) -> list[Any]:
         """Offered QoS profiles of ``topic`` as ``rosbags.interfaces.Qos`` (may be empty)."""
         if topic not in self.topics:
-            raise BagError(f"topic {topic!r} is not in the bag")
+            raise BagError(f'topic {topic!r} is not in the bag')
         for conn in self._main.connections:
             if conn.topic == topic:
                 return list(conn.ext.offered_qos_profiles)
@@ -858,8 +858,8 @@ class BagReader:
     def type_hash(self, topic: str) -> str:
         """RIHS01 type hash stored for ``topic`` (``""`` if the bag has none)."""
         if topic not in self.topics:
-            raise BagError(f"topic {topic!r} is not in the bag")
-        return next((str(c.digest) for c in self._main.connections if c.topic == topic), "")
+            raise BagError(f'topic {topic!r} is not in the bag')
+        return next((str(c.digest) for c in self._main.connections if c.topic == topic), '')
 
 
 def open_bag(path: str | os.PathLike[str], *, allow_empty: bool = False) -> BagReader:
@@ -875,7 +875,7 @@ def open_bag(path: str | os.PathLike[str], *, allow_empty: bool = False) -> BagR
     """
     p = Path(path)
     if not p.exists():
-        raise BagError(f"bag not found: {str(p)!r} does not exist")
+        raise BagError(f'bag not found: {str(p)!r} does not exist')
     return BagReader(p, allow_empty)
 
 
@@ -883,7 +883,7 @@ def open_bag(path: str | os.PathLike[str], *, allow_empty: bool = False) -> BagR
 # Tracker topic discovery (contract: /<name>/attitude, /<name>/stars)
 # --------------------------------------------------------------------------------------------
 
-_TRACKER_TOPIC = re.compile(r"^/(?P<name>[A-Za-z][A-Za-z0-9_]*)/(?P<kind>attitude|stars)$")
+_TRACKER_TOPIC = re.compile(r'^/(?P<name>[A-Za-z][A-Za-z0-9_]*)/(?P<kind>attitude|stars)$')
 
 
 @dataclass(frozen=True)
@@ -924,14 +924,14 @@ def discover_trackers(
             types.setdefault(topic, set()).update(
                 [msgtypes] if isinstance(msgtypes, str) else msgtypes
             )
-    expected = {"attitude": ATTITUDE_MSGTYPE, "stars": STARS_MSGTYPE}
+    expected = {'attitude': ATTITUDE_MSGTYPE, 'stars': STARS_MSGTYPE}
     found: dict[str, dict[str, str]] = {}
     for topic, msgtypes in types.items():
         m = _TRACKER_TOPIC.match(topic)
-        if m and expected[m["kind"]] in msgtypes:
-            found.setdefault(m["name"], {})[m["kind"]] = topic
+        if m and expected[m['kind']] in msgtypes:
+            found.setdefault(m['name'], {})[m['kind']] = topic
     result = {
-        name: TrackerTopics(name, kinds["attitude"], kinds["stars"])
+        name: TrackerTopics(name, kinds['attitude'], kinds['stars'])
         for name, kinds in sorted(found.items())
         if len(kinds) == 2
     }
@@ -939,10 +939,10 @@ def discover_trackers(
         if name in result:
             continue
         for kind, msgtype in expected.items():
-            topic = f"/{name}/{kind}"
+            topic = f'/{name}/{kind}'
             if topic not in types:
-                raise BagError(f"missing topic {topic} ({msgtype}) of tracker {name!r}")
+                raise BagError(f'missing topic {topic} ({msgtype}) of tracker {name!r}')
             if msgtype not in types[topic]:
-                got = ", ".join(sorted(types[topic])) or "unknown"
-                raise BagError(f"topic {topic} has type {got}, expected {msgtype}")
+                got = ', '.join(sorted(types[topic])) or 'unknown'
+                raise BagError(f'topic {topic} has type {got}, expected {msgtype}')
     return result

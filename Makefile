@@ -1,0 +1,63 @@
+# startracker_align: the two commands a user needs are `make demo` and `make test`.
+# Everything runs from a project-local virtual environment (.venv, CPython 3.11) built from
+# PyPI with the pins of constraints.txt; it is (re)built only when its inputs change.
+
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+PYTHON ?= python3.11
+VENV := .venv
+VENV_PY := $(VENV)/bin/python
+VENV_STAMP := $(VENV)/.startracker_align.stamp
+PIP := $(VENV_PY) -m pip --disable-pip-version-check
+PYTEST_ARGS ?=
+
+# ament_index_python (rclpy, our own share/ lookups) finds packages through AMENT_PREFIX_PATH:
+# the venv is the prefix that the ROS wheels and our editable install put share/ into.
+export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)$(if $(AMENT_PREFIX_PATH),:$(AMENT_PREFIX_PATH))
+
+# The project is installed editable (PEP 660: console scripts in .venv/bin, code and package
+# data read live from the work tree). setuptools' editable wheel leaves out data_files, so the
+# share/ tree (ament index marker, package.xml, config/, launch/) is copied into the venv prefix
+# by setup.py's own install_data: a change to any input below re-runs the install.
+VENV_INPUTS := constraints.txt requirements.txt requirements-dev.txt setup.py setup.cfg \
+	package.xml resource/startracker_align \
+	$(wildcard config/*.yaml config/scenarios/*.yaml launch/*.launch.py)
+
+.PHONY: help venv test demo clean-venv
+
+help:
+	@echo "make demo   run the end-to-end demonstration (builds .venv on first use)"
+	@echo "make test   run the whole test suite (builds .venv on first use)"
+
+venv: $(VENV_STAMP)
+
+$(VENV_STAMP): $(VENV_INPUTS)
+	@set -euo pipefail; \
+	start=$$(date +%s); \
+	if [ ! -x "$(VENV_PY)" ]; then \
+	  command -v "$(PYTHON)" >/dev/null || { echo "error: $(PYTHON) not found (CPython 3.11 is required: the ROS Jazzy wheels are built for it)" >&2; exit 1; }; \
+	  echo "creating $(VENV) with $$($(PYTHON) -c 'import sys; print(sys.executable, sys.version.split()[0])')"; \
+	  "$(PYTHON)" -m venv "$(VENV)"; \
+	fi; \
+	"$(VENV_PY)" -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "error: $(VENV) is Python %d.%d, need 3.11; remove $(VENV) and set PYTHON=" % sys.version_info[:2])'; \
+	$(PIP) install --quiet -c constraints.txt setuptools wheel; \
+	$(PIP) install --quiet -c constraints.txt -r requirements-dev.txt; \
+	$(PIP) install --quiet -c constraints.txt --no-deps --no-build-isolation --use-pep517 -e .; \
+	rm -rf "$(VENV)/share/startracker_align"; \
+	"$(VENV_PY)" -W ignore setup.py --quiet install_data --install-dir "$(VENV)"; \
+	"$(VENV_PY)" -m pip check; \
+	touch "$@"; \
+	echo "$(VENV) ready in $$(( $$(date +%s) - start )) s"
+
+test: venv
+	@domain=$$(( RANDOM % 100 + 1 )); \
+	echo "ROS_DOMAIN_ID=$$domain ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST"; \
+	ROS_DOMAIN_ID=$$domain ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
+	  "$(VENV_PY)" -m pytest $(PYTEST_ARGS)
+
+demo: venv
+	"$(VENV_PY)" -m startracker_align.demo
+
+clean-venv:
+	rm -rf "$(VENV)"

@@ -1,0 +1,45 @@
+"""ROS message <-> numpy conversions, validating what they read (and what they write).
+
+One module per message type, one ``x_to_numpy`` / ``numpy_to_x`` pair each; every problem is
+an :class:`AdapterError` (a ``ValueError``) naming the field and what was wrong.
+"""
+
+from startracker_align.msg_adapters._common import stamp_ns_to_time, time_to_stamp_ns
+from startracker_align.msg_adapters.diagnostics import (
+    diagnostic_array_stamp_ns,
+    diagnostic_array_to_dicts,
+    diagnostic_status_to_dict,
+    format_diagnostic_value,
+    make_diagnostic_array,
+    numpy_to_diagnostic_status,
+)
+from startracker_align.msg_adapters.ellipsoid import ellipsoid_to_numpy, numpy_to_ellipsoid
+from startracker_align.msg_adapters.errors import AdapterError
+from startracker_align.msg_adapters.quaternion_stamped import (
+    numpy_to_quaternion_stamped,
+    quaternion_stamped_to_numpy,
+)
+from startracker_align.msg_adapters.star_cloud import (
+    pointcloud2_to_stars,
+    star_cloud_stamp_ns,
+    stars_to_pointcloud2,
+)
+
+__all__ = [
+    'AdapterError',
+    'diagnostic_array_stamp_ns',
+    'diagnostic_array_to_dicts',
+    'diagnostic_status_to_dict',
+    'ellipsoid_to_numpy',
+    'format_diagnostic_value',
+    'make_diagnostic_array',
+    'numpy_to_diagnostic_status',
+    'numpy_to_ellipsoid',
+    'numpy_to_quaternion_stamped',
+    'pointcloud2_to_stars',
+    'quaternion_stamped_to_numpy',
+    'stamp_ns_to_time',
+    'star_cloud_stamp_ns',
+    'stars_to_pointcloud2',
+    'time_to_stamp_ns',
+]

@@ -1,0 +1,90 @@
+"""Helpers shared by the adapters: attribute access, stamps, headers (internal)."""
+
+from __future__ import annotations
+
+import math
+from numbers import Integral, Real
+from typing import Any
+
+from builtin_interfaces.msg import Time
+from std_msgs.msg import Header
+
+from startracker_align.msg_adapters.errors import AdapterError
+
+NS_PER_S = 1_000_000_000
+INT32_MAX = 2**31 - 1
+UINT32_MAX = 2**32 - 1
+#: Largest stamp representable by ``builtin_interfaces/Time`` (sec is int32).
+STAMP_NS_MAX = INT32_MAX * NS_PER_S + NS_PER_S - 1
+
+_MISSING = object()
+
+
+def get_field(msg: Any, name: str, path: str) -> Any:
+    """Return ``msg.<name>`` or raise :class:`AdapterError` naming ``path`` if it is missing."""
+    value = getattr(msg, name, _MISSING)
+    if value is _MISSING:
+        raise AdapterError(path, f'missing field (got a {type(msg).__name__})')
+    return value
+
+
+def as_int(value: Any, path: str, lo: int, hi: int) -> int:
+    """Return ``value`` as ``int`` if it is an integer (not bool) in ``[lo, hi]``."""
+    if isinstance(value, bool) or not isinstance(value, Integral):
+        raise AdapterError(path, f'expected an integer, got {type(value).__name__} {value!r}')
+    v = int(value)
+    if not lo <= v <= hi:
+        raise AdapterError(path, f'expected an integer in [{lo}, {hi}], got {v}')
+    return v
+
+
+def as_finite_float(value: Any, path: str) -> float:
+    """Return ``value`` as ``float`` if it is a finite real number (not bool)."""
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise AdapterError(path, f'expected a float, got {type(value).__name__} {value!r}')
+    v = float(value)
+    if not math.isfinite(v):
+        raise AdapterError(path, f'expected a finite value, got {v!r}')
+    return v
+
+
+def as_str(value: Any, path: str) -> str:
+    """Return ``value`` if it is a ``str``."""
+    if not isinstance(value, str):
+        raise AdapterError(path, f'expected a string, got {type(value).__name__} {value!r}')
+    return value
+
+
+def time_to_stamp_ns(stamp: Any, path: str = 'header.stamp') -> int:
+    """``builtin_interfaces/Time`` -> integer nanoseconds ``sec * 1e9 + nanosec`` (>= 0)."""
+    sec = as_int(get_field(stamp, 'sec', f'{path}.sec'), f'{path}.sec', 0, INT32_MAX)
+    nanosec = as_int(
+        get_field(stamp, 'nanosec', f'{path}.nanosec'), f'{path}.nanosec', 0, NS_PER_S - 1
+    )
+    return sec * NS_PER_S + nanosec
+
+
+def stamp_ns_to_time(stamp_ns: int, path: str = 'stamp_ns') -> Time:
+    """Integer nanoseconds (0 .. ``STAMP_NS_MAX``) -> ``builtin_interfaces/Time``."""
+    ns = as_int(stamp_ns, path, 0, STAMP_NS_MAX)
+    return Time(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
+
+
+def read_header(msg: Any, expected_frame_id: str | None) -> tuple[int, str]:
+    """Return ``(stamp_ns, frame_id)`` of ``msg.header``, checking the frame if one is expected."""
+    header = get_field(msg, 'header', 'header')
+    stamp_ns = time_to_stamp_ns(get_field(header, 'stamp', 'header.stamp'))
+    frame_id = as_str(get_field(header, 'frame_id', 'header.frame_id'), 'header.frame_id')
+    if expected_frame_id is not None and frame_id != expected_frame_id:
+        raise AdapterError(
+            'header.frame_id', f'expected frame {expected_frame_id!r}, got {frame_id!r}'
+        )
+    return stamp_ns, frame_id
+
+
+def make_header(stamp_ns: int, frame_id: str, allow_empty_frame: bool = False) -> Header:
+    """``std_msgs/Header`` for ``stamp_ns`` and ``frame_id`` (non-empty unless allowed)."""
+    as_str(frame_id, 'frame_id')
+    if not frame_id and not allow_empty_frame:
+        raise AdapterError('frame_id', 'expected a non-empty frame name, got an empty string')
+    return Header(stamp=stamp_ns_to_time(stamp_ns), frame_id=frame_id)

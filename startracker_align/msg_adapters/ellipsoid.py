@@ -1,0 +1,119 @@
+"""``std_msgs/msg/Float64MultiArray`` <-> the ellipsoid shape matrix ``P`` (3, 3), rad².
+
+Contract (``/alignment/<name>/ellipsoid``): ``P`` row-major in ``data``,
+``layout.dim = [rows size 3 stride 9, cols size 3 stride 3]``, ``data_offset = 0``.
+``P`` is the symmetric positive definite matrix of the guaranteed set
+``{θ : (θ − θ̂)ᵀ P⁻¹ (θ − θ̂) ≤ 1}``.
+"""
+
+from __future__ import annotations
+
+import array
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
+
+from startracker_align.core.types import FloatArray
+from startracker_align.msg_adapters._common import as_int, as_str, get_field
+from startracker_align.msg_adapters.errors import AdapterError
+
+#: Largest accepted ``max|P - Pᵀ| / max|P|``.
+SYMMETRY_RTOL: float = 1e-9
+
+_DIMS = (('rows', 3, 9), ('cols', 3, 3))
+
+
+def _validate_matrix(p: np.ndarray, path: str, symmetry_rtol: float) -> None:
+    if not np.all(np.isfinite(p)):
+        raise AdapterError(path, f'non-finite entry in {p.tolist()}')
+    scale = float(np.max(np.abs(p)))
+    asym = float(np.max(np.abs(p - p.T)))
+    if asym > symmetry_rtol * scale:
+        raise AdapterError(
+            path, f'not symmetric: max|P - P^T| = {asym:.3g} > {symmetry_rtol:g} * max|P| '
+            f'= {symmetry_rtol * scale:.3g}'
+        )
+    try:
+        np.linalg.cholesky(p)
+    except np.linalg.LinAlgError:
+        eig = np.linalg.eigvalsh(0.5 * (p + p.T))
+        raise AdapterError(
+            path, f'not positive definite (Cholesky failed), eigenvalues {eig.tolist()}'
+        ) from None
+
+
+def ellipsoid_to_numpy(msg: Any, symmetry_rtol: float = SYMMETRY_RTOL) -> FloatArray:
+    """Read the ellipsoid matrix ``P`` from a ``Float64MultiArray``.
+
+    Args:
+        msg: a ``std_msgs/msg/Float64MultiArray`` (or an object with the same attributes).
+        symmetry_rtol: largest accepted ``max|P - Pᵀ| / max|P|``.
+
+    Returns:
+        ``P`` as a float64 array ``(3, 3)``, the message's values exactly (not symmetrised).
+
+    Raises:
+        AdapterError: layout other than the contract's, ``len(data) != 9``, non-finite,
+            asymmetric or non-positive-definite ``P``.
+    """
+    layout = get_field(msg, 'layout', 'layout')
+    dims = list(get_field(layout, 'dim', 'layout.dim'))
+    if len(dims) != len(_DIMS):
+        raise AdapterError('layout.dim', f'expected 2 dimensions (rows, cols), got {len(dims)}')
+    for i, (dim, (label, size, stride)) in enumerate(zip(dims, _DIMS)):
+        path = f'layout.dim[{i}]'
+        got = (
+            as_str(get_field(dim, 'label', f'{path}.label'), f'{path}.label'),
+            as_int(get_field(dim, 'size', f'{path}.size'), f'{path}.size', 0, 2**32 - 1),
+            as_int(get_field(dim, 'stride', f'{path}.stride'), f'{path}.stride', 0, 2**32 - 1),
+        )
+        if got != (label, size, stride):
+            raise AdapterError(
+                path, f'expected label {label!r} size {size} stride {stride}, got label '
+                f'{got[0]!r} size {got[1]} stride {got[2]}'
+            )
+    offset = as_int(get_field(layout, 'data_offset', 'layout.data_offset'),
+                    'layout.data_offset', 0, 2**32 - 1)
+    if offset != 0:
+        raise AdapterError('layout.data_offset', f'expected 0, got {offset}')
+    data = get_field(msg, 'data', 'data')
+    try:
+        values = np.array(data, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AdapterError('data', f'expected 9 floats, got {type(data).__name__}') from None
+    if values.shape != (9,):
+        raise AdapterError('data', f'expected 9 values (3 x 3 row-major), got shape '
+                           f'{values.shape}')
+    p = values.reshape(3, 3)
+    _validate_matrix(p, 'data', symmetry_rtol)
+    return p
+
+
+def numpy_to_ellipsoid(p_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL
+                       ) -> Float64MultiArray:
+    """Build the contract's ``Float64MultiArray`` for ``P``.
+
+    Args:
+        p_rad2: ``(3, 3)`` symmetric positive definite shape matrix, rad²; written row-major
+            exactly as given.
+        symmetry_rtol: largest accepted ``max|P - Pᵀ| / max|P|``.
+
+    Raises:
+        AdapterError: wrong shape, non-finite, asymmetric or non-positive-definite ``P``.
+    """
+    try:
+        p = np.array(p_rad2, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AdapterError('p_rad2', f'expected a (3, 3) float matrix, got '
+                           f'{type(p_rad2).__name__}') from None
+    if p.shape != (3, 3):
+        raise AdapterError('p_rad2', f'expected shape (3, 3), got {p.shape}')
+    _validate_matrix(p, 'p_rad2', symmetry_rtol)
+    layout = MultiArrayLayout(
+        dim=[MultiArrayDimension(label=label, size=size, stride=stride)
+             for label, size, stride in _DIMS],
+        data_offset=0,
+    )
+    return Float64MultiArray(layout=layout, data=array.array('d', p.ravel(order='C').tolist()))

@@ -1,0 +1,87 @@
+"""``geometry_msgs/msg/QuaternionStamped`` <-> ``(stamp_ns, q_xyzw)``.
+
+Quaternions are in ROS order ``(x, y, z, w)`` (see :mod:`startracker_align.core.rotations`).
+Used for ``/<name>/attitude`` (frame ``icrf``) and the alignment node's
+``relative_attitude`` / ``misalignment`` outputs (frame ``<ref>``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from geometry_msgs.msg import Quaternion, QuaternionStamped
+import numpy as np
+from numpy.typing import ArrayLike
+
+from startracker_align.core.rotations import UNIT_QUAT_TOLERANCE, validate_unit_quat
+from startracker_align.core.types import FloatArray
+from startracker_align.msg_adapters._common import (
+    as_finite_float,
+    get_field,
+    make_header,
+    read_header,
+)
+from startracker_align.msg_adapters.errors import AdapterError
+
+_COMPONENTS = ('x', 'y', 'z', 'w')
+
+
+def _unit_quat(q: ArrayLike, path: str, unit_tolerance: float) -> FloatArray:
+    try:
+        return validate_unit_quat(q, name=path, tol=unit_tolerance)
+    except ValueError as exc:
+        raise AdapterError(path, str(exc)) from None
+
+
+def quaternion_stamped_to_numpy(
+    msg: Any,
+    expected_frame_id: str | None = None,
+    unit_tolerance: float = UNIT_QUAT_TOLERANCE,
+) -> tuple[int, FloatArray]:
+    """Read a ``QuaternionStamped``.
+
+    Args:
+        msg: a ``geometry_msgs/msg/QuaternionStamped`` (rclpy or any object with the same
+            attributes, e.g. a deserialized bag message).
+        expected_frame_id: if given, ``header.frame_id`` must equal it.
+        unit_tolerance: largest accepted ``| ||q|| - 1 |``.
+
+    Returns:
+        ``(stamp_ns, q_xyzw)``: the stamp ``sec * 10**9 + nanosec`` as ``int`` and the
+        quaternion as a float64 array ``(4,)``, exactly as in the message (not renormalised).
+
+    Raises:
+        AdapterError: missing field, wrong type, negative or out-of-range stamp, wrong frame,
+            non-finite component, norm beyond ``unit_tolerance``.
+    """
+    stamp_ns, _ = read_header(msg, expected_frame_id)
+    quat = get_field(msg, 'quaternion', 'quaternion')
+    q = np.array(
+        [as_finite_float(get_field(quat, c, f'quaternion.{c}'), f'quaternion.{c}')
+         for c in _COMPONENTS],
+        dtype=np.float64,
+    )
+    return stamp_ns, _unit_quat(q, 'quaternion', unit_tolerance)
+
+
+def numpy_to_quaternion_stamped(
+    stamp_ns: int,
+    q_xyzw: ArrayLike,
+    frame_id: str,
+    unit_tolerance: float = UNIT_QUAT_TOLERANCE,
+) -> QuaternionStamped:
+    """Build a ``QuaternionStamped``.
+
+    Args:
+        stamp_ns: stamp in integer nanoseconds, ``0 <= stamp_ns`` (``sec`` must fit int32).
+        q_xyzw: ``(4,)`` unit quaternion ``(x, y, z, w)``; written as given (no sign change).
+        frame_id: ``header.frame_id`` (non-empty), e.g. ``"icrf"`` or the reference tracker.
+        unit_tolerance: largest accepted ``| ||q|| - 1 |``.
+
+    Raises:
+        AdapterError: bad stamp, empty frame, wrong shape, non-finite or non-unit quaternion.
+    """
+    header = make_header(stamp_ns, frame_id)
+    q = _unit_quat(q_xyzw, 'q_xyzw', unit_tolerance)
+    x, y, z, w = (float(c) for c in q)
+    return QuaternionStamped(header=header, quaternion=Quaternion(x=x, y=y, z=z, w=w))

@@ -1,0 +1,330 @@
+"""``sensor_msgs/msg/PointCloud2`` (the ``/<name>/stars`` contract) <-> :class:`StarFrame`.
+
+Contract layout (``docs/interfaces.md``), little-endian, ``point_step = 56``:
+
+==========  ======  ============  ===============================================
+field       offset  datatype      meaning
+==========  ======  ============  ===============================================
+x, y, z     0,8,16  FLOAT64 (8)   measured unit vector, tracker frame
+cat_x/y/z   24..40  FLOAT64 (8)   catalogue unit vector, ``icrf``
+star_id     48      UINT32 (6)    catalogue id, 0 = unknown (optional)
+magnitude   52      FLOAT32 (7)   visual magnitude, NaN = unknown (optional)
+==========  ======  ============  ===============================================
+
+The reader finds fields by name (any order, any offsets, extra fields ignored) and decodes
+the whole cloud with one numpy structured dtype: no per-point Python loop.
+"""
+
+from __future__ import annotations
+
+import array
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from sensor_msgs.msg import PointCloud2, PointField
+
+from startracker_align.core.types import StarFrame
+from startracker_align.msg_adapters._common import (
+    UINT32_MAX,
+    as_int,
+    get_field,
+    make_header,
+    read_header,
+)
+from startracker_align.msg_adapters.errors import AdapterError
+
+#: Contract tolerance on ``| ||v|| - 1 |`` of the star unit vectors.
+STAR_UNIT_TOLERANCE: float = 1e-6
+
+VECTOR_FIELDS = ('x', 'y', 'z', 'cat_x', 'cat_y', 'cat_z')
+OPTIONAL_FIELDS = ('star_id', 'magnitude')
+
+#: PointField datatype -> (name, little-endian numpy dtype) for the datatypes we read.
+_DATATYPES: dict[int, tuple[str, np.dtype]] = {
+    PointField.FLOAT64: ('FLOAT64', np.dtype('<f8')),
+    PointField.UINT32: ('UINT32', np.dtype('<u4')),
+    PointField.FLOAT32: ('FLOAT32', np.dtype('<f4')),
+}
+_DATATYPE_NAMES = {
+    PointField.INT8: 'INT8', PointField.UINT8: 'UINT8', PointField.INT16: 'INT16',
+    PointField.UINT16: 'UINT16', PointField.INT32: 'INT32', PointField.UINT32: 'UINT32',
+    PointField.FLOAT32: 'FLOAT32', PointField.FLOAT64: 'FLOAT64',
+}
+_EXPECTED_DATATYPE = {
+    **{name: PointField.FLOAT64 for name in VECTOR_FIELDS},
+    'star_id': PointField.UINT32,
+    'magnitude': PointField.FLOAT32,
+}
+
+#: The contract's layout, written by :func:`stars_to_pointcloud2`.
+CONTRACT_DTYPE = np.dtype({
+    'names': list(VECTOR_FIELDS) + list(OPTIONAL_FIELDS),
+    'formats': ['<f8'] * 6 + ['<u4', '<f4'],
+    'offsets': [0, 8, 16, 24, 32, 40, 48, 52],
+    'itemsize': 56,
+})
+CONTRACT_POINT_STEP = 56
+
+
+def _datatype_name(code: int) -> str:
+    return f"{_DATATYPE_NAMES.get(code, 'unknown')} ({code})"
+
+
+def _read_fields(msg: Any) -> dict[str, tuple[int, int]]:
+    """Return ``{name: (offset, datatype)}`` of the fields we read, validated."""
+    fields = get_field(msg, 'fields', 'fields')
+    try:
+        fields = list(fields)
+    except TypeError:
+        raise AdapterError(
+            'fields', f'expected a sequence of PointField, got {type(fields).__name__}'
+        ) from None
+    wanted = set(_EXPECTED_DATATYPE)
+    found: dict[str, tuple[int, int]] = {}
+    for i, f in enumerate(fields):
+        name = get_field(f, 'name', f'fields[{i}].name')
+        if not isinstance(name, str):
+            raise AdapterError(f'fields[{i}].name',
+                               f'expected a string, got {type(name).__name__} {name!r}')
+        if name not in wanted:
+            continue  # extra fields are ignored, whatever they hold
+        path = f'fields[{name}]'
+        if name in found:
+            raise AdapterError(path, 'field appears more than once')
+        offset = as_int(get_field(f, 'offset', f'{path}.offset'), f'{path}.offset',
+                        0, UINT32_MAX)
+        datatype = as_int(get_field(f, 'datatype', f'{path}.datatype'), f'{path}.datatype',
+                          0, 255)
+        count = as_int(get_field(f, 'count', f'{path}.count'), f'{path}.count', 0, UINT32_MAX)
+        expected = _EXPECTED_DATATYPE[name]
+        if datatype != expected:
+            raise AdapterError(
+                f'{path}.datatype',
+                f'expected {_datatype_name(expected)}, got {_datatype_name(datatype)}',
+            )
+        if count != 1:
+            raise AdapterError(f'{path}.count', f'expected 1, got {count}')
+        found[name] = (offset, datatype)
+    missing = [n for n in VECTOR_FIELDS if n not in found]
+    if missing:
+        raise AdapterError('fields', f'missing required field(s) {missing}')
+    return found
+
+
+def _check_layout(fields: dict[str, tuple[int, int]], point_step: int) -> None:
+    """Fields must lie inside ``point_step`` and must not overlap one another."""
+    spans = sorted(
+        (offset, offset + _DATATYPES[datatype][1].itemsize, name)
+        for name, (offset, datatype) in fields.items()
+    )
+    extent = max(end for _, end, _ in spans)
+    if point_step < extent:
+        raise AdapterError(
+            'point_step', f'expected at least {extent} (extent of the fields), got {point_step}'
+        )
+    for (_, end_a, name_a), (start_b, _, name_b) in zip(spans, spans[1:]):
+        if start_b < end_a:
+            raise AdapterError(f'fields[{name_b}].offset',
+                               f'field {name_b!r} overlaps field {name_a!r}')
+
+
+def _data_bytes(data: Any) -> NDArray[np.uint8]:
+    """The cloud's ``data`` as a 1-D uint8 array (a view where the buffer allows it)."""
+    if isinstance(data, np.ndarray):
+        if data.dtype != np.uint8 or data.ndim != 1:
+            raise AdapterError(
+                'data', f'expected a 1-D uint8 array, got {data.dtype} with shape {data.shape}'
+            )
+        return np.ascontiguousarray(data)
+    if isinstance(data, (bytes, bytearray, memoryview)) or (
+            isinstance(data, array.array) and data.typecode == 'B'):
+        return np.frombuffer(data, dtype=np.uint8)
+    raise AdapterError(
+        'data', f'expected bytes, array.array(\'B\') or a uint8 array, got {type(data).__name__}'
+    )
+
+
+def _validate_stars(
+    measured: np.ndarray,
+    catalog: np.ndarray,
+    star_id: np.ndarray,
+    magnitude: np.ndarray,
+    unit_tolerance: float,
+    prefix: str,
+) -> None:
+    """Contract value checks shared by the reader and the writer."""
+    for name, vectors in (('x/y/z', measured), ('cat_x/cat_y/cat_z', catalog)):
+        bad = ~np.all(np.isfinite(vectors), axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise AdapterError(
+                f'{prefix}{name}',
+                f'non-finite value in {int(bad.sum())} point(s), first at point {i}: '
+                f'{vectors[i].tolist()}',
+            )
+        deviation = np.abs(np.linalg.norm(vectors, axis=1) - 1.0)
+        bad = deviation > unit_tolerance
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise AdapterError(
+                f'{prefix}{name}',
+                f'not a unit vector in {int(bad.sum())} point(s), first at point {i}: norm '
+                f'{float(np.linalg.norm(vectors[i])):.12g} (tolerance {unit_tolerance:g})',
+            )
+    inf = np.isinf(magnitude)
+    if inf.any():
+        i = int(np.flatnonzero(inf)[0])
+        raise AdapterError(f'{prefix}magnitude',
+                           f'infinite value at point {i} (NaN means unknown, Inf is invalid)')
+    known = star_id[star_id != 0]
+    if known.size:
+        ids, counts = np.unique(known, return_counts=True)
+        dup = ids[counts > 1]
+        if dup.size:
+            raise AdapterError(
+                f'{prefix}star_id',
+                f'non-zero id(s) {dup[:10].tolist()} appear more than once '
+                '(only 0 = unknown may repeat)',
+            )
+
+
+def pointcloud2_to_stars(
+    msg: Any,
+    expected_frame_id: str | None = None,
+    max_points: int | None = None,
+    unit_tolerance: float = STAR_UNIT_TOLERANCE,
+) -> StarFrame:
+    """Decode a stars ``PointCloud2`` into a :class:`StarFrame`.
+
+    Args:
+        msg: a ``sensor_msgs/msg/PointCloud2`` (rclpy, or an object with the same attributes
+            whose ``data`` is bytes, ``array.array('B')`` or a 1-D uint8 array).
+        expected_frame_id: if given, ``header.frame_id`` must equal it (the tracker's name).
+        max_points: if given, a cloud of more than this many points is refused before any
+            decoding or allocation.
+        unit_tolerance: largest accepted ``| ||v|| - 1 |`` of both vectors of every star.
+
+    Returns:
+        The ``height * width`` stars, in row-major point order: ``measured_unit`` and
+        ``catalog_unit`` ``(m, 3)`` float64, ``star_id`` ``(m,)`` uint32 (zeros if the field is
+        absent), ``magnitude`` ``(m,)`` float32 (NaN if absent). The header stamp is not part
+        of a StarFrame: read it with :func:`star_cloud_stamp_ns` or from the header.
+
+    Raises:
+        AdapterError: missing or mistyped fields, big-endian data, inconsistent
+            ``point_step`` / ``row_step`` / ``height`` / ``width`` / ``len(data)``, too many
+            points, non-finite values (NaN magnitude excepted), non-unit vectors, duplicate
+            non-zero ``star_id``, wrong frame.
+    """
+    read_header(msg, expected_frame_id)
+    is_bigendian = get_field(msg, 'is_bigendian', 'is_bigendian')
+    if not isinstance(is_bigendian, (bool, np.bool_)):
+        raise AdapterError('is_bigendian',
+                           f'expected a bool, got {type(is_bigendian).__name__}')
+    if is_bigendian:
+        raise AdapterError('is_bigendian', 'big-endian clouds are not supported; '
+                           'the contract is little-endian (is_bigendian = false)')
+    height = as_int(get_field(msg, 'height', 'height'), 'height', 0, UINT32_MAX)
+    width = as_int(get_field(msg, 'width', 'width'), 'width', 0, UINT32_MAX)
+    point_step = as_int(get_field(msg, 'point_step', 'point_step'), 'point_step',
+                        0, UINT32_MAX)
+    row_step = as_int(get_field(msg, 'row_step', 'row_step'), 'row_step', 0, UINT32_MAX)
+    n_points = height * width
+    if max_points is not None and n_points > max_points:
+        raise AdapterError('width', f'cloud of {height} x {width} = {n_points} points exceeds '
+                           f'max_points = {max_points}')
+    fields = _read_fields(msg)
+    _check_layout(fields, point_step)
+    packed_row = width * point_step
+    if row_step < packed_row:
+        raise AdapterError('row_step', f'expected at least width * point_step = {width} * '
+                           f'{point_step} = {packed_row}, got {row_step}')
+    raw = _data_bytes(get_field(msg, 'data', 'data'))
+    expected_len = height * row_step
+    if raw.size != expected_len:
+        raise AdapterError('data', f'expected height * row_step = {height} * {row_step} = '
+                           f'{expected_len} bytes, got {raw.size}')
+
+    dtype = np.dtype({
+        'names': list(fields),
+        'formats': [_DATATYPES[datatype][1] for _, datatype in fields.values()],
+        'offsets': [offset for offset, _ in fields.values()],
+        'itemsize': point_step,
+    })
+    if n_points == 0:
+        points = np.zeros(0, dtype=dtype)
+    elif row_step == packed_row:
+        points = np.frombuffer(raw, dtype=dtype, count=n_points)
+    else:  # padded rows: drop the padding of each row, then view as points
+        rows = raw.reshape(height, row_step)[:, :packed_row]
+        points = np.ascontiguousarray(rows).view(dtype).reshape(n_points)
+
+    measured = np.stack([points['x'], points['y'], points['z']], axis=1).astype(np.float64)
+    catalog = np.stack([points['cat_x'], points['cat_y'], points['cat_z']],
+                       axis=1).astype(np.float64)
+    star_id = (points['star_id'].astype(np.uint32) if 'star_id' in fields
+               else np.zeros(n_points, np.uint32))
+    magnitude = (points['magnitude'].astype(np.float32) if 'magnitude' in fields
+                 else np.full(n_points, np.nan, np.float32))
+    _validate_stars(measured, catalog, star_id, magnitude, unit_tolerance, prefix='')
+    return StarFrame(measured_unit=measured, catalog_unit=catalog, star_id=star_id,
+                     magnitude=magnitude)
+
+
+def star_cloud_stamp_ns(msg: Any, expected_frame_id: str | None = None) -> int:
+    """``header.stamp`` of a stars cloud in integer nanoseconds (header checks only)."""
+    stamp_ns, _ = read_header(msg, expected_frame_id)
+    return stamp_ns
+
+
+def stars_to_pointcloud2(
+    stamp_ns: int,
+    frame_id: str,
+    stars: StarFrame,
+    unit_tolerance: float = STAR_UNIT_TOLERANCE,
+) -> PointCloud2:
+    """Encode ``stars`` as the contract's stars cloud.
+
+    Layout exactly as in ``docs/interfaces.md``: ``height = 1``, ``width = m``,
+    ``point_step = 56``, ``row_step = 56 * m``, offsets 0, 8, ..., 48, 52, little-endian,
+    ``is_dense = true``.
+
+    Args:
+        stamp_ns: exposure mid-time in integer nanoseconds (>= 0).
+        frame_id: the tracker's name (non-empty).
+        stars: the stars; validated against the contract before encoding (same checks as
+            :func:`pointcloud2_to_stars`, so whatever this writes, the reader accepts).
+        unit_tolerance: largest accepted ``| ||v|| - 1 |``.
+
+    Raises:
+        AdapterError: bad stamp or frame, or stars that break the contract.
+    """
+    header = make_header(stamp_ns, frame_id)
+    if not isinstance(stars, StarFrame):
+        raise AdapterError('stars', f'expected a StarFrame, got {type(stars).__name__}')
+    _validate_stars(stars.measured_unit, stars.catalog_unit, stars.star_id, stars.magnitude,
+                    unit_tolerance, prefix='stars.')
+    m = stars.count
+    points = np.zeros(m, dtype=CONTRACT_DTYPE)
+    for i, name in enumerate(('x', 'y', 'z')):
+        points[name] = stars.measured_unit[:, i]
+        points['cat_' + name] = stars.catalog_unit[:, i]
+    points['star_id'] = stars.star_id
+    points['magnitude'] = stars.magnitude
+    fields = [
+        PointField(name=name, offset=CONTRACT_DTYPE.fields[name][1],
+                   datatype=_EXPECTED_DATATYPE[name], count=1)
+        for name in CONTRACT_DTYPE.names
+    ]
+    return PointCloud2(
+        header=header,
+        height=1,
+        width=m,
+        fields=fields,
+        is_bigendian=False,
+        point_step=CONTRACT_POINT_STEP,
+        row_step=CONTRACT_POINT_STEP * m,
+        data=array.array('B', points.tobytes()),
+        is_dense=True,
+    )

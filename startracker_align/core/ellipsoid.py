@@ -1,0 +1,102 @@
+"""Ellipsoidal sets ``E(c, P) = {θ | (θ − c)ᵀ P⁻¹ (θ − c) <= 1}`` (P symmetric positive definite)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .types import FloatArray
+
+SYMMETRY_RTOL: float = 1e-9
+"""Relative asymmetry ``|P − Pᵀ| / |P|`` accepted by :func:`validate_shape_matrix`."""
+
+
+def symmetrize(p: FloatArray) -> FloatArray:
+    """``(P + Pᵀ) / 2``."""
+    return 0.5 * (p + p.T)
+
+
+def is_spd(p: FloatArray) -> bool:
+    """True when ``P`` is finite, symmetric (to :data:`SYMMETRY_RTOL`) and Cholesky succeeds."""
+    try:
+        validate_shape_matrix(p)
+    except ValueError:
+        return False
+    return True
+
+
+def validate_shape_matrix(p: FloatArray, name: str = "P") -> FloatArray:
+    """Return ``P`` as ``(3, 3)`` float or raise ``ValueError`` saying what is wrong."""
+    a = np.asarray(p, dtype=np.float64)
+    if a.shape != (3, 3):
+        raise ValueError(f"Expected `{name}` to have shape (3, 3), got {a.shape}.")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"`{name}` has non-finite entries.")
+    scale = float(np.max(np.abs(a)))
+    if scale == 0.0 or np.max(np.abs(a - a.T)) > SYMMETRY_RTOL * scale:
+        raise ValueError(f"`{name}` is not symmetric (or is zero).")
+    try:
+        np.linalg.cholesky(a)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"`{name}` is not positive definite (Cholesky failed).") from None
+    return a
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """The set ``{θ | (θ − center)ᵀ shape⁻¹ (θ − center) <= 1}``.
+
+    Attributes:
+        center: ``(3,)`` centre (rad).
+        shape: ``(3, 3)`` symmetric positive definite shape matrix ``P`` (rad²); its
+            eigenvalues are the squared semi-axes.
+    """
+
+    center: FloatArray
+    shape: FloatArray
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.center, dtype=np.float64)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"Expected a finite `center` of shape (3,), got {c.shape}.")
+        object.__setattr__(self, "center", c)
+        object.__setattr__(self, "shape", validate_shape_matrix(self.shape, "shape"))
+
+    def mahalanobis(self, x: FloatArray) -> float:
+        """``sqrt((x − c)ᵀ P⁻¹ (x − c))``: ``<= 1`` inside the set."""
+        d = np.asarray(x, dtype=np.float64) - self.center
+        return float(np.sqrt(d @ np.linalg.solve(self.shape, d)))
+
+    def contains(self, x: FloatArray, tol: float = 1e-9) -> bool:
+        """Whether ``x`` lies in the set (with a relative tolerance ``tol``)."""
+        return self.mahalanobis(x) <= 1.0 + tol
+
+    def semi_axes(self) -> FloatArray:
+        """``(3,)`` semi-axis lengths (rad), ascending."""
+        return np.sqrt(np.clip(np.linalg.eigvalsh(self.shape), 0.0, None))
+
+
+def semi_axes_rad(p: FloatArray) -> FloatArray:
+    """``(3,)`` ascending semi-axes (rad) of shape matrix ``P``."""
+    return np.sqrt(np.clip(np.linalg.eigvalsh(symmetrize(np.asarray(p, dtype=np.float64))),
+                           0.0, None))
+
+
+def mahalanobis(p: FloatArray, center: FloatArray, x: FloatArray) -> float:
+    """``sqrt((x − c)ᵀ P⁻¹ (x − c))``."""
+    d = np.asarray(x, dtype=np.float64) - np.asarray(center, dtype=np.float64)
+    return float(np.sqrt(max(d @ np.linalg.solve(p, d), 0.0)))
+
+
+def minkowski_sum_ball(p: FloatArray, radius_rad: float) -> FloatArray:
+    """Shape of an ellipsoid containing ``E(c, P) ⊕ ball(radius)`` (minimal trace in the family).
+
+    ``P' = (1 + 1/k) P + (1 + k) r² I`` with ``k = sqrt(tr(r² I) / tr P)``: the outer bound
+    of the Minkowski sum used by the optional process model ``θ_{k+1} = θ_k + w, |w| <= r``.
+    """
+    if radius_rad <= 0.0:
+        return p
+    q = radius_rad**2 * np.eye(3)
+    k = float(np.sqrt(np.trace(q) / np.trace(p)))
+    return symmetrize((1.0 + 1.0 / k) * p + (1.0 + k) * q)

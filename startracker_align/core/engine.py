@@ -1,0 +1,491 @@
+"""The alignment engine: exposure synchronisation + one estimator per pair ``<ref>-<name>``.
+
+This is the single code path of the live ``alignment_node`` and of the offline
+``startracker-align process``: both turn each incoming message into one call of
+:meth:`AlignmentEngine.add_attitude` or :meth:`AlignmentEngine.add_stars`, in arrival order,
+and publish what it returns. All timing is in header stamps (and the caller's receive time for
+the future/age checks), never in wall-clock time read here, so the same message sequence gives
+bit-identical estimates live and offline.
+
+Synchronisation. An exposure of a tracker is complete when both its attitude and its stars with
+the identical stamp have arrived. A complete exposure of ``<ref>`` and one of ``<name>`` whose
+stamps differ by at most ``sync_tolerance_s`` form a matched exposure of the pair, which
+updates that pair's estimator once. Exposures (complete or not) older than the newest stamp seen
+minus ``sync_timeout_s`` are dropped and counted (``unmatched_exposure``,
+``incomplete_exposure``). Stamps not newer than the pair's last update are dropped
+(``stamp_repeated`` / ``stamp_out_of_order``).
+
+Every dropped message or exposure is counted in :attr:`AlignmentEngine.counters`
+(``counters[tracker][reason]``) and leaves the estimate unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import AlignmentConfig
+from .ellipsoid import is_spd, semi_axes_rad
+from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
+from .rotations import (ARCSEC_PER_RAD, arcsec_to_rad, quat_canonical, quat_conjugate,
+                        quat_multiply, rotvec_to_quat)
+from .types import FloatArray, StarFrame, TrackerExposure
+
+STATE_FORMAT = "startracker_align.state"
+STATE_VERSION = 1
+UNIT_TOLERANCE = 1e-6
+
+
+class StateError(ValueError):
+    """A state file or state dict that cannot be trusted (corrupt, mismatched, other version)."""
+
+
+@dataclass(frozen=True)
+class PairUpdate:
+    """The outputs of one update of pair ``<reference>-<tracker>`` (published together).
+
+    Attributes:
+        tracker, reference: names.
+        stamp_ns: stamp of the aligned tracker's exposure used last.
+        relative_attitude_xyzw: ``(4,)`` q_rel estimate, orientation of tracker in reference.
+        misalignment_xyzw: ``(4,)`` q_err = Exp(θ̂).
+        misalignment_rotvec_rad: ``(3,)`` θ̂ (rad, reference frame).
+        ellipsoid_rad2: ``(3, 3)`` P (rad²).
+        semi_axes_arcsec: ``(3,)`` ascending semi-axes of P (arcsec).
+        frames: exposures used so far; pairs_used/rejected, stars_rejected: of this exposure.
+        consistent: False when this exposure found the ellipsoid inconsistent (and inflated it).
+        inflations: inflations done in this exposure.
+        guaranteed: whether ``ellipsoid_rad2`` is a guaranteed set (else a 3-σ region).
+    """
+
+    tracker: str
+    reference: str
+    stamp_ns: int
+    relative_attitude_xyzw: FloatArray
+    misalignment_xyzw: FloatArray
+    misalignment_rotvec_rad: FloatArray
+    ellipsoid_rad2: FloatArray
+    semi_axes_arcsec: FloatArray
+    frames: int
+    pairs_used: int
+    pairs_rejected: int
+    stars_rejected: int
+    consistent: bool
+    inflations: int
+    guaranteed: bool
+
+
+class PairAligner:
+    """State of one pair: q_nom, the estimator, counters."""
+
+    def __init__(self, cfg: AlignmentConfig, name: str) -> None:
+        self.cfg = cfg
+        self.name = name
+        self.reference = cfg.reference_tracker
+        tref, tname = cfg.tracker(self.reference), cfg.tracker(name)
+        self.noise_ref = NoiseModel(float(arcsec_to_rad(tref.measurement_bound_arcsec)),
+                                    float(arcsec_to_rad(tref.noise_sigma_arcsec)), tref.noise_model)
+        self.noise_other = NoiseModel(float(arcsec_to_rad(tname.measurement_bound_arcsec)),
+                                      float(arcsec_to_rad(tname.noise_sigma_arcsec)),
+                                      tname.noise_model)
+        self.q_nom_param = (None if tname.nominal_relative_attitude is None
+                            else np.asarray(tname.nominal_relative_attitude, dtype=np.float64))
+        self.estimator = make_estimator(
+            cfg.estimator, float(np.radians(cfg.initial_bound_arcmin / 60.0)),
+            float(arcsec_to_rad(cfg.misalignment_rate_bound_arcsec_s)), cfg.ellipsoid_criterion)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to q_nom (the parameter; or learned again from the next exposure) and P0."""
+        self.q_nom = None if self.q_nom_param is None else self.q_nom_param.copy()
+        self.estimator.reset()
+        self.frames = 0
+        self.last_stamp_ns: int | None = None
+        self.last_report = ExposureReport()
+        self.total_pairs_used = 0
+        self.total_pairs_rejected = 0
+        self.total_stars_rejected = 0
+        self.total_inflations = 0
+
+    def update(self, ref: TrackerExposure, other: TrackerExposure) -> PairUpdate | None:
+        """Process one matched exposure; ``None`` when it carried no usable pair."""
+        if self.q_nom is None:
+            # the paper's Q̂_IP: q_nom from the attitude quaternions of the first exposure
+            self.q_nom = quat_canonical(quat_multiply(quat_conjugate(ref.attitude_xyzw),
+                                                      other.attitude_xyzw))
+        dt_s = 0.0 if self.last_stamp_ns is None else (other.stamp_ns - self.last_stamp_ns) * 1e-9
+        ctx = ExposureContext(ref, other, self.q_nom, self.noise_ref, self.noise_other,
+                              self.cfg.pairing, dt_s)
+        before = self.estimator.state_dict()
+        report = self.estimator.update(ctx)
+        if not (np.all(np.isfinite(self.estimator.theta_rad)) and is_spd(self.estimator.shape_rad2)):
+            # never publish NaN or a broken P: roll back this exposure (counted by the caller)
+            self.estimator.load_state_dict(before)
+            raise FloatingPointError("estimator produced a non-finite or non-SPD state")
+        self.last_report = report
+        self.last_stamp_ns = other.stamp_ns
+        if report.pairs_used == 0 and self.estimator.name not in ("naive", "wahba"):
+            return None
+        self.frames += 1
+        self.total_pairs_used += report.pairs_used
+        self.total_pairs_rejected += report.pairs_rejected
+        self.total_stars_rejected += report.stars_rejected
+        self.total_inflations += report.inflations
+        return self.output(other.stamp_ns)
+
+    def output(self, stamp_ns: int) -> PairUpdate:
+        """The current estimate as a :class:`PairUpdate`."""
+        theta = self.estimator.theta_rad.copy()
+        q_err = quat_canonical(rotvec_to_quat(theta))
+        q_nom = self.q_nom if self.q_nom is not None else np.array([0.0, 0.0, 0.0, 1.0])
+        q_rel = quat_canonical(quat_multiply(q_err, q_nom))
+        p = self.estimator.shape_rad2.copy()
+        r = self.last_report
+        return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta, p,
+                          semi_axes_rad(p) * ARCSEC_PER_RAD, self.frames, r.pairs_used,
+                          r.pairs_rejected, r.stars_rejected, r.ellipsoid_consistent,
+                          r.inflations, bool(self.estimator.guaranteed))
+
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able state of this pair."""
+        return {"q_nom_xyzw": None if self.q_nom is None else [float(x) for x in self.q_nom],
+                "frames": self.frames, "last_stamp_ns": self.last_stamp_ns,
+                "estimator": self.estimator.state_dict()}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        """Restore; raises :class:`StateError` on anything that does not fit."""
+        try:
+            q = d["q_nom_xyzw"]
+            q_nom = None if q is None else np.asarray(q, dtype=np.float64)
+            if q_nom is not None and (q_nom.shape != (4,) or not np.all(np.isfinite(q_nom))
+                                      or abs(np.linalg.norm(q_nom) - 1.0) > UNIT_TOLERANCE):
+                raise StateError("q_nom_xyzw is not a unit quaternion")
+            if self.q_nom_param is not None and q_nom is not None and \
+                    abs(abs(float(q_nom @ self.q_nom_param)) - 1.0) > 1e-12:
+                raise StateError("state was made with another nominal_relative_attitude")
+            frames = int(d["frames"])
+            last = d["last_stamp_ns"]
+            last = None if last is None else int(last)
+            if frames < 0:
+                raise StateError("negative frame count")
+            self.estimator.load_state_dict(d["estimator"])
+        except StateError:
+            raise
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StateError(f"pair {self.reference}-{self.name}: {exc}") from None
+        self.q_nom, self.frames, self.last_stamp_ns = q_nom, frames, last
+
+
+class _Pending:
+    __slots__ = ("attitude", "stars", "used_by")
+
+    def __init__(self) -> None:
+        self.attitude: FloatArray | None = None
+        self.stars: StarFrame | None = None
+        self.used_by: set[str] = set()
+
+
+class AlignmentEngine:
+    """Synchroniser + aligners for one reference and N aligned trackers."""
+
+    def __init__(self, cfg: AlignmentConfig) -> None:
+        self.cfg = cfg
+        self.pairs: dict[str, PairAligner] = {n: PairAligner(cfg, n) for n in cfg.trackers}
+        self.counters: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+        self._pending: dict[str, dict[int, _Pending]] = {t: {} for t in cfg.all_trackers}
+        self._newest_ns: int | None = None
+        self._tol_ns = int(round(cfg.sync_tolerance_s * 1e9))
+        self._timeout_ns = int(round(cfg.sync_timeout_s * 1e9))
+        self.last_receive_ns: dict[str, int] = {}
+
+    # -- counting ---------------------------------------------------------------------
+    def reject(self, tracker: str, reason: str) -> None:
+        """Count a dropped message/exposure of ``tracker`` for ``reason`` (shell-side checks too)."""
+        self.counters[tracker][reason] += 1
+
+    def counter_totals(self) -> dict[str, int]:
+        """Drop counts by reason, summed over trackers."""
+        tot: dict[str, int] = defaultdict(int)
+        for per in self.counters.values():
+            for k, v in per.items():
+                tot[k] += v
+        return dict(tot)
+
+    # -- input ------------------------------------------------------------------------
+    def add_attitude(self, tracker: str, stamp_ns: int, q_xyzw: FloatArray,
+                     receive_ns: int | None = None) -> list[PairUpdate]:
+        """An attitude message (orientation of ``tracker`` in icrf) of exposure ``stamp_ns``."""
+        q = np.asarray(q_xyzw, dtype=np.float64)
+        if q.shape != (4,) or not np.all(np.isfinite(q)) or \
+                abs(float(np.linalg.norm(q)) - 1.0) > UNIT_TOLERANCE:
+            if tracker in self._pending:
+                self.reject(tracker, "bad_attitude")
+            else:
+                self.reject(tracker, "unknown_tracker")
+            return []
+        slot = self._slot(tracker, stamp_ns, receive_ns, "attitude")
+        if slot is None:
+            return []
+        slot.attitude = q
+        return self._try_complete(tracker, stamp_ns)
+
+    def add_stars(self, tracker: str, stamp_ns: int, stars: StarFrame,
+                  receive_ns: int | None = None) -> list[PairUpdate]:
+        """The identified stars of exposure ``stamp_ns`` of ``tracker``."""
+        if tracker in self._pending:
+            problem = _star_problem(stars, self.cfg.max_stars_per_frame)
+            if problem:
+                self.reject(tracker, problem)
+                return []
+        slot = self._slot(tracker, stamp_ns, receive_ns, "stars")
+        if slot is None:
+            return []
+        slot.stars = stars
+        return self._try_complete(tracker, stamp_ns)
+
+    def _slot(self, tracker: str, stamp_ns: int, receive_ns: int | None,
+              kind: str) -> _Pending | None:
+        if tracker not in self._pending:
+            self.reject(tracker, "unknown_tracker")
+            return None
+        if not isinstance(stamp_ns, (int, np.integer)) or stamp_ns < 0:
+            self.reject(tracker, "bad_stamp")
+            return None
+        stamp_ns = int(stamp_ns)
+        if receive_ns is not None:
+            self.last_receive_ns[tracker] = int(receive_ns)
+            if stamp_ns - receive_ns > self.cfg.stamp_future_tolerance_s * 1e9:
+                self.reject(tracker, "stamp_in_future")
+                return None
+            if self.cfg.stamp_max_age_s > 0 and receive_ns - stamp_ns > self.cfg.stamp_max_age_s * 1e9:
+                self.reject(tracker, "stamp_too_old")
+                return None
+        last = self._last_stamp_for(tracker)
+        if last is not None and stamp_ns <= last:
+            self.reject(tracker, "stamp_repeated" if stamp_ns == last else "stamp_out_of_order")
+            return None
+        if self._newest_ns is not None and stamp_ns < self._newest_ns - self._timeout_ns:
+            self.reject(tracker, "stamp_stale")
+            return None
+        pend = self._pending[tracker]
+        slot = pend.get(stamp_ns)
+        if slot is None:
+            slot = pend[stamp_ns] = _Pending()
+        elif getattr(slot, kind) is not None:
+            self.reject(tracker, "duplicate_message")
+            return None
+        if self._newest_ns is None or stamp_ns > self._newest_ns:
+            self._newest_ns = stamp_ns
+            self._evict()
+        return slot
+
+    def _last_stamp_for(self, tracker: str) -> int | None:
+        """Stamp below which nothing of ``tracker`` can still be used."""
+        if tracker == self.cfg.reference_tracker:
+            lasts = [p.last_stamp_ns for p in self.pairs.values()]
+            if any(x is None for x in lasts):
+                return None
+            return min(lasts)  # type: ignore[type-var]
+        return self.pairs[tracker].last_stamp_ns
+
+    def _try_complete(self, tracker: str, stamp_ns: int) -> list[PairUpdate]:
+        slot = self._pending[tracker][stamp_ns]
+        if slot.attitude is None or slot.stars is None:
+            return []
+        out: list[PairUpdate] = []
+        ref = self.cfg.reference_tracker
+        if tracker == ref:
+            for name in self.cfg.trackers:
+                s2 = self._find(name, stamp_ns)
+                if s2 is not None:
+                    out += self._update_pair(name, stamp_ns, s2)
+        else:
+            s1 = self._find(ref, stamp_ns)
+            if s1 is not None:
+                out += self._update_pair(tracker, s1, stamp_ns)
+        return out
+
+    def _find(self, tracker: str, stamp_ns: int) -> int | None:
+        pend = self._pending[tracker]
+        if stamp_ns in pend:
+            cands = [stamp_ns]
+        else:
+            cands = [s for s in pend if abs(s - stamp_ns) <= self._tol_ns]
+        for s in sorted(cands, key=lambda s: abs(s - stamp_ns)):
+            slot = pend[s]
+            if slot.attitude is not None and slot.stars is not None:
+                return s
+        return None
+
+    def _update_pair(self, name: str, ref_stamp: int, other_stamp: int) -> list[PairUpdate]:
+        ref = self.cfg.reference_tracker
+        aligner = self.pairs[name]
+        rs, os_ = self._pending[ref][ref_stamp], self._pending[name][other_stamp]
+        if name in rs.used_by or "done" in os_.used_by:
+            return []
+        if aligner.last_stamp_ns is not None and other_stamp <= aligner.last_stamp_ns:
+            self.reject(name, "stamp_out_of_order")
+            return []
+        rs.used_by.add(name)
+        os_.used_by.add("done")
+        e1 = TrackerExposure(ref, ref_stamp, rs.attitude, rs.stars)  # type: ignore[arg-type]
+        e2 = TrackerExposure(name, other_stamp, os_.attitude, os_.stars)  # type: ignore[arg-type]
+        if e1.stars.count == 0 or e2.stars.count == 0:
+            self.reject(name, "too_few_stars")
+            aligner.last_stamp_ns = other_stamp
+            return []
+        try:
+            upd = aligner.update(e1, e2)
+        except (FloatingPointError, np.linalg.LinAlgError, ValueError):
+            self.reject(name, "numerical_failure")
+            return []
+        if aligner.last_report.pairs_rejected:
+            self.counters[name]["pairs_rejected"] += aligner.last_report.pairs_rejected
+        if aligner.last_report.stars_rejected:
+            self.counters[name]["stars_rejected"] += aligner.last_report.stars_rejected
+        if aligner.last_report.inflations:
+            self.counters[name]["ellipsoid_inflations"] += aligner.last_report.inflations
+        if upd is None:
+            self.reject(name, "no_usable_pairs")
+            return []
+        self._drop_older(ref, name, ref_stamp, other_stamp)
+        return [upd]
+
+    def _drop_older(self, ref: str, name: str, ref_stamp: int, other_stamp: int) -> None:
+        """Drop the aligned tracker's exposures up to the one used, and reference exposures that
+        every pair has passed."""
+        pend = self._pending[name]
+        for s in [s for s in pend if s <= other_stamp]:
+            slot = pend.pop(s)
+            if s != other_stamp:
+                self.reject(name, "unmatched_exposure" if slot.stars is not None and
+                            slot.attitude is not None else "incomplete_exposure")
+        floor = self._last_stamp_for(ref)
+        if floor is not None:
+            rp = self._pending[ref]
+            for s in [s for s in rp if s <= floor]:
+                slot = rp.pop(s)
+                if not slot.used_by:
+                    self.reject(ref, "unmatched_exposure" if slot.stars is not None and
+                                slot.attitude is not None else "incomplete_exposure")
+
+    def _evict(self) -> None:
+        assert self._newest_ns is not None
+        limit = self._newest_ns - self._timeout_ns
+        for tracker, pend in self._pending.items():
+            for s in [s for s in pend if s < limit]:
+                slot = pend.pop(s)
+                if tracker == self.cfg.reference_tracker and len(slot.used_by) == len(self.pairs):
+                    continue
+                if tracker != self.cfg.reference_tracker and slot.used_by:
+                    continue
+                self.reject(tracker, "unmatched_exposure" if slot.stars is not None and
+                            slot.attitude is not None else "incomplete_exposure")
+
+    # -- control ------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Every pair back to q_nom and P0; pending exposures dropped."""
+        for p in self.pairs.values():
+            p.reset()
+        for pend in self._pending.values():
+            pend.clear()
+        self._newest_ns = None
+
+    def outputs(self) -> list[PairUpdate]:
+        """Current estimate of every pair that has one (e.g. after loading a state)."""
+        return [p.output(p.last_stamp_ns or 0) for p in self.pairs.values() if p.frames > 0]
+
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able state: version, pair names, configuration fingerprint, per-pair state."""
+        return {"format": STATE_FORMAT, "version": STATE_VERSION,
+                "reference": self.cfg.reference_tracker,
+                "fingerprint": self._fingerprint(),
+                "pairs": {n: p.state_dict() for n, p in self.pairs.items()}}
+
+    def _fingerprint(self) -> dict[str, Any]:
+        c = self.cfg
+        return {"estimator": c.estimator, "pairing": c.pairing,
+                "trackers": list(c.trackers),
+                "bounds_arcsec": {t: c.tracker(t).measurement_bound_arcsec for t in c.all_trackers}}
+
+    def load_state_dict(self, d: Any) -> None:
+        """Restore all pairs or none; raises :class:`StateError` saying why."""
+        if not isinstance(d, dict) or d.get("format") != STATE_FORMAT:
+            raise StateError("not a startracker_align state")
+        if d.get("version") != STATE_VERSION:
+            raise StateError(f"state version {d.get('version')!r}, expected {STATE_VERSION}")
+        if d.get("reference") != self.cfg.reference_tracker:
+            raise StateError(f"state is for reference {d.get('reference')!r}, "
+                             f"not {self.cfg.reference_tracker!r}")
+        if d.get("fingerprint") != self._fingerprint():
+            raise StateError("state was made with other trackers/estimator/pairing/bounds")
+        pairs = d.get("pairs")
+        if not isinstance(pairs, dict) or set(pairs) != set(self.pairs):
+            raise StateError("state has other tracker pairs")
+        backup = {n: p.state_dict() for n, p in self.pairs.items()}
+        try:
+            for n, p in self.pairs.items():
+                p.load_state_dict(pairs[n])
+        except StateError:
+            for n, p in self.pairs.items():
+                if backup[n]["frames"]:
+                    p.load_state_dict(backup[n])
+                else:
+                    p.reset()
+            raise
+
+
+def _star_problem(stars: StarFrame, max_stars: int) -> str | None:
+    """Reason string when a star frame is unusable, else ``None`` (cheap checks)."""
+    if stars.count > max_stars:
+        return "too_many_stars"
+    m, c = stars.measured_unit, stars.catalog_unit
+    if not (np.all(np.isfinite(m)) and np.all(np.isfinite(c))):
+        return "non_finite_value"
+    if stars.count and (np.max(np.abs(np.einsum("ij,ij->i", m, m) - 1.0)) > 2 * UNIT_TOLERANCE or
+                        np.max(np.abs(np.einsum("ij,ij->i", c, c) - 1.0)) > 2 * UNIT_TOLERANCE):
+        return "non_unit_vector"
+    ids = stars.star_id[stars.star_id != 0]
+    if ids.size != np.unique(ids).size:
+        return "duplicate_star_id"
+    return None
+
+
+def save_state_file(path: str | Path, state: dict[str, Any]) -> None:
+    """Write ``state`` as JSON atomically: temp file in the same directory, fsync, rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(state, f, allow_nan=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def load_state_file(path: str | Path) -> dict[str, Any]:
+    """Read a state file; raises :class:`StateError` for a missing, truncated or corrupt one."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise StateError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise StateError(f"{path}: unreadable ({exc.__class__.__name__})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise StateError(f"{path}: corrupt JSON ({exc.msg} at char {exc.pos})") from None

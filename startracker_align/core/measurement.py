@@ -1,0 +1,233 @@
+"""Pair measurements of the misalignment: the paper's eqs. (4)-(10), with its typos fixed.
+
+Notation (paper -> code). ``r`` is a star of the reference tracker P1, ``s`` a star of the
+aligned tracker P2; a tilde marks a measured vector, no mark a catalogue vector (``icrf``).
+
+* ``θ`` (rad, ``<ref>`` frame) is the contract's misalignment: ``R(q_rel) = Exp(θ) R(q_nom)``;
+  the paper's small-rotation vector is ``ε = −θ`` (see ``docs/conventions.md``).
+* ``ŝ = Exp(θ̂) R(q_nom) s̃``: the measured P2 vector expressed in P1 with the current estimate
+  (paper eq. 5).
+* Measurement (paper eq. 9): ``z = r·s − r̃·ŝ`` — catalogue angular distance (frame independent,
+  eq. 7) minus the measured one.
+* Sensitivity: exactly ``f(θ) = r̃ᵀ Exp(θ) R(q_nom) s̃`` is the measured dot product as a function
+  of the misalignment; ``z(θ) = r·s − f(θ)`` vanishes at the truth (without noise), and
+  ``f(θ̂ + Δ) = f(θ̂) + h Δ + O(|Δ|²)`` with
+
+      h = (ŝ × r̃)ᵀ J_l(θ̂)                                          (1 × 3)
+
+  (``J_l`` the left Jacobian of SO(3), the identity at ``θ̂ = 0``). So the linear model the
+  observers use is ``z̃ = h (θ − θ̂) + noise``. In the paper's ε this is eq. (10),
+  ``h_ε = r̃ᵀ F(ŝ)``, with ``F`` the *true* cross-product matrix: the printed first row
+  ``(0, x3, x2)`` is a typo for ``(0, −x3, x2)``; and ``h_ε = −h`` because ``ε = −θ``.
+* Bound on the noise of one pair (replaces the paper's ``δz² ≤ δ_r² + δ_s²``, which is not a
+  bound). If every measured star direction is within ``δ_r`` (P1) / ``δ_s`` (P2) rad of the true
+  one, the measured angle ``ψ̃`` between ``r̃`` and ``ŝ`` (at the true θ) is within
+  ``D = δ_r + δ_s`` of the catalogue angle ``ψ`` (triangle inequality on the sphere, attained), so
+
+      |δz| <= δ_l = max(cos(max(ψ − D, 0)) − cos ψ,  cos ψ − cos(min(ψ + D, π)))
+             ≈ D sin ψ + D²/2 · |cos ψ|
+
+  exactly, per pair, from the catalogue geometry. The worst case of the paper's δz is
+  ``(δ_r + δ_s)`` (times ``sin ψ <= 1``), not ``sqrt(δ_r² + δ_s²)``.
+* Linearisation remainder: ``|f(θ) − f(θ̂) − h (θ − θ̂)| <= c_lin |θ − θ̂|²`` with
+  ``c_lin = LINEARIZATION_CONSTANT = 1/2``, for any θ̂. Proof: with ``g(t) = r̃ᵀ Exp(θ̂ + tΔ) s₀``
+  the remainder is ``∫₀¹ (1 − t) g''(t) dt``, and for skew ``A, B`` the second derivative of
+  ``e^{A + tB}`` is ``2 ∫_{simplex} e^{s₁X} B e^{s₂X} B e^{s₃X}`` (a simplex of volume 1/2, unitary
+  factors), so ``|g''| <= |B|₂² = |Δ|²`` and the remainder is at most ``|Δ|²/2``. The guaranteed
+  observers add ``c_lin (sqrt(λ_max(P)) + |θ̂ − θ_lin|)²`` to ``δ_l``.
+* ``μ`` (the paper's bound on ``|δh|``): ``h`` moves by at most ``|δŝ| + |δr̃| <= D``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .rotations import left_jacobian, quat_to_matrix, rotvec_to_matrix
+from .types import FloatArray, StarFrame
+
+PAIRING_MODES = ("paper", "all")
+"""``paper``: the l-th star of P1 with the l-th of P2, ``n = min(m1, m2)``;
+``all``: every cross pair, ``n = m1 m2`` (each star's error then enters several pairs)."""
+
+LINEARIZATION_CONSTANT: float = 0.5
+"""``c_lin``: bound on the second-order remainder of ``f`` per rad² of ``|θ − θ̂|²``."""
+
+
+@dataclass(frozen=True)
+class PairMeasurements:
+    """Linearised scalar measurements of one exposure pair, at ``theta_lin_rad``.
+
+    Attributes:
+        theta_lin_rad: ``(3,)`` linearisation point θ̂ (rad, ``<ref>`` frame).
+        innovation: ``(n,)`` ``z̃_l = r·s − r̃·ŝ`` at ``theta_lin_rad`` (dimensionless).
+        h: ``(n, 3)`` rows ``h_l`` with ``z̃_l ≈ h_l (θ − θ̂)``.
+        noise_bound: ``(n,)`` ``δ_l``, worst case of the star-noise part of ``z̃_l``.
+        h_error_bound: ``(n,)`` ``μ_l``, bound on ``|δh_l|``.
+        cos_catalog: ``(n,)`` catalogue ``r·s`` (``cos ψ``).
+        ref_index: ``(n,)`` index of the P1 star of each pair.
+        other_index: ``(n,)`` index of the P2 star of each pair.
+        r_meas: ``(n, 3)`` ``r̃`` of each pair (P1 frame).
+        s_hat: ``(n, 3)`` ``ŝ`` of each pair (P1 frame).
+    """
+
+    theta_lin_rad: FloatArray
+    innovation: FloatArray
+    h: FloatArray
+    noise_bound: FloatArray
+    h_error_bound: FloatArray
+    cos_catalog: FloatArray
+    ref_index: NDArray[np.intp]
+    other_index: NDArray[np.intp]
+    r_meas: FloatArray
+    s_hat: FloatArray
+
+    @property
+    def count(self) -> int:
+        """Number of pairs ``n``."""
+        return int(self.innovation.shape[0])
+
+    @property
+    def linear_measurement(self) -> FloatArray:
+        """``(n,)`` ``y_l = z̃_l + h_l θ_lin``: the linear model ``y ≈ h θ``."""
+        return self.innovation + self.h @ self.theta_lin_rad
+
+    def subset(self, keep: NDArray[np.bool_]) -> "PairMeasurements":
+        """The pairs where ``keep`` is true."""
+        k = np.asarray(keep, dtype=bool)
+        return PairMeasurements(
+            self.theta_lin_rad, self.innovation[k], self.h[k], self.noise_bound[k],
+            self.h_error_bound[k], self.cos_catalog[k], self.ref_index[k],
+            self.other_index[k], self.r_meas[k], self.s_hat[k],
+        )
+
+
+def pair_indices(m_ref: int, m_other: int, pairing: str) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Indices ``(i, j)`` of the cross pairs for a pairing mode (see :data:`PAIRING_MODES`)."""
+    if pairing == "paper":
+        n = min(m_ref, m_other)
+        idx = np.arange(n, dtype=np.intp)
+        return idx, idx.copy()
+    if pairing == "all":
+        i, j = np.meshgrid(np.arange(m_ref, dtype=np.intp), np.arange(m_other, dtype=np.intp),
+                           indexing="ij")
+        return i.reshape(-1), j.reshape(-1)
+    raise ValueError(f"Expected pairing to be one of {PAIRING_MODES}, got {pairing!r}.")
+
+
+def angular_distance_bound(cos_psi: FloatArray, d_rad: FloatArray | float) -> FloatArray:
+    """Worst case of ``|cos ψ̃ − cos ψ|`` over ``|ψ̃ − ψ| <= D`` (``ψ, ψ̃ ∈ [0, π]``).
+
+    Args:
+        cos_psi: ``(n,)`` cosines of the catalogue angles.
+        d_rad: ``D = δ_r + δ_s`` (rad), scalar or ``(n,)``.
+    Returns:
+        ``(n,)`` the exact bound ``δ_l`` (cosine is monotone on ``[0, π]``).
+    """
+    psi = np.arccos(np.clip(cos_psi, -1.0, 1.0))
+    c = np.cos(psi)
+    lower = np.cos(np.maximum(psi - d_rad, 0.0)) - c
+    upper = c - np.cos(np.minimum(psi + d_rad, np.pi))
+    return np.maximum(lower, upper)
+
+
+def build_pair_measurements(
+    ref: StarFrame,
+    other: StarFrame,
+    q_nom_xyzw: FloatArray,
+    theta_lin_rad: FloatArray,
+    bound_ref_rad: float,
+    bound_other_rad: float,
+    pairing: str = "all",
+) -> PairMeasurements:
+    """Pair measurements of one exposure of ``<ref>`` (P1) and ``<name>`` (P2).
+
+    Args:
+        ref: stars of the reference tracker (measured in P1, catalogue in icrf), ``m1`` stars.
+        other: stars of the aligned tracker (measured in P2), ``m2`` stars.
+        q_nom_xyzw: ``(4,)`` nominal orientation of P2 in P1.
+        theta_lin_rad: ``(3,)`` linearisation point θ̂ (rad, P1 frame).
+        bound_ref_rad: ``δ_r``, bound on the angular error of one P1 star (rad).
+        bound_other_rad: ``δ_s``, bound on the angular error of one P2 star (rad).
+        pairing: ``"paper"`` or ``"all"``.
+    Returns:
+        The ``n`` linearised pair measurements.
+    """
+    theta = np.asarray(theta_lin_rad, dtype=np.float64).reshape(3)
+    i, j = pair_indices(ref.count, other.count, pairing)
+    rot = rotvec_to_matrix(theta) @ quat_to_matrix(q_nom_xyzw)
+    s_hat_all = other.measured_unit @ rot.T  # (m2, 3) P2 -> P1 with the estimate
+    r_meas = ref.measured_unit[i]
+    s_hat = s_hat_all[j]
+    cos_cat = np.einsum("ij,ij->i", ref.catalog_unit[i], other.catalog_unit[j])
+    cos_meas = np.einsum("ij,ij->i", r_meas, s_hat)
+    innovation = cos_cat - cos_meas
+    h = np.cross(s_hat, r_meas) @ left_jacobian(theta)
+    d = float(bound_ref_rad) + float(bound_other_rad)
+    noise_bound = angular_distance_bound(cos_cat, d)
+    mu = np.full(innovation.shape, d)
+    return PairMeasurements(theta, innovation, h, noise_bound, mu, cos_cat, i, j, r_meas, s_hat)
+
+
+def measured_dot(ref: StarFrame, other: StarFrame, q_nom_xyzw: FloatArray,
+                 theta_rad: FloatArray, pairing: str = "all") -> FloatArray:
+    """Exact nonlinear ``f(θ) = r̃ᵀ Exp(θ) R(q_nom) s̃`` for every pair, ``(n,)``.
+
+    The reference the tests use to check ``h`` by finite differences.
+    """
+    i, j = pair_indices(ref.count, other.count, pairing)
+    rot = rotvec_to_matrix(np.asarray(theta_rad, dtype=np.float64)) @ quat_to_matrix(q_nom_xyzw)
+    return np.einsum("ij,ij->i", ref.measured_unit[i], (other.measured_unit @ rot.T)[j])
+
+
+def tangent_covariances(unit: FloatArray, sigma_rad: float, model: str) -> FloatArray:
+    """Covariance ``(m, 3, 3)`` of the direction error of each star (rad², tracker frame).
+
+    Models:
+        ``isotropic``: ``σ² (I − u uᵀ)`` — independent error ``σ`` on both tangent axes.
+        ``polar_angles``: the paper's model, errors ``σ`` on the off-boresight angle β and on the
+        azimuth α: ``σ² (e_β e_βᵀ + sin²β e_α e_αᵀ)``.
+    """
+    u = np.asarray(unit, dtype=np.float64).reshape(-1, 3)
+    s2 = float(sigma_rad) ** 2
+    if model == "isotropic":
+        return s2 * (np.eye(3)[None] - u[:, :, None] * u[:, None, :])
+    if model == "polar_angles":
+        alpha = np.arctan2(u[:, 1], u[:, 0])
+        beta = np.arccos(np.clip(u[:, 2], -1.0, 1.0))
+        e_beta = np.stack([np.cos(alpha) * np.cos(beta), np.sin(alpha) * np.cos(beta),
+                           -np.sin(beta)], -1)
+        e_alpha = np.stack([-np.sin(alpha), np.cos(alpha), np.zeros_like(alpha)], -1)
+        sb2 = np.sin(beta) ** 2
+        return s2 * (e_beta[:, :, None] * e_beta[:, None, :]
+                     + sb2[:, None, None] * e_alpha[:, :, None] * e_alpha[:, None, :])
+    raise ValueError(f"Expected noise model 'isotropic' or 'polar_angles', got {model!r}.")
+
+
+def pair_noise_factor(meas: PairMeasurements, cov_ref: FloatArray, cov_other_p1: FloatArray,
+                      m_ref: int, m_other: int) -> FloatArray:
+    """Factor ``F`` ``(n, 3 (m1 + m2))`` with pair-noise covariance ``C = F Fᵀ``.
+
+    To first order ``δz_l = −(δr_i · ŝ_j + r̃_i · δs_j)``; star errors are independent with
+    covariances ``cov_ref (m1, 3, 3)`` (P1) and ``cov_other_p1 (m2, 3, 3)`` (P2 errors expressed
+    in P1). Under ``all`` pairing the pairs sharing a star are correlated; ``C`` has rank at most
+    ``2 (m1 + m2)``.
+    """
+    n = meas.count
+    lr = _sqrt_psd(cov_ref)  # (m1, 3, 3) with L Lᵀ = cov
+    ls = _sqrt_psd(cov_other_p1)
+    f = np.zeros((n, 3 * (m_ref + m_other)))
+    rows = np.arange(n)
+    a = np.einsum("nk,nkl->nl", meas.s_hat, lr[meas.ref_index])      # ŝᵀ L_r
+    b = np.einsum("nk,nkl->nl", meas.r_meas, ls[meas.other_index])   # r̃ᵀ L_s
+    for c in range(3):
+        f[rows, 3 * meas.ref_index + c] = -a[:, c]
+        f[rows, 3 * (m_ref + meas.other_index) + c] = -b[:, c]
+    return f
+
+
+def _sqrt_psd(cov: FloatArray) -> FloatArray:
+    w, v = np.linalg.eigh(cov)
+    return v * np.sqrt(np.clip(w, 0.0, None))[..., None, :]

@@ -163,14 +163,15 @@ def _validate_stars(
                 f'non-finite value in {int(bad.sum())} point(s), first at point {i}: '
                 f'{vectors[i].tolist()}',
             )
-        deviation = np.abs(np.linalg.norm(vectors, axis=1) - 1.0)
-        bad = deviation > unit_tolerance
+        with np.errstate(over='ignore'):  # a huge component gives norm inf: rejected below
+            norm = np.linalg.norm(vectors, axis=1)
+        bad = ~(np.abs(norm - 1.0) <= unit_tolerance)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise AdapterError(
                 f'{prefix}{name}',
                 f'not a unit vector in {int(bad.sum())} point(s), first at point {i}: norm '
-                f'{float(np.linalg.norm(vectors[i])):.12g} (tolerance {unit_tolerance:g})',
+                f'{float(norm[i]):.12g} (tolerance {unit_tolerance:g})',
             )
     inf = np.isinf(magnitude)
     if inf.any():

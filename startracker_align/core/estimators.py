@@ -20,11 +20,11 @@ a confidence region, not a guarantee.
 Outliers (misidentified stars) are screened per exposure before the update by
 :func:`screen_pairs`: a pair is inconsistent when its strip misses the current ellipsoid
 (``|z̃| > δ + σ``); a star most of whose pairs are inconsistent is rejected as a whole; the
-remaining inconsistent pairs are rejected one by one. If more than half of the pairs stay
-inconsistent after that, the *ellipsoid* is taken to be inconsistent (the truth has left it, e.g.
-after a bound was violated): it is inflated by :data:`INFLATION_FACTOR` in radius and the screening
-is repeated, up to :data:`MAX_INFLATIONS` times; every inflation is counted and reported. The
-estimator never resets itself silently.
+remaining inconsistent pairs are rejected one by one. If more than half of an exposure's pairs are
+inconsistent, it is not a star but the *ellipsoid* that is taken to be inconsistent (the truth has
+left it, e.g. after a bound was violated): it is inflated by :data:`INFLATION_FACTOR` in radius and
+the test is repeated, up to :data:`MAX_INFLATIONS` times (then the exposure is not used); every
+inflation is counted and reported. The estimator never resets itself silently.
 """
 
 from __future__ import annotations
@@ -238,14 +238,15 @@ class SetMembershipEstimator(Estimator):
             sigma = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", meas.h, self.shape_rad2, meas.h), 0))
             e = y - meas.h @ self.theta_rad
             bad = np.abs(e) > (delta0 + remainder + sigma) * (1.0 + obs.CONSISTENCY_RTOL)
-            screen = screen_pairs(meas, bad)
             report.inconsistent_pairs = int(np.count_nonzero(bad))
-            if screen.inconsistent_after * 2 <= meas.count:
+            if report.inconsistent_pairs * 2 <= meas.count:
+                screen = screen_pairs(meas, bad)
                 break
             self.shape_rad2 = self.shape_rad2 * INFLATION_FACTOR**2
             report.inflations += 1
             report.ellipsoid_consistent = False
-        assert screen is not None
+        if screen is None:  # still inconsistent after MAX_INFLATIONS: use nothing of this exposure
+            screen = ScreenResult(keep=np.zeros(meas.count, dtype=bool))
         report.stars_rejected = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
         theta, p = self.theta_rad, self.shape_rad2
         used = 0

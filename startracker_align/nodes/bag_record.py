@@ -1,0 +1,291 @@
+"""``bag_record``: record the contract's topics into a rosbag2 (Jazzy) bag, exact CDR bytes.
+
+Usage::
+
+    ros2 run startracker_align bag_record [-o BAG] [--storage mcap|sqlite3] [TOPIC ...]
+        [--all] [--max-bag-size BYTES] [--max-bag-duration S]
+        [--discovery-period-s S] [--progress-period-s S]
+
+Without topics it records what the contract defines, found on the graph by name and type and
+re-discovered every ``--discovery-period-s``: ``/<name>/attitude``
+(``geometry_msgs/msg/QuaternionStamped``) and ``/<name>/stars``
+(``sensor_msgs/msg/PointCloud2``) of every tracker, every ``/alignment/...`` topic and
+``/diagnostics``. Given topics are recorded as soon as they appear; ``--all`` records every
+topic.
+
+Subscriptions are raw (``raw=True``): the bytes the middleware delivered are written unchanged.
+The log time of a message is its receive time (``received_timestamp`` of the message info,
+system clock, ns). Each subscription adopts the publishers' reliability and durability (best
+effort if any publisher is best effort, transient local only if all are), as ``ros2 bag record``
+does; the publishers' offered QoS profiles and type hash go into the bag's metadata. On
+SIGINT/SIGTERM the executor stops, the bag is closed and ``metadata.yaml`` written: every
+message received is in the bag.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterable, Sequence
+from datetime import datetime
+import re
+import sys
+from typing import Any
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
+
+from startracker_align.bags import (
+    ATTITUDE_MSGTYPE,
+    STARS_MSGTYPE,
+    STORAGES,
+    BagError,
+    BagWriter,
+    message_class,
+)
+
+#: Depth of each recording subscription: room for bursts while the bag is being written.
+SUBSCRIPTION_DEPTH = 1000
+
+_TRACKER_TOPIC = re.compile(r'^/[A-Za-z][A-Za-z0-9_]*/(attitude|stars)$')
+_TRACKER_TYPES = {'attitude': ATTITUDE_MSGTYPE, 'stars': STARS_MSGTYPE}
+
+
+def is_contract_topic(topic: str, msgtype: str) -> bool:
+    """``True`` for the topics recorded by default (see module docstring)."""
+    m = _TRACKER_TOPIC.match(topic)
+    if m:
+        return _TRACKER_TYPES[m.group(1)] == msgtype
+    return topic.startswith('/alignment/') or topic == '/diagnostics'
+
+
+def select_topics(
+    names_and_types: Iterable[tuple[str, Sequence[str]]],
+    explicit: Sequence[str] = (),
+    record_all: bool = False,
+) -> tuple[dict[str, str], list[str]]:
+    """Choose the topics to record from a graph snapshot.
+
+    Args:
+        names_and_types: ``Node.get_topic_names_and_types()``.
+        explicit: topic names asked for on the command line (``[]`` = contract topics).
+        record_all: record every topic.
+
+    Returns:
+        ``({topic: msgtype}, problems)``: topics to record, and one line per topic skipped
+        because it has several types (a bag topic has one type).
+    """
+    wanted = set(explicit)
+    chosen: dict[str, str] = {}
+    problems: list[str] = []
+    for topic, types in names_and_types:
+        types = list(types)
+        if record_all or topic in wanted:
+            pass
+        elif wanted or not any(is_contract_topic(topic, t) for t in types):
+            continue
+        if len(types) != 1:
+            problems.append(f'{topic}: skipped, it has {len(types)} types {types}')
+            continue
+        chosen[topic] = types[0]
+    return chosen, problems
+
+
+def subscription_qos(offered: Sequence[QoSProfile]) -> QoSProfile:
+    """Subscription QoS compatible with every offered profile (depth ``SUBSCRIPTION_DEPTH``)."""
+    best_effort = any(p.reliability == ReliabilityPolicy.BEST_EFFORT for p in offered)
+    transient = bool(offered) and all(
+        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered
+    )
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=SUBSCRIPTION_DEPTH,
+        reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE,
+    )
+
+
+def default_bag_name(now: datetime | None = None) -> str:
+    """``rosbag2_YYYY_MM_DD-HH_MM_SS``, the name ``ros2 bag record`` uses."""
+    return (now or datetime.now()).strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
+
+
+class BagRecord(Node):
+    """Discover topics, subscribe raw, write every received message to a :class:`BagWriter`."""
+
+    def __init__(self, args: argparse.Namespace, **node_kwargs: Any) -> None:
+        super().__init__('bag_record', **node_kwargs)
+        self._explicit: list[str] = list(args.topics)
+        self._record_all: bool = bool(args.all)
+        self._writer = BagWriter(
+            args.output,
+            args.storage,
+            split_size_bytes=args.max_bag_size,
+            split_duration_s=args.max_bag_duration,
+        )
+        self._writer.open()
+        self._recorded_subs: dict[str, Any] = {}
+        self._reported_problems: set[str] = set()
+        self._failed = False
+        self.get_logger().info(
+            f'recording to {self._writer.path} ({args.storage}); topics: '
+            + (', '.join(self._explicit) or ('all' if self._record_all else 'contract topics'))
+        )
+        self.discover()
+        self._discovery_timer = self.create_timer(args.discovery_period_s, self.discover)
+        self._progress_timer = self.create_timer(args.progress_period_s, self.report_progress)
+
+    @property
+    def writer(self) -> BagWriter:
+        """The bag being written."""
+        return self._writer
+
+    def discover(self) -> None:
+        """Subscribe to newly appeared topics; refresh the offered QoS of recorded ones."""
+        chosen, problems = select_topics(
+            self.get_topic_names_and_types(), self._explicit, self._record_all
+        )
+        for line in problems:
+            if line not in self._reported_problems:
+                self._reported_problems.add(line)
+                self.get_logger().warning(line)
+        for topic, msgtype in chosen.items():
+            if topic in self._recorded_subs:
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue  # only subscribers so far: their QoS says nothing about the data
+            offered = [p.qos_profile for p in publishers]
+            try:
+                cls = message_class(msgtype)
+                self._writer.add_topic(topic, msgtype, offered)
+            except BagError as exc:
+                if topic not in self._reported_problems:
+                    self._reported_problems.add(topic)
+                    self.get_logger().warning(f'{topic}: not recorded: {exc}')
+                continue
+            self._recorded_subs[topic] = self.create_subscription(
+                cls,
+                topic,
+                self._make_callback(topic),
+                subscription_qos(offered),
+                raw=True,
+            )
+            self.get_logger().info(f'subscribed to {topic} [{msgtype}]')
+
+    def _make_callback(self, topic: str):
+        def on_message(data: bytes, info: dict[str, Any]) -> None:
+            if self._failed:
+                return
+            log_time_ns = int(info.get('received_timestamp', 0)) or self._now_ns()
+            try:
+                self._writer.write(topic, data, log_time_ns)
+            except BagError as exc:
+                self._failed = True
+                self.get_logger().error(f'stopping: {exc}')
+                raise SystemExit(1) from None
+
+        return on_message
+
+    def _now_ns(self) -> int:
+        return int(self.get_clock().now().nanoseconds)
+
+    def progress_line(self) -> str:
+        """One line: messages per topic, payload MB, files."""
+        counts = self._writer.topic_message_counts
+        per_topic = ', '.join(f'{t} {n}' for t, n in sorted(counts.items())) or 'no topics yet'
+        return (
+            f'recorded {self._writer.message_count} messages, '
+            f'{self._writer.payload_bytes / 1e6:.2f} MB in {self._writer.file_count} file(s): '
+            f'{per_topic}'
+        )
+
+    def report_progress(self) -> None:
+        """Log :meth:`progress_line` (timer callback)."""
+        self.get_logger().info(self.progress_line())
+
+    def close(self) -> str:
+        """Close the bag (writes ``metadata.yaml``); idempotent; returns the final summary."""
+        self._writer.close()
+        return f'{self.progress_line()}; bag closed: {self._writer.path}'
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f'expected a positive number, got {text!r}')
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f'expected a positive integer, got {text!r}')
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command line of ``bag_record`` (ROS arguments are removed before parsing)."""
+    p = argparse.ArgumentParser(
+        prog='bag_record',
+        description='Record star tracker / alignment topics into a rosbag2 bag (exact bytes).',
+    )
+    p.add_argument('topics', nargs='*', help='topics to record (default: the contract topics)')
+    p.add_argument('--all', action='store_true', help='record every topic on the graph')
+    p.add_argument('-o', '--output', help='bag directory to create (default: rosbag2_<time>)')
+    p.add_argument('-s', '--storage', choices=STORAGES, default='mcap', help='default: mcap')
+    p.add_argument(
+        '--max-bag-size', type=_positive_int, default=None, metavar='BYTES',
+        help='start a new storage file when the payload would exceed BYTES',
+    )
+    p.add_argument(
+        '--max-bag-duration', type=_positive_float, default=None, metavar='S',
+        help='start a new storage file every S seconds of log time',
+    )
+    p.add_argument(
+        '--discovery-period-s', type=_positive_float, default=1.0, metavar='S',
+        help='period of topic discovery (default 1.0 s)',
+    )
+    p.add_argument(
+        '--progress-period-s', type=_positive_float, default=5.0, metavar='S',
+        help='period of the progress line (default 5.0 s)',
+    )
+    return p
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point (demo shape): init, spin until SIGINT/SIGTERM, close the bag, shut down."""
+    argv = sys.argv if args is None else ['bag_record', *args]
+    ns = build_parser().parse_args(remove_ros_args(argv)[1:])
+    if ns.all and ns.topics:
+        build_parser().error('give topics or --all, not both')
+    ns.output = ns.output or default_bag_name()
+    rclpy.init(args=argv)
+    node = None
+    code = 0
+    try:
+        node = BagRecord(ns)
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BagError as exc:
+        print(f'bag_record: error: {exc}', file=sys.stderr)
+        code = 2
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    finally:
+        if node is not None:
+            summary = node.close()
+            node.destroy_node()
+            # After destroy_node: the context may be shut down already (signal), and a node
+            # logger would try to publish to /rosout through it.
+            get_logger('bag_record').info(summary)
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -20,7 +20,9 @@ setup(
     version='0.1.0',
     # Only our own package tree: test/, bench/ and anything else at the top are never installed.
     packages=find_packages(include=[package_name, package_name + '.*']),
-    package_data={f'{package_name}.core': ['data/*.csv', 'data/*.yaml']},
+    package_data={
+        f'{package_name}.core': ['data/*.csv', 'data/*.yaml', 'data/*/*.csv', 'data/*/*.yaml'],
+    },
     data_files=[
         ('share/ament_index/resource_index/packages', [os.path.join('resource', package_name)]),
         (share, ['package.xml']),

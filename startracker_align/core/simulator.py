@@ -1,0 +1,978 @@
+"""Star-tracker scenario simulator: a deterministic function of ``(seed, tracker, k)``.
+
+One *tracker* is described by a flat dictionary of parameters. The same keys are the ROS
+parameters of the ``star_tracker_sim`` node (``config/st1.yaml``: ``/**: {ros__parameters: …}``)
+and the entries of the multi-tracker scenario files ``config/scenarios/<name>.yaml`` (top-level
+scenario keys, then ``trackers:``, a list of per-tracker dictionaries; a scenario-level key may be
+given per tracker too and the tracker's value wins).
+
+Tracker parameters (every key optional except ``tracker_name``; "ignored unless" marks keys read
+by one mode only; an out-of-range or mistyped value raises ``ValueError`` naming the key):
+
+=================================  ==========  =================================================
+key (default)                      unit        meaning, valid range
+=================================  ==========  =================================================
+``tracker_name`` (required)        --          tracker and frame name, ``[A-Za-z][A-Za-z0-9_]*``
+``rate_hz`` (10.0)                 Hz          exposure rate, (0, 1000]; stamps lie on the grid
+                                               ``stamp_ns = k * round(1e9 / rate_hz)``
+``start_index`` (0)                --          first exposure index ``k`` a node publishes, >= 0
+``seed`` (1)                       --          random seed, integer in [0, 2**63)
+``source`` ("paper")               --          ``paper``: the paper's synthetic stars;
+                                               ``catalog``: real stars of the bundled BSC5
+``mounting_xyzw`` ([0,0,0,1])      --          DESIGN orientation of the tracker in the body
+                                               frame, unit quaternion x y z w (|norm-1| <= 1e-6,
+                                               normalised on load)
+``true_misalignment_rotvec_arcsec``  arcsec    rotation vector φ in the BODY frame of the actual
+  ([0,0,0])                                    mounting: ``R_actual = Exp(φ) R_design``;
+                                               ``|φ| <= 36000`` (10°)
+``fov_half_angle_deg`` (8.5)       deg         half-angle of the circular field, (0, 45]
+``stars_per_frame`` (10)           --          paper: exactly this many stars; catalog: at most
+                                               this many (brightest first); 1 … 1000
+``magnitude_limit`` (6.0)          mag         faintest V kept (inclusive), [-2, 10];
+                                               ignored unless ``source: catalog``
+``noise_model`` ("polar_angles")   --          ``polar_angles`` | ``isotropic`` |
+                                               ``bounded_uniform`` (see below)
+``noise_sigma_arcsec`` (0.5)       arcsec      polar_angles: σ of each of the two angle errors;
+                                               isotropic: σ per tangent axis; [0, 3600]
+``bias_azimuth_arcsec`` (1.0)      arcsec      polar_angles only: constant δα0, |.| <= 3600
+``bias_off_axis_arcsec`` (1.0)     arcsec      polar_angles only: constant δβ0, |.| <= 3600
+``noise_bound_arcsec`` (3.0)       arcsec      bounded_uniform only: error uniform in the tangent
+                                               disk of radius 0.999 × this, [0, 3600]
+``attitude_error_bias_arcsec``     arcsec      e0 of the reported attitude error, tracker frame,
+  ([-5,5,-5])                                  each |.| <= 3600
+``attitude_error_sigma_arcsec``    arcsec      ke: σ of the attitude error per tracker axis,
+  ([45,45,6])                                  each in [0, 3600]
+``misid_rate_per_exposure`` (0.0)  --          probability that one star of an exposure carries
+                                               a wrong catalogue vector (and id), [0, 1]
+``profile`` ("inertial")           --          spacecraft attitude profile: ``inertial`` |
+                                               ``slew`` | ``orbit``
+``profile_initial_xyzw``           --          orientation of the body in ``icrf`` at t = 0,
+  ([0,0,0,1])                                  unit quaternion (normalised on load)
+``profile_axis_body`` ([0,0,1])    --          body-fixed rotation axis of slew / orbit,
+                                               non-zero (normalised on load)
+``profile_rate_deg_s`` (0.0)       deg/s       slew rate about the axis, |.| <= 30;
+                                               ignored unless ``profile: slew``
+``orbit_period_s`` (5400.0)        s           orbit profile: rate = 360 / orbit_period_s
+                                               deg/s; [60, 1e7]
+``sun_direction_icrf`` ([1,0,0])   --          direction of the Sun in ``icrf``, non-zero
+``sun_exclusion_deg`` (0.0)        deg         0 = off; a boresight within this angle of the
+                                               Sun blinds the tracker (0 stars), [0, 180)
+=================================  ==========  =================================================
+
+Scenario-wide keys (one spacecraft, one clock): ``rate_hz``, ``seed``, ``profile``,
+``profile_initial_xyzw``, ``profile_axis_body``, ``profile_rate_deg_s``, ``orbit_period_s``
+and ``sun_direction_icrf`` must agree between the trackers of one :class:`Scenario`, so that
+exposures of different trackers with the same ``k`` share the stamp and the spacecraft attitude.
+
+Frames. ``v_icrf = R(q_body_in_icrf(t)) R(q_tracker_in_body_actual) v_tracker``, with
+``q_tracker_in_body_actual = Exp(φ) ∘ mounting_xyzw``. The spacecraft attitude is a
+deterministic function of the stamp, ``t = stamp_ns / 1e9``:
+inertial ``q(t) = q0``; slew and orbit ``q(t) = q0 ∘ Exp(ω t a)`` (rotation about the body-fixed
+axis ``a`` at rate ω = ``profile_rate_deg_s``, or 2π / ``orbit_period_s`` for orbit).
+
+The paper's tracker model (``source: paper``; Efimenko 2013, section "РЕЗУЛЬТАТЫ ЧИСЛЕННОГО
+МОДЕЛИРОВАНИЯ"), per star ``i`` of one exposure:
+
+* ``α = a1 + (b1 − a1) ξ1``, ``a1 = π``, ``b1 = −π`` (azimuth uniform in [−π, π]);
+* ``β = a2 + (b2 − a2) ξ2`` with ``a2 = +fov``, ``b2 = −fov``, ``fov = fov_half_angle_deg``.
+  The paper prints ``a2 = π/(180·17)`` (0.059°), which cannot be meant for a tracker whose
+  stars are tens of degrees apart from those of the other: we read it as a typo for a 17° full
+  field, i.e. β uniform in [−8.5°, 8.5°] (a negative β is the same direction as α + π, |β|);
+* true direction ``r_p = (cos α sin β, sin α sin β, cos β)`` in the tracker frame and catalogue
+  vector ``r_I = R(Q_IP) r_p`` with the TRUE tracker attitude ``Q_IP``;
+* measured ``r̃_p`` from ``α̃ = α + δα0 + k f1``, ``β̃ = β + δβ0 + k f2`` (``k`` =
+  ``noise_sigma_arcsec``, ``f ~ N(0, 1)``);
+* reported attitude ``Q̂_IP = Q_IP ∘ E``, ``e = e0 + ke ⊙ f_e`` per exposure. The paper writes
+  ``E = (1, e/2)``, the first-order form; we use the exact unit quaternion
+  ``E = rotvec_to_quat(e)`` (they differ by O(|e|²) ≈ 1e-8 rad here).
+* ``star_id = 0`` and ``magnitude = NaN``: the paper's stars are not catalogue stars.
+
+``source: catalog``: real BSC5 stars with ``V <= magnitude_limit`` inside the circular field
+around the true boresight, brightest first, at most ``stars_per_frame``; ``star_id`` = HR,
+``magnitude`` = V. Noise models (all map the true tracker-frame vector to the measured one):
+
+* ``polar_angles``: the paper's α/β errors applied to the star's polar angles (for catalog stars
+  their own ``α = atan2(y, x)``, ``β = atan2(hypot(x, y), z)``);
+* ``isotropic``: a Gaussian tangent-plane error, σ per axis, no bias, applied along the geodesic
+  (the angular error equals the tangent error's length exactly);
+* ``bounded_uniform``: a tangent-plane error uniform in the disk of radius
+  ``0.999 × noise_bound_arcsec``, applied along the geodesic, so the angle between measured and
+  true vector never exceeds the bound.
+
+Misidentification: with probability ``misid_rate_per_exposure`` one star of the exposure
+(uniform) gets a wrong catalogue vector — catalog: a random other catalogue star brighter than
+the limit within twice the field half-angle of the boresight, not already in the exposure (its
+HR and V replace the star's); paper: the vector of a random direction drawn in the field.
+The measured vector is left as it is. :meth:`TrackerSimulator.truth` tells which star.
+
+Determinism: every exposure draws from its own generator
+``numpy.random.default_rng([seed, zlib.crc32(tracker_name), k])`` in a fixed order (attitude
+error, star geometry, measurement noise, misidentification), so an exposure depends on
+``(parameters, k)`` only, not on what was simulated before, and changing
+``misid_rate_per_exposure`` changes nothing but the misidentifications.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import re
+import zlib
+from dataclasses import dataclass, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from startracker_align.core import rotations as rot
+from startracker_align.core.catalog import load_catalog
+from startracker_align.core.types import StarFrame, TrackerExposure
+
+FloatArray = NDArray[np.float64]
+
+SOURCES: tuple[str, ...] = ("paper", "catalog")
+NOISE_MODELS: tuple[str, ...] = ("polar_angles", "isotropic", "bounded_uniform")
+PROFILES: tuple[str, ...] = ("inertial", "slew", "orbit")
+
+#: Keys that describe the one spacecraft and its clock: equal for all trackers of a Scenario.
+SCENARIO_WIDE_KEYS: tuple[str, ...] = (
+    "rate_hz",
+    "seed",
+    "profile",
+    "profile_initial_xyzw",
+    "profile_axis_body",
+    "profile_rate_deg_s",
+    "orbit_period_s",
+    "sun_direction_icrf",
+)
+
+#: Scenario-file keys that are not tracker parameters.
+SCENARIO_META_KEYS: tuple[str, ...] = ("name", "description", "trackers")
+
+#: Fraction of ``noise_bound_arcsec`` used as the radius of the bounded_uniform disk.
+BOUNDED_MARGIN: float = 0.999
+
+_NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+_SCENARIO_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]*$")
+
+
+# ----------------------------------------------------------------------------------------------
+# parameter validation
+
+
+def _where(tracker: str | None) -> str:
+    return f" (tracker {tracker})" if tracker else ""
+
+
+def _real(key: str, value: Any, lo: float, hi: float, *, lo_open: bool = False,
+          hi_open: bool = False, tracker: str | None = None) -> float:
+    """``value`` as a float in the interval, else ``ValueError`` naming ``key``."""
+    rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                       np.floating)):
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected a number in {rng}, "
+            f"got {value!r} ({type(value).__name__})"
+        )
+    x = float(value)
+    ok = math.isfinite(x) and (lo < x if lo_open else lo <= x) and (x < hi if hi_open else x <= hi)
+    if not ok:
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected a number in {rng}, got {x!r}"
+        )
+    return x
+
+
+def _integer(key: str, value: Any, lo: int, hi: int, *, tracker: str | None = None) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected an integer in [{lo}, {hi}], "
+            f"got {value!r} ({type(value).__name__})"
+        )
+    n = int(value)
+    if not lo <= n <= hi:
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected an integer in [{lo}, {hi}], "
+            f"got {n}"
+        )
+    return n
+
+
+def _choice(key: str, value: Any, choices: Sequence[str], *, tracker: str | None = None) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected one of {list(choices)}, "
+            f"got {value!r}"
+        )
+    return value
+
+
+def _vector(key: str, value: Any, n: int, *, tracker: str | None = None,
+            max_abs: float | None = None, nonneg: bool = False) -> tuple[float, ...]:
+    what = f"a list of {n} finite numbers"
+    if isinstance(value, (str, bytes, Mapping)) or np.ndim(value) != 1:
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected {what}, got {value!r}"
+        )
+    items = list(value)
+    if len(items) != n or any(
+        isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating))
+        for v in items
+    ):
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected {what}, got {value!r}"
+        )
+    a = np.asarray(items, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected {what}, got {a.tolist()}"
+        )
+    if max_abs is not None and np.any(np.abs(a) > max_abs):
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: each component must satisfy "
+            f"|x| <= {max_abs:g}, got {a.tolist()}"
+        )
+    if nonneg and np.any(a < 0.0):
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: each component must be >= 0, "
+            f"got {a.tolist()}"
+        )
+    return tuple(float(v) for v in a)
+
+
+def _unit_quat(key: str, value: Any, *, tracker: str | None = None) -> tuple[float, ...]:
+    q = np.asarray(_vector(key, value, 4, tracker=tracker))
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > rot.UNIT_QUAT_TOLERANCE:
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected a unit quaternion x y z w "
+            f"(|norm - 1| <= {rot.UNIT_QUAT_TOLERANCE:g}), got norm {norm:.9g} for {q.tolist()}"
+        )
+    return tuple(float(v) for v in q / norm)
+
+
+def _direction(key: str, value: Any, *, tracker: str | None = None) -> tuple[float, ...]:
+    v = np.asarray(_vector(key, value, 3, tracker=tracker))
+    norm = float(np.linalg.norm(v))
+    if norm < 1e-9:
+        raise ValueError(
+            f"tracker parameter `{key}`{_where(tracker)}: expected a non-zero direction, "
+            f"got {v.tolist()}"
+        )
+    return tuple(float(x) for x in v / norm)
+
+
+# ----------------------------------------------------------------------------------------------
+# tracker specification
+
+
+@dataclass(frozen=True)
+class TrackerSpec:
+    """Validated parameters of one simulated tracker (keys and units: see the module table).
+
+    Construction validates every field (``ValueError`` naming the key) and normalises the
+    quaternions and directions; vectors are stored as tuples of floats.
+    """
+
+    tracker_name: str
+    rate_hz: float = 10.0
+    start_index: int = 0
+    seed: int = 1
+    source: str = "paper"
+    mounting_xyzw: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)
+    true_misalignment_rotvec_arcsec: tuple[float, ...] = (0.0, 0.0, 0.0)
+    fov_half_angle_deg: float = 8.5
+    stars_per_frame: int = 10
+    magnitude_limit: float = 6.0
+    noise_model: str = "polar_angles"
+    noise_sigma_arcsec: float = 0.5
+    bias_azimuth_arcsec: float = 1.0
+    bias_off_axis_arcsec: float = 1.0
+    noise_bound_arcsec: float = 3.0
+    attitude_error_bias_arcsec: tuple[float, ...] = (-5.0, 5.0, -5.0)
+    attitude_error_sigma_arcsec: tuple[float, ...] = (45.0, 45.0, 6.0)
+    misid_rate_per_exposure: float = 0.0
+    profile: str = "inertial"
+    profile_initial_xyzw: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)
+    profile_axis_body: tuple[float, ...] = (0.0, 0.0, 1.0)
+    profile_rate_deg_s: float = 0.0
+    orbit_period_s: float = 5400.0
+    sun_direction_icrf: tuple[float, ...] = (1.0, 0.0, 0.0)
+    sun_exclusion_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        name = self.tracker_name
+        if not isinstance(name, str) or not _NAME_RE.match(name):
+            raise ValueError(
+                "tracker parameter `tracker_name`: expected a name matching "
+                f"[A-Za-z][A-Za-z0-9_]* (it is a ROS namespace and frame id), got {name!r}"
+            )
+        t = name
+        checked: dict[str, Any] = {
+            "rate_hz": _real("rate_hz", self.rate_hz, 0.0, 1000.0, lo_open=True, tracker=t),
+            "start_index": _integer("start_index", self.start_index, 0, 2**62, tracker=t),
+            "seed": _integer("seed", self.seed, 0, 2**63 - 1, tracker=t),
+            "source": _choice("source", self.source, SOURCES, tracker=t),
+            "mounting_xyzw": _unit_quat("mounting_xyzw", self.mounting_xyzw, tracker=t),
+            "true_misalignment_rotvec_arcsec": _vector(
+                "true_misalignment_rotvec_arcsec", self.true_misalignment_rotvec_arcsec, 3,
+                tracker=t),
+            "fov_half_angle_deg": _real("fov_half_angle_deg", self.fov_half_angle_deg, 0.0, 45.0,
+                                        lo_open=True, tracker=t),
+            "stars_per_frame": _integer("stars_per_frame", self.stars_per_frame, 1, 1000,
+                                        tracker=t),
+            "magnitude_limit": _real("magnitude_limit", self.magnitude_limit, -2.0, 10.0,
+                                     tracker=t),
+            "noise_model": _choice("noise_model", self.noise_model, NOISE_MODELS, tracker=t),
+            "noise_sigma_arcsec": _real("noise_sigma_arcsec", self.noise_sigma_arcsec, 0.0,
+                                        3600.0, tracker=t),
+            "bias_azimuth_arcsec": _real("bias_azimuth_arcsec", self.bias_azimuth_arcsec,
+                                         -3600.0, 3600.0, tracker=t),
+            "bias_off_axis_arcsec": _real("bias_off_axis_arcsec", self.bias_off_axis_arcsec,
+                                          -3600.0, 3600.0, tracker=t),
+            "noise_bound_arcsec": _real("noise_bound_arcsec", self.noise_bound_arcsec, 0.0,
+                                        3600.0, tracker=t),
+            "attitude_error_bias_arcsec": _vector(
+                "attitude_error_bias_arcsec", self.attitude_error_bias_arcsec, 3, tracker=t,
+                max_abs=3600.0),
+            "attitude_error_sigma_arcsec": _vector(
+                "attitude_error_sigma_arcsec", self.attitude_error_sigma_arcsec, 3, tracker=t,
+                max_abs=3600.0, nonneg=True),
+            "misid_rate_per_exposure": _real("misid_rate_per_exposure",
+                                             self.misid_rate_per_exposure, 0.0, 1.0, tracker=t),
+            "profile": _choice("profile", self.profile, PROFILES, tracker=t),
+            "profile_initial_xyzw": _unit_quat("profile_initial_xyzw", self.profile_initial_xyzw,
+                                               tracker=t),
+            "profile_axis_body": _direction("profile_axis_body", self.profile_axis_body,
+                                            tracker=t),
+            "profile_rate_deg_s": _real("profile_rate_deg_s", self.profile_rate_deg_s, -30.0,
+                                        30.0, tracker=t),
+            "orbit_period_s": _real("orbit_period_s", self.orbit_period_s, 60.0, 1e7, tracker=t),
+            "sun_direction_icrf": _direction("sun_direction_icrf", self.sun_direction_icrf,
+                                             tracker=t),
+            "sun_exclusion_deg": _real("sun_exclusion_deg", self.sun_exclusion_deg, 0.0, 180.0,
+                                       hi_open=True, tracker=t),
+        }
+        phi_arcsec = float(np.linalg.norm(checked["true_misalignment_rotvec_arcsec"]))
+        if phi_arcsec > 36000.0:
+            raise ValueError(
+                f"tracker parameter `true_misalignment_rotvec_arcsec`{_where(t)}: expected a "
+                f"rotation of at most 36000 arcsec (10 deg), got {phi_arcsec:.6g} arcsec"
+            )
+        for key, value in checked.items():
+            object.__setattr__(self, key, value)
+
+    @classmethod
+    def param_names(cls) -> tuple[str, ...]:
+        """All parameter keys, in table order."""
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        """``{key: default}`` for every key but ``tracker_name`` (vectors as lists)."""
+        out: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name != "tracker_name":
+                out[f.name] = list(f.default) if isinstance(f.default, tuple) else f.default
+        return out
+
+    @classmethod
+    def from_params(cls, d: Mapping[str, Any]) -> "TrackerSpec":
+        """Build from a flat parameter dictionary (ROS ``ros__parameters`` or a scenario entry).
+
+        Missing keys take their defaults; an unknown key or a missing ``tracker_name`` raises
+        ``ValueError`` naming it.
+        """
+        if not isinstance(d, Mapping):
+            raise ValueError(f"expected a mapping of tracker parameters, got {type(d).__name__}")
+        known = set(cls.param_names())
+        unknown = sorted(str(k) for k in d if k not in known)
+        where = _where(d.get("tracker_name") if isinstance(d.get("tracker_name"), str) else None)
+        if unknown:
+            raise ValueError(
+                f"unknown tracker parameter(s) {unknown}{where}; expected keys among "
+                f"{sorted(known)}"
+            )
+        if "tracker_name" not in d:
+            raise ValueError("tracker parameter `tracker_name` is required but missing")
+        return cls(**dict(d))
+
+    def to_params(self) -> dict[str, Any]:
+        """The flat parameter dictionary (vectors as lists); ``from_params`` inverts it."""
+        return {
+            f.name: list(getattr(self, f.name)) if isinstance(getattr(self, f.name), tuple)
+            else getattr(self, f.name)
+            for f in fields(self)
+        }
+
+    @property
+    def period_ns(self) -> int:
+        """Exposure period on the stamp grid, ns: ``round(1e9 / rate_hz)``."""
+        return int(round(1e9 / self.rate_hz))
+
+    @property
+    def mounting_actual_xyzw(self) -> FloatArray:
+        """``(4,)`` actual orientation of the tracker in the body: ``Exp(φ) ∘ mounting_xyzw``."""
+        phi_rad = rot.arcsec_to_rad(self.true_misalignment_rotvec_arcsec)
+        q = rot.quat_multiply(rot.rotvec_to_quat(phi_rad), np.asarray(self.mounting_xyzw))
+        return rot.quat_canonical(q / np.linalg.norm(q))
+
+    @property
+    def mounting_design_xyzw(self) -> FloatArray:
+        """``(4,)`` design orientation of the tracker in the body (``mounting_xyzw``)."""
+        return rot.quat_canonical(np.asarray(self.mounting_xyzw, dtype=np.float64))
+
+    @property
+    def profile_rate_rad_s(self) -> float:
+        """Body rotation rate of the profile, rad/s (0 for inertial)."""
+        if self.profile == "slew":
+            return math.radians(self.profile_rate_deg_s)
+        if self.profile == "orbit":
+            return 2.0 * math.pi / self.orbit_period_s
+        return 0.0
+
+
+def spacecraft_attitude_xyzw(spec: "TrackerSpec | Scenario", t_s: float) -> FloatArray:
+    """``(4,)`` orientation of the spacecraft body in ``icrf`` at time ``t_s`` (s, stamp time).
+
+    inertial: ``q0``; slew / orbit: ``q0 ∘ Exp(ω t_s a)`` with the body-fixed axis ``a``
+    (``profile_axis_body``) and ``ω`` = :attr:`TrackerSpec.profile_rate_rad_s`. Canonical
+    (``w >= 0``). A :class:`Scenario` may be passed: its spacecraft keys are common.
+    """
+    if isinstance(spec, Scenario):
+        spec = spec.trackers[0]
+    t = float(t_s)
+    if not math.isfinite(t):
+        raise ValueError(f"Expected a finite `t_s`, got {t_s!r}.")
+    q0 = np.asarray(spec.profile_initial_xyzw, dtype=np.float64)
+    omega = spec.profile_rate_rad_s
+    if omega == 0.0:
+        return rot.quat_canonical(q0)
+    turn = rot.rotvec_to_quat(np.asarray(spec.profile_axis_body) * (omega * t))
+    return rot.quat_canonical(rot.quat_multiply(q0, turn))
+
+
+# ----------------------------------------------------------------------------------------------
+# scenario
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A set of trackers on one spacecraft.
+
+    Attributes:
+        name: scenario name (file stem for ``config/scenarios/<name>.yaml``).
+        trackers: the tracker specifications, in file order; names unique.
+        description: free text from the scenario file.
+    """
+
+    name: str
+    trackers: tuple[TrackerSpec, ...]
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        trackers = tuple(self.trackers)
+        if not trackers or not all(isinstance(t, TrackerSpec) for t in trackers):
+            raise ValueError(
+                f"scenario {self.name!r}: expected a non-empty sequence of TrackerSpec, "
+                f"got {self.trackers!r}"
+            )
+        names = [t.tracker_name for t in trackers]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"scenario {self.name!r}: tracker names must be unique, got {dup} "
+                             "more than once")
+        first = trackers[0]
+        for t in trackers[1:]:
+            for key in SCENARIO_WIDE_KEYS:
+                if getattr(t, key) != getattr(first, key):
+                    raise ValueError(
+                        f"scenario {self.name!r}: tracker parameter `{key}` is scenario-wide "
+                        f"(one spacecraft, one clock) but differs: {first.tracker_name} has "
+                        f"{getattr(first, key)!r}, {t.tracker_name} has {getattr(t, key)!r}"
+                    )
+        object.__setattr__(self, "trackers", trackers)
+
+    @property
+    def tracker_names(self) -> tuple[str, ...]:
+        """Tracker names, in file order."""
+        return tuple(t.tracker_name for t in self.trackers)
+
+    @property
+    def rate_hz(self) -> float:
+        """Common exposure rate, Hz."""
+        return self.trackers[0].rate_hz
+
+    @property
+    def period_ns(self) -> int:
+        """Common exposure period, ns."""
+        return self.trackers[0].period_ns
+
+    @property
+    def seed(self) -> int:
+        """Common random seed."""
+        return self.trackers[0].seed
+
+    def tracker(self, name: str) -> TrackerSpec:
+        """The specification of tracker ``name``; ``KeyError`` listing the known names."""
+        for t in self.trackers:
+            if t.tracker_name == name:
+                return t
+        raise KeyError(f"scenario {self.name!r} has no tracker {name!r}; it has "
+                       f"{list(self.tracker_names)}")
+
+    def spacecraft_attitude_xyzw(self, t_s: float) -> FloatArray:
+        """``(4,)`` orientation of the body in ``icrf`` at ``t_s`` (see module function)."""
+        return spacecraft_attitude_xyzw(self.trackers[0], t_s)
+
+    def true_relative_attitude_xyzw(self, ref: str, name: str) -> FloatArray:
+        """``(4,)`` true orientation of ``name`` in ``ref`` (actual mountings), canonical."""
+        q_ref = self.tracker(ref).mounting_actual_xyzw
+        q_name = self.tracker(name).mounting_actual_xyzw
+        return rot.quat_canonical(rot.quat_multiply(rot.quat_conjugate(q_ref), q_name))
+
+    def nominal_relative_attitude_xyzw(self, ref: str, name: str) -> FloatArray:
+        """``(4,)`` q_nom: orientation of ``name`` in ``ref`` from the design mountings."""
+        q_ref = self.tracker(ref).mounting_design_xyzw
+        q_name = self.tracker(name).mounting_design_xyzw
+        return rot.quat_canonical(rot.quat_multiply(rot.quat_conjugate(q_ref), q_name))
+
+    def true_misalignment_rotvec_rad(self, ref: str, name: str) -> FloatArray:
+        """``(3,)`` θ (rad, ``ref`` frame) with ``R(q_rel_true) = Exp(θ) R(q_nom)``."""
+        q_rel = self.true_relative_attitude_xyzw(ref, name)
+        q_nom = self.nominal_relative_attitude_xyzw(ref, name)
+        return rot.quat_to_rotvec(rot.quat_multiply(q_rel, rot.quat_conjugate(q_nom)))
+
+    def simulator(self, name: str) -> "TrackerSimulator":
+        """A :class:`TrackerSimulator` for tracker ``name``."""
+        return TrackerSimulator(self.tracker(name))
+
+
+def scenario_from_tracker_params(params_list: Sequence[Mapping[str, Any]],
+                                 name: str = "custom") -> Scenario:
+    """A :class:`Scenario` from flat per-tracker parameter dictionaries (e.g. the
+    ``ros__parameters`` of several ``star_tracker_sim`` parameter files)."""
+    if isinstance(params_list, Mapping) or not isinstance(params_list, Sequence):
+        raise ValueError(
+            f"expected a list of tracker parameter dictionaries, got {type(params_list).__name__}"
+        )
+    return Scenario(name=name, trackers=tuple(TrackerSpec.from_params(p) for p in params_list))
+
+
+def tracker_params_from_ros_yaml(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The ``ros__parameters`` dictionaries of a ROS 2 parameter file, in file order.
+
+    ``{"/**": {"ros__parameters": {...}}}`` yields one dictionary; a file with several node
+    entries yields one per entry. ``ValueError`` if the file has no ``ros__parameters``.
+    """
+    with open(path, encoding="utf-8") as f:
+        doc = yaml.safe_load(f)
+    if not isinstance(doc, Mapping):
+        raise ValueError(f"{path}: expected a ROS 2 parameter file (a mapping), got {doc!r}")
+    out: list[dict[str, Any]] = []
+
+    def walk(node: Any) -> None:
+        if isinstance(node, Mapping):
+            if "ros__parameters" in node:
+                params = node["ros__parameters"]
+                if not isinstance(params, Mapping):
+                    raise ValueError(f"{path}: `ros__parameters` must be a mapping")
+                out.append(dict(params))
+            else:
+                for v in node.values():
+                    walk(v)
+
+    walk(doc)
+    if not out:
+        raise ValueError(f"{path}: no `ros__parameters` entry found")
+    return out
+
+
+def _scenario_dirs() -> list[Any]:
+    """Where scenario names are looked up: package data, then the source tree, then the
+    ament share directories on ``AMENT_PREFIX_PATH`` (an installed ROS package)."""
+    dirs: list[Any] = [resources.files("startracker_align.core").joinpath("data")
+                       .joinpath("scenarios")]
+    dirs.append(Path(__file__).resolve().parents[2] / "config" / "scenarios")
+    for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        if prefix:
+            dirs.append(Path(prefix) / "share" / "startracker_align" / "config" / "scenarios")
+    return dirs
+
+
+def available_scenarios() -> list[str]:
+    """Names of the scenarios that :func:`load_scenario` finds by name."""
+    names: set[str] = set()
+    for d in _scenario_dirs():
+        try:
+            for entry in d.iterdir():
+                if entry.name.endswith(".yaml"):
+                    names.add(entry.name[: -len(".yaml")])
+        except (FileNotFoundError, NotADirectoryError, OSError):
+            continue
+    return sorted(names)
+
+
+def _read_scenario_text(name_or_path: str) -> tuple[str, str]:
+    """``(text, default_name)`` of the scenario file."""
+    p = Path(name_or_path)
+    looks_like_path = (p.suffix in (".yaml", ".yml") or os.sep in name_or_path
+                       or "/" in name_or_path)
+    if looks_like_path:
+        if not p.is_file():
+            raise ValueError(f"scenario file {name_or_path!r} does not exist")
+        return p.read_text(encoding="utf-8"), p.stem
+    if not _SCENARIO_NAME_RE.match(name_or_path):
+        raise ValueError(f"expected a scenario name or a .yaml path, got {name_or_path!r}")
+    for d in _scenario_dirs():
+        entry = d.joinpath(f"{name_or_path}.yaml")
+        try:
+            if entry.is_file():
+                return entry.read_text(encoding="utf-8"), name_or_path
+        except OSError:
+            continue
+    raise ValueError(
+        f"no scenario named {name_or_path!r}; available: {available_scenarios()}"
+    )
+
+
+def load_scenario(name_or_path: str, overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """Load ``config/scenarios/<name>.yaml`` (shipped as package data) or a YAML path.
+
+    File layout: scenario keys ``name``, ``description``, any tracker key (the scenario-level
+    value of that key), and ``trackers``: a list of per-tracker dictionaries.
+
+    Precedence, lowest first: TrackerSpec defaults < scenario-level keys < the tracker's own
+    keys < ``overrides`` tracker keys (applied to every tracker) < ``overrides["trackers"]
+    [<name>]`` (a mapping of per-tracker overrides). ``overrides["name"]`` and
+    ``overrides["description"]`` replace the scenario's. Example:
+    ``load_scenario("paper", {"seed": 7, "trackers": {"st2": {"misid_rate_per_exposure": 0.1}}})``.
+    """
+    if not isinstance(name_or_path, (str, os.PathLike)):
+        raise ValueError(f"expected a scenario name or path, got {name_or_path!r}")
+    text, default_name = _read_scenario_text(os.fspath(name_or_path))
+    doc = yaml.safe_load(text)
+    if not isinstance(doc, Mapping):
+        raise ValueError(
+            f"scenario {name_or_path!r}: expected a mapping at top level, got {doc!r}")
+    ov = dict(overrides or {})
+    tracker_keys = set(TrackerSpec.param_names()) - {"tracker_name"}
+    allowed_top = tracker_keys | set(SCENARIO_META_KEYS)
+    for label, mapping in (("scenario file", doc), ("overrides", ov)):
+        unknown = sorted(str(k) for k in mapping if k not in allowed_top)
+        if unknown:
+            raise ValueError(
+                f"scenario {name_or_path!r}: unknown key(s) {unknown} in the {label}; expected "
+                f"{sorted(SCENARIO_META_KEYS)} or tracker keys {sorted(tracker_keys)}"
+            )
+    entries = doc.get("trackers")
+    if not isinstance(entries, list) or not entries or not all(isinstance(e, Mapping)
+                                                              for e in entries):
+        raise ValueError(
+            f"scenario {name_or_path!r}: `trackers` must be a non-empty list of mappings, "
+            f"got {entries!r}"
+        )
+    per_tracker_ov = ov.get("trackers", {}) or {}
+    if not isinstance(per_tracker_ov, Mapping):
+        raise ValueError(f"overrides[`trackers`] must map tracker names to parameter dicts, "
+                         f"got {per_tracker_ov!r}")
+    names_in_file = [e.get("tracker_name") for e in entries]
+    missing = sorted(str(n) for n in per_tracker_ov if n not in names_in_file)
+    if missing:
+        raise ValueError(f"overrides[`trackers`] names unknown tracker(s) {missing}; the "
+                         f"scenario has {names_in_file}")
+    scenario_level = {k: v for k, v in doc.items() if k in tracker_keys}
+    global_ov = {k: v for k, v in ov.items() if k in tracker_keys}
+    specs = []
+    for entry in entries:
+        params = {**scenario_level, **dict(entry), **global_ov,
+                  **dict(per_tracker_ov.get(entry.get("tracker_name"), {}) or {})}
+        specs.append(TrackerSpec.from_params(params))
+    name = ov.get("name", doc.get("name", default_name))
+    description = ov.get("description", doc.get("description", "")) or ""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"scenario `name` must be a non-empty string, got {name!r}")
+    if not isinstance(description, str):
+        raise ValueError(f"scenario `description` must be a string, got {description!r}")
+    return Scenario(name=name, trackers=tuple(specs), description=description.strip())
+
+
+# ----------------------------------------------------------------------------------------------
+# simulation
+
+
+@dataclass(frozen=True)
+class _BrightSky:
+    """Catalogue stars with V <= limit, sorted brightest first (ties by HR), with a KD-tree."""
+
+    hr: NDArray[np.uint32]
+    unit_icrf: FloatArray
+    vmag: NDArray[np.float32]
+    tree: cKDTree
+
+
+@functools.lru_cache(maxsize=8)
+def _bright_sky(magnitude_limit: float) -> _BrightSky:
+    cat = load_catalog()
+    keep = np.flatnonzero(cat.vmag <= np.float32(magnitude_limit))
+    order = keep[np.lexsort((cat.hr[keep], cat.vmag[keep]))]
+    unit = np.ascontiguousarray(cat.unit_icrf[order])
+    return _BrightSky(hr=cat.hr[order], unit_icrf=unit, vmag=cat.vmag[order],
+                      tree=cKDTree(unit))
+
+
+def _cone_sorted(sky: _BrightSky, axis: FloatArray, half_angle_rad: float) -> NDArray[np.int64]:
+    """Indices into ``sky`` within the cone, brightest first (``sky`` is brightness-sorted)."""
+    chord = min(2.0, 2.0 * math.sin(0.5 * half_angle_rad)) * (1.0 + 1e-9) + 1e-12
+    idx = np.asarray(sky.tree.query_ball_point(axis, chord), dtype=np.int64)
+    if idx.size == 0:
+        return idx
+    idx.sort()
+    return idx[sky.unit_icrf[idx] @ axis >= math.cos(half_angle_rad)]
+
+
+def _left_product_matrix(p: FloatArray) -> FloatArray:
+    """``(4, 4)`` matrix ``L(p)`` with ``L(p) q = p ∘ q`` for every ``q``.
+
+    The Hamilton product is linear in its right factor, so the columns of ``L(p)`` are the
+    products of ``p`` with the basis quaternions, computed by :func:`rotations.quat_multiply`
+    itself (no product formula is restated here).
+    """
+    return rot.quat_multiply(np.asarray(p, dtype=np.float64)[None, :], np.eye(4)).T
+
+
+def _polar_angles(v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Azimuth ``atan2(y, x)`` and off-axis angle ``atan2(hypot(x, y), z)`` of ``(m, 3)``."""
+    return np.arctan2(v[:, 1], v[:, 0]), np.arctan2(np.hypot(v[:, 0], v[:, 1]), v[:, 2])
+
+
+def _tangent_step(v: FloatArray, d1: FloatArray, d2: FloatArray) -> FloatArray:
+    """Move unit vectors ``v`` ``(m, 3)`` along the geodesic by the tangent vector
+    ``d = d1 e_β + d2 e_α`` (rad): ``cos|d| v + sin|d| d/|d|``, so the angle moved is ``|d|``.
+
+    ``e_β = (cos α cos β, sin α cos β, -sin β)`` and ``e_α = (-sin α, cos α, 0)`` are the unit
+    tangents along increasing off-axis angle and azimuth (at the boresight: x and y).
+    """
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    rho = np.hypot(x, y)                       # sin β
+    at_pole = rho < 1e-15
+    safe = np.where(at_pole, 1.0, rho)
+    c = np.where(at_pole, 1.0, x / safe)       # cos α
+    s = np.where(at_pole, 0.0, y / safe)       # sin α
+    angle = np.hypot(d1, d2)
+    k = np.sinc(angle / np.pi)                 # sin|d| / |d|, 1 at 0
+    cos_a = np.cos(angle)
+    return np.stack([cos_a * x + k * (d1 * c * z - d2 * s),
+                     cos_a * y + k * (d1 * s * z + d2 * c),
+                     cos_a * z - k * (d1 * rho)], axis=-1)
+
+
+class TrackerSimulator:
+    """Simulated star tracker: exposure ``k`` is a pure function of the spec and ``k``.
+
+    ``TrackerSimulator(spec)`` or ``TrackerSimulator(scenario, "st2")``.
+    """
+
+    def __init__(self, spec: TrackerSpec | Scenario, name: str | None = None) -> None:
+        if isinstance(spec, Scenario):
+            if name is None:
+                raise ValueError("TrackerSimulator(scenario, name): the tracker name is missing")
+            spec = spec.tracker(name)
+        elif not isinstance(spec, TrackerSpec):
+            raise ValueError(f"expected a TrackerSpec or a Scenario, got {type(spec).__name__}")
+        elif name is not None and name != spec.tracker_name:
+            raise ValueError(f"name {name!r} does not match spec.tracker_name "
+                             f"{spec.tracker_name!r}")
+        self.spec: TrackerSpec = spec
+        self.name: str = spec.tracker_name
+        self.period_ns: int = spec.period_ns
+        self._crc = zlib.crc32(spec.tracker_name.encode("utf-8"))
+        self._q_mount = spec.mounting_actual_xyzw
+        self._r_mount = rot.quat_to_matrix(self._q_mount)
+        self._fov_rad = math.radians(spec.fov_half_angle_deg)
+        self._sigma_rad = float(rot.arcsec_to_rad(spec.noise_sigma_arcsec))
+        self._bias_alpha_rad = float(rot.arcsec_to_rad(spec.bias_azimuth_arcsec))
+        self._bias_beta_rad = float(rot.arcsec_to_rad(spec.bias_off_axis_arcsec))
+        self._bound_rad = float(rot.arcsec_to_rad(spec.noise_bound_arcsec)) * BOUNDED_MARGIN
+        self._e0_rad = rot.arcsec_to_rad(spec.attitude_error_bias_arcsec)
+        self._ke_rad = rot.arcsec_to_rad(spec.attitude_error_sigma_arcsec)
+        self._sun = np.asarray(spec.sun_direction_icrf, dtype=np.float64)
+        self._cos_sun_excl = (math.cos(math.radians(spec.sun_exclusion_deg))
+                              if spec.sun_exclusion_deg > 0.0 else None)
+        self._omega = spec.profile_rate_rad_s
+        self._q0 = np.asarray(spec.profile_initial_xyzw, dtype=np.float64)
+        self._axis = np.asarray(spec.profile_axis_body, dtype=np.float64)
+        self._sky = _bright_sky(spec.magnitude_limit) if spec.source == "catalog" else None
+        # Constant left factors as 4x4 matrices (see _left_product_matrix): the per-exposure
+        # products then cost one small matmul each.
+        self._l_q0 = _left_product_matrix(self._q0)
+        self._l_mount = _left_product_matrix(self._q_mount)
+        self._q_body_static: FloatArray | None = None
+        if self._omega == 0.0:
+            q_body = rot.quat_canonical(self._q0)
+            q_true = rot.quat_canonical(rot.quat_multiply(q_body, self._q_mount))
+            self._q_body_static = q_body
+            self._q_true_static = q_true
+            self._r_true_static = rot.quat_to_matrix(q_true)
+            self._l_true_static = _left_product_matrix(q_true)
+
+    def stamp_ns(self, k: int) -> int:
+        """Stamp of exposure ``k``, ns: ``k * period_ns``."""
+        return self._check_k(k) * self.period_ns
+
+    @staticmethod
+    def _check_k(k: int) -> int:
+        if isinstance(k, (bool, np.bool_)) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"Expected an exposure index k: integer >= 0, got {k!r}.")
+        return int(k)
+
+    def _attitudes(self, stamp_ns: int, e_rad: FloatArray
+                   ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(q_body_in_icrf, q_tracker_in_icrf, R(q_tracker_in_icrf), q_reported)``.
+
+        ``q_body = q0 ∘ Exp(ω t a)``, ``q_true = q_body ∘ q_mount``,
+        ``q_reported = q_true ∘ Exp(e)`` (the hot path of every exposure: constant left
+        factors are applied as matrices, the independent products share one call).
+        """
+        if self._q_body_static is not None:
+            q_rep = rot.quat_canonical(self._l_true_static @ rot.rotvec_to_quat(e_rad))
+            return self._q_body_static, self._q_true_static, self._r_true_static, q_rep
+        t_s = stamp_ns / 1e9
+        turn, q_e = rot.rotvec_to_quat(np.stack([self._axis * (self._omega * t_s), e_rad]))
+        q_body = self._l_q0 @ turn                                   # q0 ∘ Exp(ω t a)
+        # [q_body ∘ q_mount = q_true, q_body ∘ (q_mount ∘ E) = q_reported]
+        q_true, q_rep = rot.quat_multiply(q_body, np.stack([self._q_mount, self._l_mount @ q_e]))
+        q_body, q_true, q_rep = rot.quat_canonical(np.stack([q_body, q_true, q_rep]))
+        return q_body, q_true, rot.quat_to_matrix(q_true), q_rep
+
+    def _paper_angles(self, xi: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """The paper's ``α = a1 + (b1 - a1) ξ1``, ``β = a2 + (b2 - a2) ξ2`` from ``ξ`` (2, ...),
+        with ``a1 = π``, ``b1 = -π``, ``a2 = +fov``, ``b2 = -fov``."""
+        alpha = math.pi + (-math.pi - math.pi) * xi[0]
+        beta = self._fov_rad + (-self._fov_rad - self._fov_rad) * xi[1]
+        return alpha, beta
+
+    def exposure(self, k: int) -> TrackerExposure:
+        """Exposure ``k``: stamp, reported attitude Q̂_IP (``icrf``) and the identified stars."""
+        return self.exposure_and_truth(k)[0]
+
+    def truth(self, k: int) -> dict[str, Any]:
+        """Ground truth of exposure ``k``.
+
+        Keys: ``stamp_ns`` (int); ``body_attitude_xyzw`` ``(4,)`` body in ``icrf``;
+        ``attitude_xyzw`` ``(4,)`` TRUE tracker in ``icrf`` (actual mounting);
+        ``attitude_error_rotvec_rad`` ``(3,)`` e with Q̂_IP = Q_IP ∘ Exp(e);
+        ``true_tracker_unit`` ``(m, 3)`` noise-free star vectors, tracker frame;
+        ``true_catalog_unit`` ``(m, 3)`` their true catalogue vectors (``icrf``, before any
+        misidentification); ``true_star_id`` ``(m,)`` uint32; ``azimuth_rad`` and
+        ``off_axis_rad`` ``(m,)`` the true polar angles α, β the noise was applied to (paper
+        mode: the drawn, signed β in [-fov, fov]);
+        ``misidentified_index`` (int, row of the misidentified star, -1 if none);
+        ``blinded`` (bool, Sun in the exclusion cone).
+        """
+        return self.exposure_and_truth(k)[1]
+
+    def exposure_and_truth(self, k: int) -> tuple[TrackerExposure, dict[str, Any]]:
+        """:meth:`exposure` and :meth:`truth` of ``k`` from one simulation."""
+        k = self._check_k(k)
+        spec = self.spec
+        stamp = k * self.period_ns
+        rng = np.random.default_rng([spec.seed, self._crc, k])
+
+        # 1. true attitude and the reported one, Q̂_IP = Q_IP ∘ E with e = e0 + ke ⊙ N(0, 1)
+        #    (E the exact unit quaternion of e)
+        e_rad = self._e0_rad + self._ke_rad * rng.standard_normal(3)
+        q_body, q_true, r_true, q_reported = self._attitudes(stamp, e_rad)
+
+        # 2. stars: true tracker-frame vectors and their catalogue vectors
+        boresight_icrf = r_true[:, 2]
+        blinded = (self._cos_sun_excl is not None
+                   and float(boresight_icrf @ self._sun) > self._cos_sun_excl)
+        sky_idx = np.zeros(0, dtype=np.int64)
+        if spec.source == "paper":
+            m = 0 if blinded else spec.stars_per_frame
+            alpha, beta = self._paper_angles(rng.random((2, m)))
+            star_id = np.zeros(m, dtype=np.uint32)
+            magnitude = np.full(m, np.nan, dtype=np.float32)
+            true_p = None  # computed below, together with the measured vectors if possible
+        else:
+            sky = self._sky
+            assert sky is not None
+            if not blinded:
+                sky_idx = _cone_sorted(sky, boresight_icrf, self._fov_rad)[: spec.stars_per_frame]
+            m = int(sky_idx.size)
+            true_i = sky.unit_icrf[sky_idx]
+            true_p = true_i @ r_true
+            alpha, beta = _polar_angles(true_p)
+            star_id = sky.hr[sky_idx].copy()
+            magnitude = sky.vmag[sky_idx].copy()
+        true_star_id = star_id.copy()
+
+        # 3. measurement noise
+        if spec.noise_model == "polar_angles":
+            f = rng.standard_normal((2, m))
+            alpha_meas = alpha + (self._bias_alpha_rad + self._sigma_rad * f[0])
+            beta_meas = beta + (self._bias_beta_rad + self._sigma_rad * f[1])
+            if true_p is None:  # one call for the true and the measured vectors
+                true_p, measured = rot.unit_vectors_from_polar(np.stack([alpha, alpha_meas]),
+                                                               np.stack([beta, beta_meas]))
+            else:
+                measured = rot.unit_vectors_from_polar(alpha_meas, beta_meas)
+        else:
+            if true_p is None:
+                true_p = rot.unit_vectors_from_polar(alpha, beta)
+            if spec.noise_model == "isotropic":
+                g = rng.standard_normal((2, m)) * self._sigma_rad
+                measured = _tangent_step(true_p, g[0], g[1])
+            else:  # bounded_uniform
+                u = rng.random((2, m))
+                radius = self._bound_rad * np.sqrt(u[0])
+                phase = 2.0 * math.pi * u[1]
+                measured = _tangent_step(true_p, radius * np.cos(phase), radius * np.sin(phase))
+        if spec.source == "paper":
+            true_i = true_p @ r_true.T  # r_I = R(Q_IP) r_p
+
+        # 4. misidentification: one star gets another star's catalogue vector
+        catalog_i = true_i.copy()
+        misid = -1
+        if rng.random() < spec.misid_rate_per_exposure and m > 0:
+            j = int(rng.integers(m))
+            if spec.source == "paper":
+                wrong_alpha, wrong_beta = self._paper_angles(rng.random(2))
+                catalog_i[j] = r_true @ rot.unit_vectors_from_polar(wrong_alpha, wrong_beta)
+                misid = j
+            else:
+                sky = self._sky
+                assert sky is not None
+                cand = _cone_sorted(sky, boresight_icrf, min(math.pi, 2.0 * self._fov_rad))
+                cand = cand[~np.isin(cand, sky_idx)]
+                if cand.size:
+                    c = int(cand[rng.integers(cand.size)])
+                    catalog_i[j] = sky.unit_icrf[c]
+                    star_id[j] = sky.hr[c]
+                    magnitude[j] = sky.vmag[c]
+                    misid = j
+
+        stars = StarFrame(measured_unit=measured, catalog_unit=catalog_i, star_id=star_id,
+                          magnitude=magnitude)
+        exposure = TrackerExposure(tracker=self.name, stamp_ns=stamp, attitude_xyzw=q_reported,
+                                   stars=stars)
+        truth = {
+            "stamp_ns": stamp,
+            "body_attitude_xyzw": q_body.copy(),
+            "attitude_xyzw": q_true.copy(),
+            "attitude_error_rotvec_rad": e_rad,
+            "true_tracker_unit": true_p,
+            "true_catalog_unit": true_i,
+            "true_star_id": true_star_id,
+            "azimuth_rad": np.asarray(alpha, dtype=np.float64),
+            "off_axis_rad": np.asarray(beta, dtype=np.float64),
+            "misidentified_index": misid,
+            "blinded": bool(blinded),
+        }
+        return exposure, truth

@@ -92,7 +92,8 @@ def test_ros_parameter_files_equal_the_paper_scenario():
         assert a == b
     st3 = TrackerSpec.from_params(tracker_params_from_ros_yaml(CONFIG / "st3.yaml")[0])
     assert st3 == load_scenario("paper_3trackers").tracker("st3")
-    three = scenario_from_tracker_params(params + tracker_params_from_ros_yaml(CONFIG / "st3.yaml"))
+    st3_params = tracker_params_from_ros_yaml(CONFIG / "st3.yaml")
+    three = scenario_from_tracker_params(params + st3_params)
     assert three.trackers == load_scenario("paper_3trackers").trackers
 
 
@@ -542,7 +543,8 @@ def test_scenario_precedence_and_overrides(tmp_path):
     scn = load_scenario(str(path))
     assert scn.name == "mine"
     assert scn.tracker("a").stars_per_frame == 7 and scn.tracker("b").stars_per_frame == 3
-    assert scn.tracker("a").noise_sigma_arcsec == 2.0 and scn.tracker("a").fov_half_angle_deg == 8.5
+    assert scn.tracker("a").noise_sigma_arcsec == 2.0
+    assert scn.tracker("a").fov_half_angle_deg == 8.5  # default
     ov = load_scenario(path, {"stars_per_frame": 4, "name": "mine2",
                               "trackers": {"b": {"noise_sigma_arcsec": 0.1}}})
     assert ov.name == "mine2"

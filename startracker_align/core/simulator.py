@@ -6,58 +6,71 @@ and the entries of the multi-tracker scenario files ``config/scenarios/<name>.ya
 scenario keys, then ``trackers:``, a list of per-tracker dictionaries; a scenario-level key may be
 given per tracker too and the tracker's value wins).
 
-Tracker parameters (every key optional except ``tracker_name``; "ignored unless" marks keys read
-by one mode only; an out-of-range or mistyped value raises ``ValueError`` naming the key):
+Tracker parameters (every key optional except ``tracker_name``; keys marked "only" are read by
+one mode and ignored otherwise; an out-of-range or mistyped value, an unknown key or a missing
+``tracker_name`` raises ``ValueError`` naming the key):
 
-=================================  ==========  =================================================
-key (default)                      unit        meaning, valid range
-=================================  ==========  =================================================
-``tracker_name`` (required)        --          tracker and frame name, ``[A-Za-z][A-Za-z0-9_]*``
-``rate_hz`` (10.0)                 Hz          exposure rate, (0, 1000]; stamps lie on the grid
-                                               ``stamp_ns = k * round(1e9 / rate_hz)``
-``start_index`` (0)                --          first exposure index ``k`` a node publishes, >= 0
-``seed`` (1)                       --          random seed, integer in [0, 2**63)
-``source`` ("paper")               --          ``paper``: the paper's synthetic stars;
-                                               ``catalog``: real stars of the bundled BSC5
-``mounting_xyzw`` ([0,0,0,1])      --          DESIGN orientation of the tracker in the body
-                                               frame, unit quaternion x y z w (|norm-1| <= 1e-6,
-                                               normalised on load)
-``true_misalignment_rotvec_arcsec``  arcsec    rotation vector φ in the BODY frame of the actual
-  ([0,0,0])                                    mounting: ``R_actual = Exp(φ) R_design``;
-                                               ``|φ| <= 36000`` (10°)
-``fov_half_angle_deg`` (8.5)       deg         half-angle of the circular field, (0, 45]
-``stars_per_frame`` (10)           --          paper: exactly this many stars; catalog: at most
-                                               this many (brightest first); 1 … 1000
-``magnitude_limit`` (6.0)          mag         faintest V kept (inclusive), [-2, 10];
-                                               ignored unless ``source: catalog``
-``noise_model`` ("polar_angles")   --          ``polar_angles`` | ``isotropic`` |
-                                               ``bounded_uniform`` (see below)
-``noise_sigma_arcsec`` (0.5)       arcsec      polar_angles: σ of each of the two angle errors;
-                                               isotropic: σ per tangent axis; [0, 3600]
-``bias_azimuth_arcsec`` (1.0)      arcsec      polar_angles only: constant δα0, |.| <= 3600
-``bias_off_axis_arcsec`` (1.0)     arcsec      polar_angles only: constant δβ0, |.| <= 3600
-``noise_bound_arcsec`` (3.0)       arcsec      bounded_uniform only: error uniform in the tangent
-                                               disk of radius 0.999 × this, [0, 3600]
-``attitude_error_bias_arcsec``     arcsec      e0 of the reported attitude error, tracker frame,
-  ([-5,5,-5])                                  each |.| <= 3600
-``attitude_error_sigma_arcsec``    arcsec      ke: σ of the attitude error per tracker axis,
-  ([45,45,6])                                  each in [0, 3600]
-``misid_rate_per_exposure`` (0.0)  --          probability that one star of an exposure carries
-                                               a wrong catalogue vector (and id), [0, 1]
-``profile`` ("inertial")           --          spacecraft attitude profile: ``inertial`` |
-                                               ``slew`` | ``orbit``
-``profile_initial_xyzw``           --          orientation of the body in ``icrf`` at t = 0,
-  ([0,0,0,1])                                  unit quaternion (normalised on load)
-``profile_axis_body`` ([0,0,1])    --          body-fixed rotation axis of slew / orbit,
-                                               non-zero (normalised on load)
-``profile_rate_deg_s`` (0.0)       deg/s       slew rate about the axis, |.| <= 30;
-                                               ignored unless ``profile: slew``
-``orbit_period_s`` (5400.0)        s           orbit profile: rate = 360 / orbit_period_s
-                                               deg/s; [60, 1e7]
-``sun_direction_icrf`` ([1,0,0])   --          direction of the Sun in ``icrf``, non-zero
-``sun_exclusion_deg`` (0.0)        deg         0 = off; a boresight within this angle of the
-                                               Sun blinds the tracker (0 stars), [0, 180)
-=================================  ==========  =================================================
+===================================  ============  ======  ========================================
+key                                  default       unit    meaning, valid range
+===================================  ============  ======  ========================================
+``tracker_name``                     required      --      tracker and frame name,
+                                                           ``[A-Za-z][A-Za-z0-9_]*``
+``rate_hz``                          10.0          Hz      exposure rate, (0, 1000]; stamps lie on
+                                                           the grid ``k * round(1e9 / rate_hz)`` ns
+``start_index``                      0             --      first exposure index ``k`` a node
+                                                           publishes, >= 0
+``seed``                             1             --      random seed, integer in [0, 2**63)
+``source``                           paper         --      ``paper``: the paper's synthetic stars;
+                                                           ``catalog``: real stars of the bundled
+                                                           BSC5
+``mounting_xyzw``                    [0, 0, 0, 1]  --      DESIGN orientation of the tracker in the
+                                                           body frame, unit quaternion x y z w
+                                                           (|norm - 1| <= 1e-6; normalised on load)
+``true_misalignment_rotvec_arcsec``  [0, 0, 0]     arcsec  rotation vector φ in the BODY frame:
+                                                           ``R_actual = Exp(φ) R_design``;
+                                                           |φ| <= 36000 (10°)
+``fov_half_angle_deg``               8.5           deg     half-angle of the circular field,
+                                                           (0, 45]
+``stars_per_frame``                  10            --      paper: exactly this many; catalog: at
+                                                           most this many (brightest first);
+                                                           1 ... 1000
+``magnitude_limit``                  6.0           mag     faintest V kept (inclusive), [-2, 10];
+                                                           catalog source only
+``noise_model``                      polar_angles  --      ``polar_angles`` | ``isotropic`` |
+                                                           ``bounded_uniform`` (see below)
+``noise_sigma_arcsec``               0.5           arcsec  polar_angles: σ of each of the two angle
+                                                           errors; isotropic: σ per tangent axis;
+                                                           [0, 3600]; unused by bounded_uniform
+``bias_azimuth_arcsec``              1.0           arcsec  polar_angles only: constant δα0,
+                                                           |.| <= 3600
+``bias_off_axis_arcsec``             1.0           arcsec  polar_angles only: constant δβ0,
+                                                           |.| <= 3600
+``noise_bound_arcsec``               3.0           arcsec  bounded_uniform only: error uniform in
+                                                           the tangent disk of radius 0.999 x this,
+                                                           [0, 3600]
+``attitude_error_bias_arcsec``       [-5, 5, -5]   arcsec  e0 of the reported attitude error
+                                                           (tracker frame), each |.| <= 3600
+``attitude_error_sigma_arcsec``      [45, 45, 6]   arcsec  ke: σ of the attitude error per tracker
+                                                           axis, each in [0, 3600]
+``misid_rate_per_exposure``          0.0           --      probability that one star of an exposure
+                                                           carries a wrong catalogue vector, [0, 1]
+``profile``                          inertial      --      spacecraft attitude profile:
+                                                           ``inertial`` | ``slew`` | ``orbit``
+``profile_initial_xyzw``             [0, 0, 0, 1]  --      orientation of the body in ``icrf`` at
+                                                           t = 0, unit quaternion (normalised on
+                                                           load)
+``profile_axis_body``                [0, 0, 1]     --      body-fixed rotation axis of slew /
+                                                           orbit, non-zero (normalised on load)
+``profile_rate_deg_s``               0.0           deg/s   slew rate about the axis, |.| <= 30;
+                                                           slew profile only
+``orbit_period_s``                   5400.0        s       orbit profile: rate 360 / orbit_period_s
+                                                           deg/s; [60, 1e7]
+``sun_direction_icrf``               [1, 0, 0]     --      direction of the Sun in ``icrf``,
+                                                           non-zero (normalised on load)
+``sun_exclusion_deg``                0.0           deg     0 = off; a boresight within this angle
+                                                           of the Sun blinds the tracker (0 stars),
+                                                           [0, 180)
+===================================  ============  ======  ========================================
 
 Scenario-wide keys (one spacecraft, one clock): ``rate_hz``, ``seed``, ``profile``,
 ``profile_initial_xyzw``, ``profile_axis_body``, ``profile_rate_deg_s``, ``orbit_period_s``
@@ -169,12 +182,17 @@ def _where(tracker: str | None) -> str:
     return f" (tracker {tracker})" if tracker else ""
 
 
+def _is_number(value: Any) -> bool:
+    """An int or float (Python or numpy), not a bool."""
+    return (isinstance(value, (int, float, np.integer, np.floating))
+            and not isinstance(value, (bool, np.bool_)))
+
+
 def _real(key: str, value: Any, lo: float, hi: float, *, lo_open: bool = False,
           hi_open: bool = False, tracker: str | None = None) -> float:
     """``value`` as a float in the interval, else ``ValueError`` naming ``key``."""
     rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
-                                                                       np.floating)):
+    if not _is_number(value):
         raise ValueError(
             f"tracker parameter `{key}`{_where(tracker)}: expected a number in {rng}, "
             f"got {value!r} ({type(value).__name__})"
@@ -220,10 +238,7 @@ def _vector(key: str, value: Any, n: int, *, tracker: str | None = None,
             f"tracker parameter `{key}`{_where(tracker)}: expected {what}, got {value!r}"
         )
     items = list(value)
-    if len(items) != n or any(
-        isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating))
-        for v in items
-    ):
+    if len(items) != n or not all(_is_number(v) for v in items):
         raise ValueError(
             f"tracker parameter `{key}`{_where(tracker)}: expected {what}, got {value!r}"
         )
@@ -671,8 +686,8 @@ def load_scenario(name_or_path: str, overrides: Mapping[str, Any] | None = None)
                 f"{sorted(SCENARIO_META_KEYS)} or tracker keys {sorted(tracker_keys)}"
             )
     entries = doc.get("trackers")
-    if not isinstance(entries, list) or not entries or not all(isinstance(e, Mapping)
-                                                              for e in entries):
+    if (not isinstance(entries, list) or not entries
+            or not all(isinstance(e, Mapping) for e in entries)):
         raise ValueError(
             f"scenario {name_or_path!r}: `trackers` must be a non-empty list of mappings, "
             f"got {entries!r}"

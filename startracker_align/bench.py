@@ -176,7 +176,11 @@ def scalar_update_cost_us(repeats: int = 20000) -> dict[str, float]:
     hs = rng.normal(size=(repeats, 3))
     ys = rng.normal(size=repeats) * 1e-5
     out = {}
-    for name, fn in (("guaranteed_update", lambda h, y: obs.guaranteed_update(c, p, h, y, 3e-5)),
+    pl, cl = p.tolist(), c.tolist()
+    for name, fn in (("guaranteed_step (hot loop, floats)",
+                      lambda h, y: obs.guaranteed_step(cl, pl, h.tolist(), float(y), 3e-5)),
+                     ("guaranteed_update (numpy API)",
+                      lambda h, y: obs.guaranteed_update(c, p, h, y, 3e-5)),
                      ("paper_update", lambda h, y: obs.paper_update(c, p, h, y, 3e-5, 3e-5))):
         t0 = time.perf_counter()
         for h, y in zip(hs, ys):

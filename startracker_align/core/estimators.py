@@ -33,11 +33,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 
 from . import observers as obs
 from .ellipsoid import mahalanobis, minkowski_sum_ball, symmetrize
 from .measurement import (LINEARIZATION_CONSTANT, PairMeasurements, build_pair_measurements,
-                          pair_noise_factor, tangent_covariances)
+                          pair_noise_factor, tangent_covariances, tangent_factors)
 from .rotations import (quat_conjugate, quat_multiply, quat_to_matrix, quat_to_rotvec,
                         rotvec_to_quat, skew)
 from .types import FloatArray, TrackerExposure
@@ -248,22 +249,23 @@ class SetMembershipEstimator(Estimator):
         if screen is None:  # still inconsistent after MAX_INFLATIONS: use nothing of this exposure
             screen = ScreenResult(keep=np.zeros(meas.count, dtype=bool))
         report.stars_rejected = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
-        theta, p = self.theta_rad, self.shape_rad2
+        theta, p = self.theta_rad.tolist(), symmetrize(self.shape_rad2).tolist()
+        t0, t1, t2 = theta_lin.tolist()
+        hs, ys, ds, mus = meas.h.tolist(), y.tolist(), delta0.tolist(), meas.h_error_bound.tolist()
+        c_lin = LINEARIZATION_CONSTANT if self.add_remainder else 0.0
         used = 0
-        for l in np.flatnonzero(screen.keep):
+        for l in np.flatnonzero(screen.keep).tolist():
             # the set still contains the truth, so |θ − θ_lin| <= sqrt(λmax P) + |θ̂ − θ_lin|;
             # λmax <= the largest absolute row sum (Gershgorin), cheap and tight for P0 = r² I
-            rad = (float(np.sqrt(np.max(np.sum(np.abs(p), axis=1))))
-                   + float(np.linalg.norm(theta - theta_lin)))
-            delta = float(delta0[l]) + (LINEARIZATION_CONSTANT * rad * rad
-                                        if self.add_remainder else 0.0)
-            theta, p, status = self._step(theta, p, meas.h[l], float(y[l]), delta,
-                                          float(meas.h_error_bound[l]))
+            rad = (max(abs(a) + abs(b) + abs(c) for a, b, c in p) ** 0.5
+                   + ((theta[0] - t0) ** 2 + (theta[1] - t1) ** 2 + (theta[2] - t2) ** 2) ** 0.5)
+            theta, p, status = self._step(theta, p, hs[l], ys[l], ds[l] + c_lin * rad * rad,
+                                          mus[l])
             if status == obs.INCONSISTENT:
                 screen.keep[l] = False
             else:
                 used += 1
-        self.theta_rad, self.shape_rad2 = theta, p
+        self.theta_rad, self.shape_rad2 = np.array(theta), np.array(p)
         report.pairs_used = used
         report.pairs_rejected = meas.count - used
         self._last_keep = screen.keep
@@ -277,7 +279,11 @@ class GuaranteedObserver(SetMembershipEstimator):
     name = "guaranteed"
 
     def _step(self, theta, p, h, y, delta, mu):
-        return obs.guaranteed_update(theta, p, h, y, delta, self.criterion)
+        if self.criterion == "volume":
+            return obs.guaranteed_step(theta, p, h, y, delta)
+        t, q, status = obs.guaranteed_update(np.array(theta), np.array(p), np.array(h), y, delta,
+                                             self.criterion)
+        return t.tolist(), q.tolist(), status
 
 
 class PaperObserver(SetMembershipEstimator):
@@ -291,7 +297,8 @@ class PaperObserver(SetMembershipEstimator):
         return np.full(meas.count, self.delta_factor * d)
 
     def _step(self, theta, p, h, y, delta, mu):
-        return obs.paper_update(theta, p, h, y, delta, mu)
+        t, q, status = obs.paper_update(np.array(theta), np.array(p), np.array(h), y, delta, mu)
+        return t.tolist(), q.tolist(), status
 
 
 class PaperTunedObserver(PaperObserver):
@@ -303,19 +310,29 @@ class PaperTunedObserver(PaperObserver):
     add_remainder = False  # as printed: δ is the only tuning constant
 
 
-def _pair_whitening(ctx: ExposureContext, meas: PairMeasurements) -> tuple[FloatArray, FloatArray]:
-    """Whitened ``(W H, W y)`` with ``Wᵀ W = C⁺``, ``C`` the pair-noise covariance."""
+def _pair_information(ctx: ExposureContext, meas: PairMeasurements
+                      ) -> tuple[FloatArray, FloatArray]:
+    """``(Hᵀ C⁺ H, Hᵀ C⁺ y)`` with ``C = F Fᵀ`` the pair-noise covariance.
+
+    ``F`` ``(n, 2(m1+m2))`` has full column rank for generic geometry, so for vectors in its range
+    (``H`` is: a rigid rotation of the P1 stars mimics θ) ``C⁺ = F G⁻² Fᵀ``, ``G = Fᵀ F``: two
+    Cholesky solves of a 2(m1+m2)-square system instead of an SVD of ``F``.
+    """
     rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
-    cov_r = tangent_covariances(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
-                                ctx.noise_ref.model)
-    cov_s = tangent_covariances(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
+    l_r = tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad, ctx.noise_ref.model)
+    l_s = rot @ tangent_factors(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
                                 ctx.noise_other.model)
-    cov_s_p1 = rot @ cov_s @ rot.T
-    f = pair_noise_factor(meas, cov_r, cov_s_p1, ctx.ref.stars.count, ctx.other.stars.count)
-    u, s, _ = np.linalg.svd(f, full_matrices=False)
-    ok = s > 1e-9 * (s[0] if s.size else 1.0)
-    w = (u[:, ok] / s[ok]).T
-    return w @ meas.h, w @ meas.linear_measurement
+    f = pair_noise_factor(meas, l_r, l_s, ctx.ref.stars.count, ctx.other.stars.count)
+    g = f.T @ f
+    g += (1e-12 * float(np.trace(g)) / len(g)) * np.eye(len(g))
+    a = f.T @ np.column_stack([meas.h, meas.linear_measurement])   # [Fᵀ H, Fᵀ y]
+    try:
+        x = scipy.linalg.cho_solve(scipy.linalg.cho_factor(g, check_finite=False), a,
+                                   check_finite=False)
+    except np.linalg.LinAlgError:
+        x = np.linalg.pinv(g, hermitian=True) @ a
+    hx, yx = x[:, :3], x[:, 3]
+    return hx.T @ hx, hx.T @ yx
 
 
 def _gate(meas: PairMeasurements, theta: FloatArray, p_cov: FloatArray, ctx: ExposureContext,
@@ -362,9 +379,9 @@ class GlsEstimator(Estimator):
             report.stars_rejected = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
         sub = meas.subset(keep)
         if sub.count:
-            hw, yw = _pair_whitening(ctx, sub)
-            self.information = symmetrize(self.information + hw.T @ hw)
-            self.info_vector = self.info_vector + hw.T @ yw
+            info, vec = _pair_information(ctx, sub)
+            self.information = symmetrize(self.information + info)
+            self.info_vector = self.info_vector + vec
             self.theta_rad = np.linalg.solve(self.information, self.info_vector)
         self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
         report.pairs_used = sub.count

@@ -182,52 +182,52 @@ def measured_dot(ref: StarFrame, other: StarFrame, q_nom_xyzw: FloatArray,
     return np.einsum("ij,ij->i", ref.measured_unit[i], (other.measured_unit @ rot.T)[j])
 
 
-def tangent_covariances(unit: FloatArray, sigma_rad: float, model: str) -> FloatArray:
-    """Covariance ``(m, 3, 3)`` of the direction error of each star (rad², tracker frame).
+def tangent_factors(unit: FloatArray, sigma_rad: float, model: str) -> FloatArray:
+    """Square-root factors ``L`` ``(m, 3, 2)`` of the star direction errors: ``Σ = L Lᵀ`` (rad²).
+
+    The two columns span the tangent plane of each star, scaled by the error's σ along them.
 
     Models:
-        ``isotropic``: ``σ² (I − u uᵀ)`` — independent error ``σ`` on both tangent axes.
-        ``polar_angles``: the paper's model, errors ``σ`` on the off-boresight angle β and on the
-        azimuth α: ``σ² (e_β e_βᵀ + sin²β e_α e_αᵀ)``.
+        ``isotropic``: σ on both tangent axes, ``Σ = σ² (I − u uᵀ)``.
+        ``polar_angles``: the paper's model, errors σ on the off-boresight angle β and on the
+        azimuth α: ``Σ = σ² (e_β e_βᵀ + sin²β e_α e_αᵀ)``.
     """
     u = np.asarray(unit, dtype=np.float64).reshape(-1, 3)
-    s2 = float(sigma_rad) ** 2
+    sig = float(sigma_rad)
+    alpha = np.arctan2(u[:, 1], u[:, 0])
+    beta = np.arctan2(np.hypot(u[:, 0], u[:, 1]), u[:, 2])
+    e_beta = np.stack([np.cos(alpha) * np.cos(beta), np.sin(alpha) * np.cos(beta),
+                       -np.sin(beta)], -1)
+    e_alpha = np.stack([-np.sin(alpha), np.cos(alpha), np.zeros_like(alpha)], -1)
     if model == "isotropic":
-        return s2 * (np.eye(3)[None] - u[:, :, None] * u[:, None, :])
+        return sig * np.stack([e_beta, e_alpha], -1)
     if model == "polar_angles":
-        alpha = np.arctan2(u[:, 1], u[:, 0])
-        beta = np.arccos(np.clip(u[:, 2], -1.0, 1.0))
-        e_beta = np.stack([np.cos(alpha) * np.cos(beta), np.sin(alpha) * np.cos(beta),
-                           -np.sin(beta)], -1)
-        e_alpha = np.stack([-np.sin(alpha), np.cos(alpha), np.zeros_like(alpha)], -1)
-        sb2 = np.sin(beta) ** 2
-        return s2 * (e_beta[:, :, None] * e_beta[:, None, :]
-                     + sb2[:, None, None] * e_alpha[:, :, None] * e_alpha[:, None, :])
+        return sig * np.stack([e_beta, np.sin(beta)[:, None] * e_alpha], -1)
     raise ValueError(f"Expected noise model 'isotropic' or 'polar_angles', got {model!r}.")
 
 
-def pair_noise_factor(meas: PairMeasurements, cov_ref: FloatArray, cov_other_p1: FloatArray,
-                      m_ref: int, m_other: int) -> FloatArray:
-    """Factor ``F`` ``(n, 3 (m1 + m2))`` with pair-noise covariance ``C = F Fᵀ``.
+def tangent_covariances(unit: FloatArray, sigma_rad: float, model: str) -> FloatArray:
+    """Covariance ``(m, 3, 3)`` of each star's direction error (rad², tracker frame), ``L Lᵀ``
+    of :func:`tangent_factors`."""
+    f = tangent_factors(unit, sigma_rad, model)
+    return f @ np.swapaxes(f, -1, -2)
 
-    To first order ``δz_l = −(δr_i · ŝ_j + r̃_i · δs_j)``; star errors are independent with
-    covariances ``cov_ref (m1, 3, 3)`` (P1) and ``cov_other_p1 (m2, 3, 3)`` (P2 errors expressed
-    in P1). Under ``all`` pairing the pairs sharing a star are correlated; ``C`` has rank at most
-    ``2 (m1 + m2)``.
+
+def pair_noise_factor(meas: PairMeasurements, factor_ref: FloatArray,
+                      factor_other_p1: FloatArray, m_ref: int, m_other: int) -> FloatArray:
+    """Factor ``F`` ``(n, 2 (m1 + m2))`` with pair-noise covariance ``C = F Fᵀ``.
+
+    To first order ``δz_l = −(δr_i · ŝ_j + r̃_i · δs_j)``; the star errors are independent,
+    ``δr_i = L_i ξ_i``, ``δs_j = M_j ζ_j`` with unit normal ``ξ, ζ`` (2 each) and the factors
+    ``factor_ref (m1, 3, 2)`` (P1) and ``factor_other_p1 (m2, 3, 2)`` (P2 errors in P1 axes).
+    Under ``all`` pairing the pairs sharing a star are correlated.
     """
     n = meas.count
-    lr = _sqrt_psd(cov_ref)  # (m1, 3, 3) with L Lᵀ = cov
-    ls = _sqrt_psd(cov_other_p1)
-    f = np.zeros((n, 3 * (m_ref + m_other)))
+    f = np.zeros((n, 2 * (m_ref + m_other)))
     rows = np.arange(n)
-    a = np.einsum("nk,nkl->nl", meas.s_hat, lr[meas.ref_index])      # ŝᵀ L_r
-    b = np.einsum("nk,nkl->nl", meas.r_meas, ls[meas.other_index])   # r̃ᵀ L_s
-    for c in range(3):
-        f[rows, 3 * meas.ref_index + c] = -a[:, c]
-        f[rows, 3 * (m_ref + meas.other_index) + c] = -b[:, c]
+    a = np.einsum("nk,nkl->nl", meas.s_hat, factor_ref[meas.ref_index])       # ŝᵀ L_i
+    b = np.einsum("nk,nkl->nl", meas.r_meas, factor_other_p1[meas.other_index])  # r̃ᵀ M_j
+    for c in range(2):
+        f[rows, 2 * meas.ref_index + c] = -a[:, c]
+        f[rows, 2 * (m_ref + meas.other_index) + c] = -b[:, c]
     return f
-
-
-def _sqrt_psd(cov: FloatArray) -> FloatArray:
-    w, v = np.linalg.eigh(cov)
-    return v * np.sqrt(np.clip(w, 0.0, None))[..., None, :]

@@ -68,6 +68,14 @@ def guaranteed_update(
         ``(θ̂⁺, P⁺, status)`` with status ``updated``, ``no_information`` or ``inconsistent``
         (then θ̂, P are returned unchanged).
     """
+    if criterion == "volume":
+        t, q, status = guaranteed_step(theta.tolist(), p.tolist(), h.tolist(), float(y),
+                                       float(delta))
+        if status != UPDATED:
+            return theta, p, status
+        return np.array(t), np.array(q), status
+    if criterion != "trace":
+        raise ValueError(f"Expected criterion 'volume' or 'trace', got {criterion!r}.")
     ph, sigma2 = _projection(p, h)
     if not sigma2 > 0.0:
         return theta, p, NO_INFORMATION
@@ -75,28 +83,61 @@ def guaranteed_update(
     e = float(y - h @ theta)
     if abs(e) > (delta + sigma) * (1.0 + CONSISTENCY_RTOL):
         return theta, p, INCONSISTENT
-    # Clip the strip [e − δ, e + δ] (in h·(θ − θ̂)) to E's projection [−σ, σ].
-    lo = max(e - delta, -sigma)
-    hi = min(e + delta, sigma)
+    lo, hi = max(e - delta, -sigma), min(e + delta, sigma)   # clip the strip to E's slab
+    e_c, d_c = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    if d_c >= sigma * (1.0 - 1e-12):
+        return theta, p, NO_INFORMATION
+    d_c = max(d_c, 1e-12 * sigma)
+    lam = _min_trace_lambda(p, ph, sigma2, e_c, d_c)
+    if lam <= 0.0:
+        return theta, p, NO_INFORMATION
+    denom = d_c**2 + lam * sigma2
+    b = 1.0 + lam - lam * e_c**2 / denom
+    return (theta + lam * (ph / denom) * e_c,
+            symmetrize(b * (p - lam * np.outer(ph, ph) / denom)), UPDATED)
+
+
+def guaranteed_step(theta: list[float], p: list[list[float]], h: list[float], y: float,
+                    delta: float) -> tuple[list[float], list[list[float]], str]:
+    """Minimal-volume step of :func:`guaranteed_update` on plain floats (the hot loop).
+
+    Same equations, one a line, on Python floats: for 3×3 matrices this is several times faster
+    than numpy's per-call overhead. ``p`` must be symmetric; the result is exactly symmetric.
+    """
+    h0, h1, h2 = h
+    (p00, p01, p02), (_, p11, p12), (_, _, p22) = p
+    ph0 = p00 * h0 + p01 * h1 + p02 * h2                       # P hᵀ
+    ph1 = p01 * h0 + p11 * h1 + p12 * h2
+    ph2 = p02 * h0 + p12 * h1 + p22 * h2
+    sigma2 = h0 * ph0 + h1 * ph1 + h2 * ph2                    # σ² = h P hᵀ
+    if not sigma2 > 0.0:
+        return theta, p, NO_INFORMATION
+    sigma = sigma2 ** 0.5
+    e = y - (h0 * theta[0] + h1 * theta[1] + h2 * theta[2])   # innovation z̃
+    if abs(e) > (delta + sigma) * (1.0 + CONSISTENCY_RTOL):
+        return theta, p, INCONSISTENT
+    lo = e - delta if e - delta > -sigma else -sigma           # clip the strip to E's slab
+    hi = e + delta if e + delta < sigma else sigma
     e_c = 0.5 * (lo + hi)
     d_c = 0.5 * (hi - lo)
     if d_c >= sigma * (1.0 - 1e-12):
         return theta, p, NO_INFORMATION
     d_c = max(d_c, 1e-12 * sigma)
-    if criterion == "volume":
-        lam = _min_volume_lambda(sigma2 / d_c**2, e_c**2 / d_c**2, STATE_DIM)
-    elif criterion == "trace":
-        lam = _min_trace_lambda(p, ph, sigma2, e_c, d_c)
-    else:
-        raise ValueError(f"Expected criterion 'volume' or 'trace', got {criterion!r}.")
+    d2 = d_c * d_c
+    lam = _min_volume_lambda(sigma2 / d2, e_c * e_c / d2, STATE_DIM)
     if lam <= 0.0:
         return theta, p, NO_INFORMATION
-    denom = d_c**2 + lam * sigma2
-    k = ph / denom
-    b = 1.0 + lam - lam * e_c**2 / denom
-    theta_new = theta + lam * k * e_c
-    p_new = symmetrize(b * (p - lam * np.outer(ph, ph) / denom))
-    return theta_new, p_new, UPDATED
+    denom = d2 + lam * sigma2
+    b = 1.0 + lam - lam * e_c * e_c / denom                    # scale of the family member
+    g = lam * e_c / denom                                      # θ̂⁺ = θ̂ + λ P hᵀ z̃ / (δ² + λσ²)
+    c = lam / denom                                            # P⁺ = b (P − λ P hᵀ h P / (δ² + λσ²))
+    q01 = b * (p01 - c * ph0 * ph1)
+    q02 = b * (p02 - c * ph0 * ph2)
+    q12 = b * (p12 - c * ph1 * ph2)
+    return ([theta[0] + g * ph0, theta[1] + g * ph1, theta[2] + g * ph2],
+            [[b * (p00 - c * ph0 * ph0), q01, q02],
+             [q01, b * (p11 - c * ph1 * ph1), q12],
+             [q02, q12, b * (p22 - c * ph2 * ph2)]], UPDATED)
 
 
 def _min_volume_lambda(g: float, e2: float, n: int) -> float:
@@ -113,8 +154,8 @@ def _min_volume_lambda(g: float, e2: float, n: int) -> float:
         return 0.0
     disc = b * b - 4.0 * a * c
     # c < 0 and a > 0: disc > b², the root is positive; use the cancellation-free form.
-    sq = np.sqrt(disc)
-    return float((-2.0 * c) / (b + sq)) if b > 0 else float((-b + sq) / (2.0 * a))
+    sq = disc ** 0.5
+    return (-2.0 * c) / (b + sq) if b > 0 else (-b + sq) / (2.0 * a)
 
 
 def _min_trace_lambda(p: FloatArray, ph: FloatArray, sigma2: float, e: float, d: float) -> float:

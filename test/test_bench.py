@@ -1,0 +1,22 @@
+"""The benchmark runs, writes the documented JSON rows and the figure."""
+
+import json
+
+from startracker_align import bench
+
+
+def test_bench_subset_writes_rows_and_figure(tmp_path):
+    out = tmp_path / "b"
+    rc = bench.main(["--scenarios", "paper", "--estimators", "guaranteed", "gls", "naive",
+                     "--seeds", "1", "--exposures", "12", "--out", str(out)])
+    assert rc == 0
+    rows = json.loads((out / "bench.json").read_text())
+    keys = {"scenario", "pairing", "estimator", "seed", "final_error_arcsec",
+            "exposures_to_2arcsec", "containment_fraction", "largest_semi_axis_arcsec",
+            "crlb_arcsec", "floor_arcsec"}
+    assert rows and all(keys <= set(r) for r in rows)
+    g = [r for r in rows if r["estimator"] == "guaranteed" and r["pairing"] == "all"][0]
+    assert g["containment_fraction"] == 1.0
+    assert [r for r in rows if r["estimator"] == "gls"][0]["containment_fraction"] is None
+    assert 0.5 < g["floor_arcsec"] < 2.0  # the paper's biases: about 1″
+    assert (out / "convergence.png").stat().st_size > 10_000

@@ -1,0 +1,175 @@
+"""Declaring and reading ROS 2 parameters from the core's parameter tables (internal).
+
+The core describes its parameters once (:class:`startracker_align.core.config.ParameterSpec`:
+name, Python kind, default, description, numeric range, choices); the nodes declare their ROS
+parameters from those tables and read them back as plain Python values for the core's
+validators (``AlignmentConfig.from_params``, ``TrackerSpec.from_params``).
+
+Typing. Strings, integers and string lists are statically typed (``ros2 param set`` of another
+type is refused by rclpy). Floating-point parameters and float lists are declared with
+``dynamic_typing=True`` so that integer literals are accepted where a number is meant
+(``-p rate_hz:=20``, ``initial_bound_arcmin: 30`` or ``[0, 0, 0, 1]`` in a YAML file); their
+values are converted to ``float`` here and checked by the core's validator, which refuses
+anything that is not a number. The descriptor still carries the ``floating_point_range``
+(enforced by rclpy for double values, shown by ``ros2 param describe``), except for a parameter
+whose default is NaN (rclpy's range check would refuse the default itself).
+"""
+
+from __future__ import annotations
+
+import array
+from collections.abc import Iterable, Mapping, Sequence
+import math
+from typing import Any
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from startracker_align.core.config import ParameterSpec
+
+#: Integer ranges must fit rcl_interfaces' int64.
+_INT64_MAX = 2**63 - 1
+
+
+def is_float_kind(spec: ParameterSpec) -> bool:
+    """Float parameters and float lists (list specs whose default holds no string)."""
+    if spec.kind is float:
+        return True
+    if spec.kind is list:
+        return not any(isinstance(v, str) for v in (spec.default or []))
+    return False
+
+
+def _static_type(spec: ParameterSpec) -> Parameter.Type:
+    if spec.kind is str:
+        return Parameter.Type.STRING
+    if spec.kind is int:
+        return Parameter.Type.INTEGER
+    if spec.kind is bool:
+        return Parameter.Type.BOOL
+    if spec.kind is list:
+        return Parameter.Type.STRING_ARRAY
+    raise TypeError(f'parameter {spec.name!r}: no static ROS type for kind {spec.kind!r}')
+
+
+def parameter_descriptor(spec: ParameterSpec, read_only: bool = False,
+                         extra_constraints: str = '') -> ParameterDescriptor:
+    """``ParameterDescriptor`` for ``spec``: description, range, choices, read-only flag."""
+    constraints = []
+    descriptor = ParameterDescriptor(description=spec.description, read_only=read_only)
+    if spec.choices is not None:
+        constraints.append('one of: ' + ', '.join(spec.choices))
+    if spec.low is not None or spec.high is not None:
+        low = -math.inf if spec.low is None else spec.low
+        high = math.inf if spec.high is None else spec.high
+        constraints.append(f'range [{low:g}, {high:g}]')
+        if spec.kind is float and not _is_nan(spec.default):
+            descriptor.floating_point_range = [
+                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+        elif spec.kind is int:
+            descriptor.integer_range = [IntegerRange(
+                from_value=int(max(low, -_INT64_MAX)), to_value=int(min(high, _INT64_MAX)),
+                step=1)]
+    if extra_constraints:
+        constraints.append(extra_constraints)
+    descriptor.additional_constraints = '; '.join(constraints)
+    if is_float_kind(spec):
+        descriptor.dynamic_typing = True
+    return descriptor
+
+
+def _is_nan(value: Any) -> bool:
+    return isinstance(value, float) and math.isnan(value)
+
+
+def declare_spec(node: Node, name: str, spec: ParameterSpec, read_only: bool = False,
+                 extra_constraints: str = '') -> None:
+    """Declare parameter ``name`` (``spec.name`` or ``<tracker>.<spec.name>``) on ``node``.
+
+    An empty-list default of a float list is declared unset (dynamic typing; ``None`` when
+    read), since an empty ROS array has no element type.
+
+    Raises:
+        rclpy.exceptions.InvalidParameterValueException: an override outside the range.
+        rclpy.exceptions.InvalidParameterTypeException: an override of another static type.
+    """
+    descriptor = parameter_descriptor(spec, read_only, extra_constraints)
+    if descriptor.dynamic_typing:
+        default = spec.default
+        if isinstance(default, (list, tuple)):
+            default = [float(v) for v in default] if default else None
+        node.declare_parameter(name, default, descriptor)
+    elif spec.kind is list and not spec.default:
+        node.declare_parameter(name, _static_type(spec), descriptor)
+    else:
+        node.declare_parameter(name, spec.default, descriptor)
+
+
+def declare_specs(node: Node, specs: Iterable[ParameterSpec], prefix: str = '',
+                  read_only: Iterable[str] = ()) -> list[str]:
+    """Declare every spec as ``<prefix>.<name>`` (or ``<name>``); returns the names declared."""
+    ro = set(read_only)
+    names = []
+    for spec in specs:
+        name = f'{prefix}.{spec.name}' if prefix else spec.name
+        declare_spec(node, name, spec, read_only=spec.name in ro)
+        names.append(name)
+    return names
+
+
+def python_value(value: Any, float_kind: bool) -> Any:
+    """A parameter value as the core's validators take it.
+
+    ``array.array`` and tuples become lists; for float kinds, integers (not bools) become
+    floats, element-wise for lists. Anything else is passed through for the validator to judge.
+    """
+    if isinstance(value, (array.array, tuple)):
+        value = list(value)
+    if not float_kind:
+        return value
+    if type(value) is int:
+        return float(value)
+    if isinstance(value, list):
+        return [float(v) if type(v) is int else v for v in value]
+    return value
+
+
+def read_parameter(node: Node, name: str, float_kind: bool) -> Any:
+    """Current value of declared parameter ``name`` (``None`` when unset)."""
+    try:
+        value = node.get_parameter(name).value
+    except ParameterUninitializedException:
+        return None
+    return python_value(value, float_kind)
+
+
+def merged_values(current: Mapping[str, Any], changes: Sequence[Parameter],
+                  float_kinds: Mapping[str, bool]) -> tuple[dict[str, Any], list[str]]:
+    """``current`` with the ``changes`` that concern its keys applied.
+
+    Returns ``(merged, unset)``: the merged dict (``None`` values dropped) and the names the
+    changes try to unset (``Parameter.Type.NOT_SET``), which a caller refuses.
+    """
+    merged = dict(current)
+    unset = []
+    for p in changes:
+        if p.name not in float_kinds:
+            continue
+        if p.type_ == Parameter.Type.NOT_SET:
+            unset.append(p.name)
+            continue
+        merged[p.name] = python_value(p.value, float_kinds[p.name])
+    return {k: v for k, v in merged.items() if v is not None}, unset
+
+
+__all__ = [
+    'declare_spec',
+    'declare_specs',
+    'is_float_kind',
+    'merged_values',
+    'parameter_descriptor',
+    'python_value',
+    'read_parameter',
+]

@@ -1,0 +1,592 @@
+"""``alignment_node``: live misalignment estimation between a reference tracker and N others.
+
+Usage::
+
+    ros2 run startracker_align alignment_node --ros-args \\
+        --params-file config/alignment.yaml [-p state_file:=/var/lib/st_align/state.json]
+
+A thin shell around :class:`~startracker_align.core.engine.AlignmentEngine` (the same code path
+as the offline ``startracker-align process``): every message is converted and validated by
+:mod:`startracker_align.msg_adapters`, handed to the engine with the node-clock receive time,
+and whatever the engine returns is published. No estimation happens here.
+
+Inputs, per tracker ``<name>`` of ``reference_tracker`` and ``trackers``: ``/<name>/attitude``
+(``QuaternionStamped``, frame ``icrf``) and ``/<name>/stars`` (``PointCloud2``, frame
+``<name>``, at most ``max_stars_per_frame`` points). QoS :data:`INPUT_QOS`: the policies of
+``qos_profile_sensor_data`` (best effort, volatile) with depth 50 -- five seconds of exposures
+at 10 Hz, so a burst or a short stall of this node loses nothing -- overridable per topic with
+the ``qos_overrides./<name>/<topic>.subscription.{reliability,history,depth}`` parameters
+(``QoSOverridingOptions.with_default_policies()``). A message the adapters refuse is counted in
+the engine's drop counters under a short reason (:func:`rejection_reason`) and logged (WARN,
+throttled); it leaves the estimate unchanged.
+
+Outputs (docs/interfaces.md), per aligned tracker, QoS :data:`OUTPUT_QOS` (RELIABLE, depth 10):
+``/alignment/<name>/relative_attitude`` and ``/alignment/<name>/misalignment``
+(``QuaternionStamped``, frame ``<ref>``), ``/alignment/<name>/ellipsoid`` (``Float64MultiArray``,
+P 3 x 3 row-major, rad²). The three outputs of one update are published together, all stamped
+with the stamp of the exposure used; an update whose outputs are not finite (or that the
+adapters refuse) is not published at all and is counted (``non_finite_output`` /
+``invalid_output``). ``/diagnostics`` (``DiagnosticArray``, every ``diagnostics_period_s``): one
+status per pair, named ``<ref>-<name>``, see :meth:`AlignmentNode.pair_status`.
+
+Parameters: the core's tables (:data:`~startracker_align.core.config.GLOBAL_PARAMETERS`, and
+:data:`~startracker_align.core.config.TRACKER_PARAMETERS` as ``<name>.<param>`` for the reference
+and every aligned tracker, declared once ``trackers`` is read), plus the node's own
+:data:`NODE_PARAMETERS`:
+
+| parameter | unit | default | range | meaning |
+|---|---|---|---|---|
+| ``state_save_period_s`` | s | 1.0 | [0, 3600] | minimum time between two saves of ``state_file`` after updates (0 = after every update) |
+| ``diagnostics_period_s`` | s | 1.0 | [0.05, 60] | period of ``/diagnostics`` (read-only) |
+
+``reference_tracker``, ``trackers``, ``state_file``, ``<name>.nominal_relative_attitude`` and
+``diagnostics_period_s`` are read-only. Every other parameter may be set at run time: the merged
+parameter set is validated by ``AlignmentConfig.from_params`` before it is accepted (a refusal
+carries that reason), and an accepted change rebuilds the engine, carrying the estimate over
+when the state still fits the new configuration (``AlignmentEngine.load_state_dict``) and
+otherwise restarting from q_nom with a WARN saying why.
+
+Services (``std_srvs/srv/Trigger``): ``~/reset`` -- every pair back to q_nom and the initial
+ball (and the state file rewritten); ``~/save`` -- write the state file now (fails with a message
+when ``state_file`` is empty or the write fails).
+
+Persistence (``state_file`` non-empty): the state is loaded at start-up (a missing file means a
+first start; a corrupt or mismatched one is ignored with a WARN and reported in the
+diagnostics, and estimation starts from q_nom), saved atomically after updates at most every
+``state_save_period_s``, and saved on shutdown (SIGINT).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+import os
+import sys
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import QuaternionStamped
+import numpy as np
+import rclpy
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from rcl_interfaces.msg import SetParametersResult
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from startracker_align.core.config import (GLOBAL_PARAMETERS, TRACKER_PARAMETERS,
+                                           AlignmentConfig, ParameterSpec)
+from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateError,
+                                           load_state_file, save_state_file)
+from startracker_align.core.rotations import ARCSEC_PER_RAD
+from startracker_align.msg_adapters import (AdapterError, make_diagnostic_array,
+                                            numpy_to_diagnostic_status, numpy_to_ellipsoid,
+                                            numpy_to_quaternion_stamped, pointcloud2_to_stars,
+                                            quaternion_stamped_to_numpy, star_cloud_stamp_ns)
+from startracker_align.msg_adapters.diagnostics import OK, WARN
+from startracker_align.nodes._ros_params import (declare_spec, is_float_kind, merged_values,
+                                                 python_value, read_parameter)
+
+NODE_NAME = 'alignment_node'
+READY_MESSAGE = 'alignment_node ready'
+
+#: Subscription QoS of the tracker topics (see the module docstring).
+INPUT_QOS = QoSProfile(
+    reliability=qos_profile_sensor_data.reliability,
+    durability=qos_profile_sensor_data.durability,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=50,
+)
+
+#: Publisher QoS of the estimates: reliable, the last 10 kept for slow readers.
+OUTPUT_QOS = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+)
+
+#: The node's own parameters (not part of AlignmentConfig: the offline tools have no use).
+NODE_PARAMETERS: tuple[ParameterSpec, ...] = (
+    ParameterSpec('state_save_period_s', float, 1.0,
+                  'minimum time between two saves of state_file after updates, s '
+                  '(0 = after every update)', 0.0, 3600.0),
+    ParameterSpec('diagnostics_period_s', float, 1.0, 'period of /diagnostics, s', 0.05, 60.0),
+)
+READ_ONLY_GLOBAL = frozenset({'reference_tracker', 'trackers', 'state_file'})
+READ_ONLY_TRACKER = frozenset({'nominal_relative_attitude'})
+READ_ONLY_NODE = frozenset({'diagnostics_period_s'})
+
+#: Engine counter keys that are information, not dropped data (they do not raise a WARN).
+NOT_DROPS = frozenset({'pairs_rejected', 'ellipsoid_inflations'})
+
+#: Minimum time between two repeated WARN/ERROR lines of one kind from a callback, s.
+LOG_THROTTLE_S = 5.0
+
+
+def rejection_reason(error: AdapterError, kind: str) -> str:
+    """Short counter reason for a message refused by the adapters.
+
+    Args:
+        error: what the adapter raised (its ``field`` and ``problem``).
+        kind: ``'attitude'`` or ``'stars'``.
+
+    Returns:
+        ``wrong_frame_id``, ``bad_stamp``, ``too_many_stars``, ``non_finite_value``,
+        ``non_unit_vector`` (stars) / ``non_unit_quaternion`` (attitude),
+        ``duplicate_star_id``, else ``bad_cloud_layout`` (stars) / ``bad_attitude``.
+    """
+    fld, problem = error.field, error.problem
+    if fld == 'header.frame_id':
+        return 'wrong_frame_id'
+    if fld.startswith('header'):
+        return 'bad_stamp'
+    if 'max_points' in problem:
+        return 'too_many_stars'
+    if 'finite' in problem:
+        return 'non_finite_value'
+    if 'not a unit' in problem or 'not unit' in problem:
+        return 'non_unit_vector' if kind == 'stars' else 'non_unit_quaternion'
+    if fld == 'star_id' and 'more than once' in problem:
+        return 'duplicate_star_id'
+    return 'bad_cloud_layout' if kind == 'stars' else 'bad_attitude'
+
+
+def _check_node_parameter(spec: ParameterSpec, value: Any) -> float:
+    """A node parameter's value as float, else ``ValueError`` (they are all floats)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+            not np.isfinite(value):
+        raise ValueError(f'{spec.name}: expected a finite number, got {value!r}')
+    v = float(value)
+    if not spec.low <= v <= spec.high:
+        raise ValueError(f'{spec.name}: expected a value in [{spec.low:g}, {spec.high:g}], '
+                         f'got {v!r}')
+    return v
+
+
+@dataclass
+class _PairStatus:
+    """Shell-side bookkeeping of one pair, for publishing and diagnostics."""
+
+    last_update: PairUpdate | None = None
+    last_published_stamp_ns: int | None = None
+    published: int = 0
+    inconsistent_since_report: int = 0
+    drops_reported: int = 0
+
+
+@dataclass
+class _StateStatus:
+    """What happened to the state file (reported in the diagnostics)."""
+
+    summary: str = 'off'
+    warn_pending: bool = False
+    dirty: bool = False
+    last_save_ns: int | None = None
+    saves: int = 0
+    failures: list[str] = field(default_factory=list)
+
+
+class AlignmentNode(Node):
+    """Subscribes to the trackers, feeds the engine, publishes estimates and diagnostics."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        self._float_kind: dict[str, bool] = {}
+        self._declare_parameters()
+        self.cfg = AlignmentConfig.from_params(self.core_parameters())
+        self.engine = AlignmentEngine(self.cfg)
+        self._pairs = {name: _PairStatus() for name in self.cfg.trackers}
+        self._state = _StateStatus()
+        self._load_state()
+
+        ref = self.cfg.reference_tracker
+        self._outputs: dict[str, tuple[Any, Any, Any]] = {}
+        for name in self.cfg.trackers:
+            self._outputs[name] = (
+                self.create_publisher(QuaternionStamped, f'/alignment/{name}/relative_attitude',
+                                      OUTPUT_QOS),
+                self.create_publisher(QuaternionStamped, f'/alignment/{name}/misalignment',
+                                      OUTPUT_QOS),
+                self.create_publisher(Float64MultiArray, f'/alignment/{name}/ellipsoid',
+                                      OUTPUT_QOS),
+            )
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        overrides = QoSOverridingOptions.with_default_policies()
+        for name in self.cfg.all_trackers:
+            self.create_subscription(QuaternionStamped, f'/{name}/attitude',
+                                     partial(self._on_attitude, name), INPUT_QOS,
+                                     qos_overriding_options=overrides)
+            self.create_subscription(PointCloud2, f'/{name}/stars', partial(self._on_stars, name),
+                                     INPUT_QOS, qos_overriding_options=overrides)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_service(Trigger, '~/save', self._on_save)
+        period_s = float(self.get_parameter('diagnostics_period_s').value)
+        self.create_timer(period_s, self._on_diagnostics_timer)
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.get_logger().info(
+            f'aligning {list(self.cfg.trackers)} to {ref} with estimator {self.cfg.estimator}, '
+            f'pairing {self.cfg.pairing}; state: {self._state.summary}')
+        self.get_logger().info(READY_MESSAGE)
+
+    # -- parameters ------------------------------------------------------------------------
+    def _declare_parameters(self) -> None:
+        for spec in GLOBAL_PARAMETERS:
+            declare_spec(self, spec.name, spec, read_only=spec.name in READ_ONLY_GLOBAL)
+            self._float_kind[spec.name] = is_float_kind(spec)
+        for spec in NODE_PARAMETERS:
+            declare_spec(self, spec.name, spec, read_only=spec.name in READ_ONLY_NODE)
+            _check_node_parameter(spec, python_value(self.get_parameter(spec.name).value, True))
+        ref = self.get_parameter('reference_tracker').value
+        trackers = list(self.get_parameter('trackers').value)
+        # names first: they become parameter prefixes and topic namespaces
+        AlignmentConfig.from_params({'reference_tracker': ref, 'trackers': trackers})
+        for name in (ref, *trackers):
+            for spec in TRACKER_PARAMETERS:
+                if name == ref and spec.name == 'nominal_relative_attitude':
+                    continue  # q_nom belongs to the aligned tracker, never to the reference
+                key = f'{name}.{spec.name}'
+                declare_spec(self, key, spec, read_only=spec.name in READ_ONLY_TRACKER)
+                self._float_kind[key] = is_float_kind(spec)
+
+    def core_parameters(self) -> dict[str, Any]:
+        """The current values of the AlignmentConfig parameters (unset ones left out)."""
+        values = {name: read_parameter(self, name, fk) for name, fk in self._float_kind.items()}
+        return {k: v for k, v in values.items() if v is not None}
+
+    def _validate_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """On-set callback: refuse a change that makes the merged configuration invalid."""
+        node_specs = {s.name: s for s in NODE_PARAMETERS}
+        try:
+            for p in params:
+                if p.name in node_specs:
+                    _check_node_parameter(node_specs[p.name], python_value(p.value, True))
+            merged, unset = merged_values(self.core_parameters(), params, self._float_kind)
+            if unset:
+                raise ValueError(f'{unset}: a parameter of {NODE_NAME} cannot be unset')
+            AlignmentConfig.from_params(merged)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params: list[Parameter]) -> None:
+        """Post-set callback: rebuild the engine for a changed AlignmentConfig parameter."""
+        if not any(p.name in self._float_kind for p in params):
+            return
+        cfg = AlignmentConfig.from_params(self.core_parameters())
+        old = self.engine
+        engine = AlignmentEngine(cfg)
+        changed = ', '.join(p.name for p in params if p.name in self._float_kind)
+        try:
+            engine.load_state_dict(old.state_dict())
+        except StateError as exc:
+            self.get_logger().warning(f'parameters changed ({changed}): the estimate no longer '
+                                      f'fits ({exc}); every pair restarts from q_nom')
+            for status in self._pairs.values():
+                status.last_update = None
+        else:
+            self.get_logger().info(f'parameters changed ({changed}): estimate carried over')
+        for tracker, per in old.counters.items():
+            for reason, count in per.items():
+                engine.counters[tracker][reason] = count
+        self.cfg, self.engine = cfg, engine
+        self._state.dirty = True
+
+    # -- inputs ----------------------------------------------------------------------------
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _refuse(self, tracker: str, kind: str, error: AdapterError) -> None:
+        reason = rejection_reason(error, kind)
+        self.engine.reject(tracker, reason)
+        self.get_logger().warning(f'/{tracker}/{kind} message dropped ({reason}): {error}',
+                                  throttle_duration_sec=LOG_THROTTLE_S)
+
+    def _on_attitude(self, tracker: str, msg: QuaternionStamped) -> None:
+        receive_ns = self._now_ns()
+        try:
+            stamp_ns, q_xyzw = quaternion_stamped_to_numpy(msg, expected_frame_id='icrf')
+        except AdapterError as exc:
+            self._refuse(tracker, 'attitude', exc)
+            return
+        self._handle(self.engine.add_attitude(tracker, stamp_ns, q_xyzw, receive_ns))
+
+    def _on_stars(self, tracker: str, msg: PointCloud2) -> None:
+        receive_ns = self._now_ns()
+        try:
+            stars = pointcloud2_to_stars(msg, expected_frame_id=tracker,
+                                         max_points=self.cfg.max_stars_per_frame)
+            stamp_ns = star_cloud_stamp_ns(msg)
+        except AdapterError as exc:
+            self._refuse(tracker, 'stars', exc)
+            return
+        self._handle(self.engine.add_stars(tracker, stamp_ns, stars, receive_ns))
+
+    # -- outputs ---------------------------------------------------------------------------
+    def _handle(self, updates: list[PairUpdate]) -> None:
+        for update in updates:
+            status = self._pairs[update.tracker]
+            status.last_update = update
+            if not update.consistent:
+                status.inconsistent_since_report += 1
+            self._publish_update(update)
+            self._state.dirty = True
+        if updates:
+            self._save_if_due(self._now_ns())
+
+    def _publish_update(self, update: PairUpdate) -> bool:
+        """Publish the three outputs of ``update`` together; ``False`` if refused or limited."""
+        name, ref = update.tracker, update.reference
+        status = self._pairs[name]
+        arrays = (update.relative_attitude_xyzw, update.misalignment_xyzw,
+                  update.misalignment_rotvec_rad, update.ellipsoid_rad2)
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            self.engine.reject(name, 'non_finite_output')
+            self.get_logger().error(f'{ref}-{name}: non-finite estimate at stamp '
+                                    f'{update.stamp_ns} not published',
+                                    throttle_duration_sec=LOG_THROTTLE_S)
+            return False
+        try:
+            msgs = (numpy_to_quaternion_stamped(update.stamp_ns, update.relative_attitude_xyzw,
+                                                ref),
+                    numpy_to_quaternion_stamped(update.stamp_ns, update.misalignment_xyzw, ref),
+                    numpy_to_ellipsoid(update.ellipsoid_rad2))
+        except AdapterError as exc:
+            self.engine.reject(name, 'invalid_output')
+            self.get_logger().error(f'{ref}-{name}: estimate at stamp {update.stamp_ns} not '
+                                    f'published: {exc}', throttle_duration_sec=LOG_THROTTLE_S)
+            return False
+        limit_hz = self.cfg.publish_rate_limit_hz
+        if limit_hz > 0.0 and status.last_published_stamp_ns is not None and \
+                update.stamp_ns - status.last_published_stamp_ns < 1e9 / limit_hz:
+            return False
+        for pub, msg in zip(self._outputs[name], msgs):
+            pub.publish(msg)
+        status.last_published_stamp_ns = update.stamp_ns
+        status.published += 1
+        return True
+
+    # -- diagnostics -----------------------------------------------------------------------
+    def _drops(self, tracker: str) -> dict[str, int]:
+        per = self.engine.counters.get(tracker, {})
+        return {k: int(v) for k, v in sorted(per.items()) if k not in NOT_DROPS and v}
+
+    def pair_status(self, name: str) -> DiagnosticStatus:
+        """Diagnostic status of pair ``<ref>-<name>``; resets the since-last-report counts.
+
+        Level WARN when data were dropped (either tracker's messages or exposures, stars
+        screened out) since the previous report, when an update found the ellipsoid
+        inconsistent (and inflated it) since then, or on the first report after a state file
+        was refused; OK otherwise. Values: ``frames``, totals ``pairs_used``,
+        ``pairs_rejected``, ``stars_rejected``, ``inflations``, ``semi_axes_arcsec`` (ascending),
+        ``largest_semi_axis_arcsec``, ``misalignment_rotvec_arcsec`` (θ̂), ``consistent`` (of
+        the last update), ``guaranteed``, ``last_stamp_ns``, ``published``, ``drops_total``,
+        ``drops_since_last_report``, ``drops.<reason>`` (this tracker),
+        ``reference_drops.<reason>`` (the reference tracker, shared by all pairs), ``state``.
+        """
+        ref = self.cfg.reference_tracker
+        aligner = self.engine.pairs[name]
+        status = self._pairs[name]
+        current = aligner.output(aligner.last_stamp_ns or 0)
+        drops, ref_drops = self._drops(name), self._drops(ref)
+        total = sum(drops.values()) + sum(ref_drops.values())
+        new_drops = total - status.drops_reported
+        status.drops_reported = total
+        inconsistent = status.inconsistent_since_report
+        status.inconsistent_since_report = 0
+        problems = []
+        if new_drops > 0:
+            problems.append(f'{new_drops} dropped since the last report')
+        if inconsistent:
+            problems.append(f'ellipsoid inconsistent in {inconsistent} update(s), inflated')
+        if self._state.warn_pending:
+            problems.append(f'state file {self._state.summary}')
+        if problems:
+            level, message = WARN, '; '.join(problems)
+        elif aligner.frames == 0:
+            level, message = OK, 'waiting for matched exposures'
+        else:
+            level, message = OK, 'ok'
+        last = status.last_update
+        values: dict[str, object] = {
+            'reference': ref,
+            'estimator': self.cfg.estimator,
+            'frames': aligner.frames,
+            'pairs_used': aligner.total_pairs_used,
+            'pairs_rejected': aligner.total_pairs_rejected,
+            'stars_rejected': aligner.total_stars_rejected,
+            'inflations': aligner.total_inflations,
+            'semi_axes_arcsec': [float(x) for x in current.semi_axes_arcsec],
+            'largest_semi_axis_arcsec': float(np.max(current.semi_axes_arcsec)),
+            'misalignment_rotvec_arcsec': [float(x) for x in
+                                           current.misalignment_rotvec_rad * ARCSEC_PER_RAD],
+            'consistent': True if last is None else bool(last.consistent),
+            'guaranteed': bool(current.guaranteed),
+            'last_stamp_ns': int(aligner.last_stamp_ns or 0),
+            'published': status.published,
+            'drops_total': total,
+            'drops_since_last_report': max(new_drops, 0),
+        }
+        values.update({f'drops.{k}': v for k, v in drops.items()})
+        values.update({f'reference_drops.{k}': v for k, v in ref_drops.items()})
+        values['state'] = self._state.summary
+        pair = f'{ref}-{name}'
+        return numpy_to_diagnostic_status(pair, level, message, pair, values)
+
+    def _on_diagnostics_timer(self) -> None:
+        now_ns = self._now_ns()
+        self._save_if_due(now_ns)
+        statuses = [self.pair_status(name) for name in self.cfg.trackers]
+        self._state.warn_pending = False
+        self._diagnostics_pub.publish(make_diagnostic_array(now_ns, statuses))
+
+    # -- persistence -----------------------------------------------------------------------
+    def _load_state(self) -> None:
+        path = self.cfg.state_file
+        if not path:
+            self._state.summary = 'off'
+            return
+        if not os.path.exists(path):
+            self._state.summary = f'new ({path} does not exist yet)'
+            self.get_logger().info(f'no state file {path} yet: starting from q_nom')
+            return
+        try:
+            self.engine.load_state_dict(load_state_file(path))
+        except Exception as exc:  # noqa: BLE001 - a bad file must never stop the node
+            why = str(exc) if isinstance(exc, StateError) else f'{type(exc).__name__}: {exc}'
+            self._state.summary = f'ignored ({why})'
+            self._state.warn_pending = True
+            self.get_logger().warning(f'state file {path} ignored, starting from q_nom: {why}')
+            return
+        self._state.summary = f'loaded from {path}'
+        for update in self.engine.outputs():
+            self._pairs[update.tracker].last_update = update
+            self.get_logger().info(
+                f'state loaded: {update.reference}-{update.tracker} after {update.frames} '
+                f'frames, theta = {update.misalignment_rotvec_rad * ARCSEC_PER_RAD} arcsec, '
+                f'largest semi-axis {float(np.max(update.semi_axes_arcsec)):.3f} arcsec')
+
+    def save_state(self) -> str:
+        """Write the state file now (atomically); returns its path.
+
+        Raises:
+            ValueError: ``state_file`` is empty.
+            OSError: the file cannot be written.
+        """
+        path = self.cfg.state_file
+        if not path:
+            raise ValueError('state_file is empty: persistence is off')
+        save_state_file(path, self.engine.state_dict())
+        self._state.dirty = False
+        self._state.last_save_ns = self._now_ns()
+        self._state.saves += 1
+        if not self._state.summary.startswith('saved'):
+            self._state.summary = f'saved to {path}'
+        return path
+
+    def _save_if_due(self, now_ns: int) -> None:
+        if not (self.cfg.state_file and self._state.dirty):
+            return
+        period_ns = float(self.get_parameter('state_save_period_s').value) * 1e9
+        last = self._state.last_save_ns
+        if last is not None and now_ns - last < period_ns:
+            return
+        try:
+            self.save_state()
+        except (OSError, ValueError, TypeError) as exc:
+            self._state.summary = f'save failed ({exc})'
+            self._state.last_save_ns = now_ns  # retry after a period, not on every update
+            self.get_logger().error(f'cannot save the state: {exc}',
+                                    throttle_duration_sec=LOG_THROTTLE_S)
+
+    def save_state_on_shutdown(self) -> tuple[bool, str]:
+        """Save unsaved updates (shutdown path): ``(ok, what happened)``, for the caller to log
+        once the node is destroyed (its logger's /rosout publisher is gone after SIGINT)."""
+        if not (self.cfg.state_file and self._state.dirty):
+            return True, ''
+        try:
+            path = self.save_state()
+        except (OSError, ValueError, TypeError) as exc:
+            return False, f'state NOT saved on shutdown: {exc}'
+        return True, f'state saved to {path}'
+
+    # -- services --------------------------------------------------------------------------
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
+                  ) -> Trigger.Response:
+        self.engine.reset()
+        for status in self._pairs.values():
+            status.last_update = None
+            status.last_published_stamp_ns = None
+        pairs = ', '.join(f'{self.cfg.reference_tracker}-{n}' for n in self.cfg.trackers)
+        response.success = True
+        response.message = (f'reset {pairs}: back to q_nom and the initial ball of '
+                            f'{self.cfg.initial_bound_arcmin:g} arcmin')
+        if self.cfg.state_file:
+            self._state.dirty = True
+            try:
+                self.save_state()
+                response.message += f'; {self.cfg.state_file} rewritten'
+            except (OSError, ValueError, TypeError) as exc:
+                response.message += f'; state file NOT rewritten: {exc}'
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_save(self, request: Trigger.Request, response: Trigger.Response
+                 ) -> Trigger.Response:
+        if not self.cfg.state_file:
+            response.success = False
+            response.message = 'state_file is empty: nothing to save to (set state_file)'
+            return response
+        try:
+            path = self.save_state()
+        except (OSError, ValueError, TypeError) as exc:
+            response.success = False
+            response.message = f'cannot save the state to {self.cfg.state_file}: {exc}'
+            self.get_logger().error(response.message)
+            return response
+        response.success = True
+        frames = {n: p.frames for n, p in self.engine.pairs.items()}
+        response.message = f'state saved to {path} (frames per tracker: {frames})'
+        return response
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point (demo shape): init, spin until SIGINT, save the state, destroy, shut down.
+
+    Returns 0 on a normal shutdown, 1 when the parameters are invalid or the final save failed
+    (reason logged).
+    """
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = AlignmentNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, ParameterException) as exc:
+        get_logger(NODE_NAME).fatal(f'invalid parameters: {exc}')
+        code = 1
+    finally:
+        if node is not None:
+            saved, what = node.save_state_on_shutdown()
+            node.destroy_node()
+            if not saved:
+                get_logger(NODE_NAME).error(what)
+                code = 1
+            elif what:
+                get_logger(NODE_NAME).info(what)
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

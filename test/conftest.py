@@ -8,8 +8,9 @@
   out in turn from a random start, so no two of the first 132 such tests share one).
 * ``ROS_PYTHON_CHECK_FIELDS=1``: rclpy message classes check every field's type on assignment
   (off by default in Jazzy), so a wrongly typed message fails where it is built, not at publish.
-* Hypothesis keeps no example database in the work tree and has no deadline (the machine is
-  shared; timing is never asserted); under ``CI`` it is derandomized so a CI run is repeatable.
+* Hypothesis keeps no example database, and its other caches live in the system temp
+  directory, not in the work tree; it has no deadline (the machine is shared; timing is never
+  asserted); under ``CI`` it is derandomized so a CI run is repeatable.
 """
 
 from __future__ import annotations
@@ -19,8 +20,10 @@ import os
 from pathlib import Path
 import random
 import sys
+import tempfile
 
 from hypothesis import settings
+from hypothesis.configuration import set_hypothesis_home_dir
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -46,6 +49,9 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 100)))
 # Read by the generated message modules at import time: set before any test imports them.
 os.environ.setdefault('ROS_PYTHON_CHECK_FIELDS', '1')
 
+_hypothesis_home = Path(tempfile.gettempdir()) / f'startracker_align-hypothesis-{os.getuid()}'
+os.environ.setdefault('HYPOTHESIS_STORAGE_DIRECTORY', str(_hypothesis_home))
+set_hypothesis_home_dir(os.environ['HYPOTHESIS_STORAGE_DIRECTORY'])
 settings.register_profile(
     'startracker_align',
     database=None,

@@ -40,7 +40,7 @@ $(VENV_STAMP): $(VENV_INPUTS)
 	  echo "creating $(VENV) with $$($(PYTHON) -c 'import sys; print(sys.executable, sys.version.split()[0])')"; \
 	  "$(PYTHON)" -m venv "$(VENV)"; \
 	fi; \
-	"$(VENV_PY)" -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "error: $(VENV) is Python %d.%d, need 3.11; remove $(VENV) and set PYTHON=" % sys.version_info[:2])'; \
+	"$(VENV_PY)" -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "error: $(VENV) is Python %d.%d, need 3.11: remove $(VENV) and run make with PYTHON=<a CPython 3.11>" % sys.version_info[:2])'; \
 	$(PIP) install --quiet -c constraints.txt setuptools wheel; \
 	$(PIP) install --quiet -c constraints.txt -r requirements-dev.txt; \
 	$(PIP) install --quiet -c constraints.txt --no-deps --no-build-isolation --use-pep517 -e .; \

@@ -745,9 +745,14 @@ class BagReader:
         except FileNotFoundError as exc:
             self.close()
             raise BagError(f'not a rosbag2 bag: {_one_line(exc)}') from None
-        except Exception as exc:  # rosbags ReaderError, OSError, sqlite3, struct.error ...
+        except OSError as exc:  # permissions, I/O errors: the file itself may be fine
             self.close()
             raise BagError(f'cannot read bag {str(path)!r}: {_one_line(exc)}') from None
+        except Exception as exc:  # rosbags ReaderError, sqlite3.DatabaseError, struct.error ...
+            self.close()
+            raise BagError(
+                f'cannot read bag {str(path)!r}, truncated or corrupt: {_one_line(exc)}'
+            ) from None
 
     @staticmethod
     def _read_metadata_file(path: Path) -> dict[str, Any]:

@@ -1,0 +1,277 @@
+"""``startracker-align``: offline tools (no DDS).
+
+Subcommands::
+
+    startracker-align simulate --duration S --out BAG [--params FILE] [--storage mcap|sqlite3]
+                               [--scenario NAME|YAML | --tracker-params ST1.yaml ST2.yaml ...]
+    startracker-align process BAG --params FILE --output OUT.json [--history OUT.csv]
+                              [--plot OUT.png] [--decoder rclpy|rosbags]
+    startracker-align bench [...]          (forwarded to startracker_align.bench)
+
+``simulate`` writes the bag the ``star_tracker_sim`` nodes would produce, straight from the
+simulator (see :func:`startracker_align.offline.write_scenario_bag`). ``process`` runs the
+alignment over a bag through the same message -> engine path as ``alignment_node``
+(:class:`startracker_align.offline.EngineFeed`) and writes the contract's JSON result.
+
+Bad input (missing or unreadable bag or parameter file, wrong topic types, missing topics, one
+tracker only, truncated / corrupt / empty bag, unknown storage, ...) ends with one line
+``startracker-align <command>: error: <problem>`` on stderr and exit code 2, and nothing is
+left at the output paths: results go to temporary siblings first and are renamed into place
+only when everything succeeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+import json
+import os
+from pathlib import Path
+import shutil
+import sys
+import tempfile
+from typing import Any
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+
+
+class CliError(Exception):
+    """Bad input: reported as one line on stderr, exit code 2."""
+
+
+def _one_line(exc: BaseException) -> str:
+    text = ' '.join(str(exc).split())
+    if isinstance(exc, KeyError) and len(exc.args) == 1:
+        text = ' '.join(str(exc.args[0]).split())
+    return text or type(exc).__name__
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected a number, got {text!r}') from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f'expected a number > 0, got {text!r}')
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with exit code 2 and one line on stderr (argparse's own default code is 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_BAD_INPUT, f'{self.prog}: error: {" ".join(message.split())}\n')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``startracker-align`` command line."""
+    p = _Parser(prog='startracker-align', description=__doc__.split('\n')[0])
+    sub = p.add_subparsers(dest='command', required=True, parser_class=_Parser)
+
+    s = sub.add_parser('simulate', help='write a simulated scenario bag (no DDS)')
+    s.add_argument('--params', type=Path, default=None,
+                   help='alignment parameter YAML; its trackers must be in the scenario')
+    s.add_argument('--duration', type=_positive_float, required=True, metavar='S',
+                   help='simulated time span, s')
+    s.add_argument('--out', type=Path, required=True, metavar='BAG', help='bag to create')
+    s.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
+    src = s.add_mutually_exclusive_group()
+    src.add_argument('--scenario', default='paper', metavar='NAME|YAML',
+                     help='scenario name (config/scenarios) or file (default: paper)')
+    src.add_argument('--tracker-params', type=Path, nargs='+', default=None, metavar='YAML',
+                     help='star_tracker_sim parameter files, one tracker each')
+
+    r = sub.add_parser('process', help='estimate the misalignment from a bag')
+    r.add_argument('bag', type=Path, metavar='BAG')
+    r.add_argument('--params', type=Path, required=True, help='alignment parameter YAML')
+    r.add_argument('--output', type=Path, required=True, metavar='OUT.json')
+    r.add_argument('--history', type=Path, default=None, metavar='OUT.csv',
+                   help='per-exposure θ̂ (rad) and ellipsoid semi-axes (arcsec)')
+    r.add_argument('--plot', type=Path, default=None, metavar='OUT.png',
+                   help='convergence figure')
+    r.add_argument('--decoder', choices=('rclpy', 'rosbags'), default='rclpy',
+                   help='CDR decoder: rclpy (default) or the pure-Python rosbags typestore')
+
+    sub.add_parser('bench', help='benchmarks (see startracker-align bench --help)',
+                   add_help=False)
+    return p
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _load_config(path: Path) -> Any:
+    from startracker_align.core.config import AlignmentConfig
+
+    if not path.is_file():
+        raise CliError(f'parameter file not found: {path}')
+    try:
+        return AlignmentConfig.from_yaml(path)
+    except (ValueError, KeyError, TypeError, OSError) as exc:
+        raise CliError(f'parameter file {path}: {_one_line(exc)}') from None
+
+
+def _load_scenario(args: argparse.Namespace) -> Any:
+    from startracker_align.core import simulator
+
+    try:
+        if args.tracker_params:
+            params: list[dict[str, Any]] = []
+            for path in args.tracker_params:
+                if not path.is_file():
+                    raise CliError(f'tracker parameter file not found: {path}')
+                params.extend(simulator.tracker_params_from_ros_yaml(path))
+            return simulator.scenario_from_tracker_params(params, name='tracker-params')
+        return simulator.load_scenario(args.scenario)
+    except CliError:
+        raise
+    except (ValueError, KeyError, TypeError, OSError) as exc:
+        raise CliError(f'scenario: {_one_line(exc)}') from None
+
+
+def _progress_bar(total: int, unit: str) -> Any:
+    """A tqdm bar on stderr, disabled when stderr is not a terminal."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, disable=not sys.stderr.isatty(), file=sys.stderr,
+                leave=False, dynamic_ncols=True)
+
+
+def _check_output_dir(path: Path, what: str) -> None:
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise CliError(f'{what} directory does not exist: {parent}')
+
+
+# --------------------------------------------------------------------------------------------
+# simulate
+# --------------------------------------------------------------------------------------------
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """``simulate``: scenario -> bag (written next to ``--out`` and renamed when complete)."""
+    from startracker_align.bags import BagError
+    from startracker_align.offline import write_scenario_bag
+
+    scenario = _load_scenario(args)
+    if args.params is not None:
+        cfg = _load_config(args.params)
+        absent = [t for t in cfg.all_trackers if t not in scenario.tracker_names]
+        if absent:
+            raise CliError(
+                f'trackers {", ".join(absent)} of {args.params} are not in scenario '
+                f'{scenario.name!r} ({", ".join(scenario.tracker_names)})'
+            )
+    out: Path = args.out
+    if out.exists():
+        raise CliError(f'output bag exists already: {out}')
+    _check_output_dir(out, 'output')
+    n = max(1, -(-int(round(args.duration * 1e9)) // int(scenario.period_ns)))
+    staging = Path(
+        tempfile.mkdtemp(prefix=f'.{out.name}.', suffix='.tmp', dir=out.resolve().parent)
+    )
+    try:
+        with _progress_bar(n, 'exposure') as bar:
+            counts = write_scenario_bag(
+                scenario, args.duration, staging / out.name, args.storage,
+                progress=lambda done: bar.update(done - bar.n),
+            )
+        os.replace(staging / out.name, out)
+    except BagError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    total = sum(counts.values())
+    print(f'wrote {out}: {total} messages, {n} exposures of {", ".join(scenario.tracker_names)} '
+          f'({args.storage})')
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
+# process
+# --------------------------------------------------------------------------------------------
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    """``process``: bag -> JSON (+ CSV history, + PNG plot), all renamed into place at the end."""
+    from startracker_align.bags import BagError, open_bag
+    from startracker_align.offline import (
+        ProcessError,
+        plot_convergence,
+        process_bag,
+        result_json,
+        tmp_path_for,
+        write_history_csv,
+    )
+
+    cfg = _load_config(args.params)
+    outputs: list[Path] = [args.output] + [p for p in (args.history, args.plot) if p is not None]
+    if len({p.resolve() for p in outputs}) != len(outputs):
+        raise CliError('--output, --history and --plot must be different files')
+    for path in outputs:
+        _check_output_dir(path, 'output')
+        if path.is_dir():
+            raise CliError(f'output path is a directory: {path}')
+    try:
+        with open_bag(args.bag) as bag:
+            total = sum(bag.message_counts.get(t, 0) for t in bag.topics)
+        with _progress_bar(total, 'msg') as bar:
+            result = process_bag(args.bag, cfg, args.decoder,
+                                 progress=lambda done: bar.update(done - bar.n))
+    except (BagError, ProcessError) as exc:
+        raise CliError(str(exc)) from None
+
+    temps: dict[Path, Path] = {path: tmp_path_for(path) for path in outputs}
+    try:
+        with open(temps[args.output], 'w', encoding='utf-8') as f:
+            json.dump(result_json(result), f, indent=2, allow_nan=False)
+            f.write('\n')
+        if args.history is not None:
+            with open(temps[args.history], 'w', encoding='utf-8', newline='') as f:
+                write_history_csv(result.history, f)
+        if args.plot is not None:
+            plot_convergence(result, temps[args.plot])
+        for final, tmp in temps.items():
+            os.replace(tmp, final)
+    except OSError as exc:
+        raise CliError(f'cannot write output: {_one_line(exc)}') from None
+    finally:
+        for tmp in temps.values():
+            if tmp.exists():
+                tmp.unlink()
+    from startracker_align.core.rotations import ARCSEC_PER_RAD
+
+    for name, entry in result_json(result)['trackers'].items():
+        theta = ', '.join(f'{v * ARCSEC_PER_RAD:.2f}' for v in entry['misalignment_rotvec_rad'])
+        print(f'{name} vs {entry["reference"]}: θ̂ = ({theta}) arcsec after '
+              f'{entry["frames"]} exposures, {entry["pairs_used"]} pairs')
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------------
+# entry point
+# --------------------------------------------------------------------------------------------
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``startracker-align``; returns the exit code (0 ok, 2 bad input)."""
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    if args_list and args_list[0] == 'bench':
+        from startracker_align import bench
+
+        return int(bench.main(args_list[1:]) or 0)
+    parser = build_parser()
+    args = parser.parse_args(args_list)
+    command = {'simulate': cmd_simulate, 'process': cmd_process}[args.command]
+    try:
+        return command(args)
+    except CliError as exc:
+        print(f'startracker-align {args.command}: error: {_one_line(exc)}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -504,6 +504,26 @@ class BagWriter:
         assert self._part is not None
         self._add_connection(self._part, topic)
 
+    def set_offered_qos(self, name: str, offered_qos: Sequence[Any]) -> None:
+        """Replace the offered QoS profiles of topic ``name`` recorded in ``metadata.yaml``.
+
+        For publishers that appear after :meth:`add_topic`. The per-file copies (MCAP channel
+        metadata, sqlite3 ``topics`` table) of storage files already started keep the profiles
+        known when the file was started.
+
+        Raises:
+            BagError: unknown topic or profile.
+        """
+        if name not in self._topics:
+            raise BagError(f'topic {name!r} was not added; call add_topic first')
+        self._topics[name].qos = [qos_to_rosbags(p) for p in offered_qos]
+
+    def offered_qos(self, name: str) -> list[Any]:
+        """The offered QoS profiles of topic ``name`` (``rosbags.interfaces.Qos``)."""
+        if name not in self._topics:
+            raise BagError(f'topic {name!r} was not added; call add_topic first')
+        return list(self._topics[name].qos)
+
     def has_topic(self, name: str) -> bool:
         """``True`` if ``name`` was registered with :meth:`add_topic`."""
         return name in self._topics

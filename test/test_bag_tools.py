@@ -217,12 +217,14 @@ def _strip_alignment_padding(wire: bytes, sent: bytes) -> bytes:
 
 
 def _record_scenario(
-    tmp_path: Path, env: dict[str, str], domain_id: int, extra_args: list[str], sig: int
+    tmp_path: Path, env: dict[str, str], domain_id: int, extra_args: list[str], sig: int,
+    late_best_effort_publisher: bool = False,
 ) -> tuple[Path, dict[str, list[bytes]], list[float], str]:
     """Publish a short scenario while bag_record runs; stop it with ``sig``.
 
     Returns the bag, the bytes handed to ``publish`` per topic, the send times and the
-    recorder's output.
+    recorder's output. ``late_best_effort_publisher``: once recording runs, a best-effort
+    publisher joins ``/diagnostics`` (it publishes nothing; the recorder must note its QoS).
     """
     bag = tmp_path / 'recorded'
     pub_side = RosHarness(domain_id, 'scenario_publisher')
@@ -250,6 +252,10 @@ def _record_scenario(
                 20.0,
                 'bag_record to subscribe to every contract topic',
             )
+            if late_best_effort_publisher:
+                node.create_publisher(DiagnosticArray, '/diagnostics', qos_profile_sensor_data)
+                _wait_until(lambda: 'a best-effort publisher appeared' in out.text(), 15.0,
+                            'bag_record to notice the late best-effort publisher')
             sent: dict[str, list[bytes]] = defaultdict(list)
             send_times: list[float] = []
             t0 = 1_700_000_000 * 10**9
@@ -378,13 +384,17 @@ def test_record_then_replay(
     assert 0.4 * expected_s < span_replay_s < expected_s + 5.0, (span_replay_s, expected_s)
 
 
-def test_record_splits_by_duration(
+def test_record_splits_by_duration_and_notes_late_publishers(
     tmp_path: Path, private_ros_env: dict[str, str], ros_domain_id: int
 ) -> None:
     bag, sent, _, log = _record_scenario(
-        tmp_path, private_ros_env, ros_domain_id, ['--max-bag-duration', '0.25'], signal.SIGINT
+        tmp_path, private_ros_env, ros_domain_id, ['--max-bag-duration', '0.25'], signal.SIGINT,
+        late_best_effort_publisher=True,
     )
     meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    (diag,) = [t['topic_metadata'] for t in meta['topics_with_message_count']
+               if t['topic_metadata']['name'] == '/diagnostics']
+    assert [q['reliability'] for q in diag['offered_qos_profiles']] == ['reliable', 'best_effort']
     assert len(meta['relative_file_paths']) >= 2, log
     assert all((bag / f).is_file() for f in meta['relative_file_paths'])
     with open_bag(bag) as reader:

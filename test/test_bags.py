@@ -364,6 +364,20 @@ def test_metadata_written_when_the_with_block_raises(tmp_path: Path) -> None:
         assert [m.log_time_ns for m in bag.messages()] == [10, 20]
 
 
+def test_offered_qos_of_late_publishers_reach_metadata(tmp_path: Path) -> None:
+    msg = serialize(attitude_msg(10, np.array([0.0, 0.0, 0.0, 1.0])))
+    with BagWriter(tmp_path / 'bag') as w:
+        w.add_topic('/st1/attitude', ATTITUDE_MSGTYPE, [QoSProfile(depth=10)])
+        w.write('/st1/attitude', msg, 10)
+        w.set_offered_qos('/st1/attitude', w.offered_qos('/st1/attitude') + [
+            qos_profile_sensor_data])
+        with pytest.raises(BagError, match='was not added'):
+            w.set_offered_qos('/nope', [])
+    with open_bag(tmp_path / 'bag') as bag:
+        profiles = bag.offered_qos('/st1/attitude')
+    assert [q.reliability.name for q in profiles] == ['RELIABLE', 'BEST_EFFORT']
+
+
 def test_writer_rejects_bad_use(tmp_path: Path) -> None:
     (tmp_path / 'exists').mkdir()
     with pytest.raises(BagError, match='exists already'):

@@ -28,6 +28,7 @@ import argparse
 from collections.abc import Iterable, Sequence
 from datetime import datetime
 import re
+import signal
 import sys
 from typing import Any
 
@@ -45,6 +46,7 @@ from startracker_align.bags import (
     BagError,
     BagWriter,
     message_class,
+    qos_to_rosbags,
 )
 
 #: Depth of each recording subscription: room for bursts while the bag is being written.
@@ -153,12 +155,13 @@ class BagRecord(Node):
                 self._reported_problems.add(line)
                 self.get_logger().warning(line)
         for topic, msgtype in chosen.items():
-            if topic in self._recorded_subs:
-                continue
             publishers = self.get_publishers_info_by_topic(topic)
             if not publishers:
                 continue  # only subscribers so far: their QoS says nothing about the data
             offered = [p.qos_profile for p in publishers]
+            if topic in self._recorded_subs:
+                self._refresh_offered_qos(topic, offered)
+                continue
             try:
                 cls = message_class(msgtype)
                 self._writer.add_topic(topic, msgtype, offered)
@@ -175,6 +178,22 @@ class BagRecord(Node):
                 raw=True,
             )
             self.get_logger().info(f'subscribed to {topic} [{msgtype}]')
+
+    def _refresh_offered_qos(self, topic: str, offered: Sequence[QoSProfile]) -> None:
+        """Record the profiles of publishers that appeared later; warn about incompatible ones."""
+        known = self._writer.offered_qos(topic)
+        new = [q for q in dict.fromkeys(qos_to_rosbags(p) for p in offered) if q not in known]
+        if not new:
+            return
+        self._writer.set_offered_qos(topic, known + new)
+        sub_qos = self._recorded_subs[topic].qos_profile
+        if sub_qos.reliability == ReliabilityPolicy.RELIABLE and any(
+            q.reliability.name == 'BEST_EFFORT' for q in new
+        ):
+            self.get_logger().warning(
+                f'{topic}: a best-effort publisher appeared after subscribing reliable; '
+                'its messages are not recorded (restart bag_record to include it)'
+            )
 
     def _make_callback(self, topic: str):
         def on_message(data: bytes, info: dict[str, Any]) -> None:
@@ -256,6 +275,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _note_signals() -> dict[int, Any]:
+    """Make SIGINT/SIGTERM stop the recorder only between callbacks, never inside a write.
+
+    Python's handlers are replaced by ones that do nothing; rclpy's handlers, installed by
+    ``rclpy.init`` on top and chaining to these, shut the context down, so ``spin`` ends with
+    ``ExternalShutdownException`` once the running callback has returned -- instead of a
+    ``KeyboardInterrupt`` raised at an arbitrary bytecode, possibly halfway through writing a
+    message. Returns the previous handlers (restored by :func:`main`).
+    """
+    previous = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        previous[signum] = signal.signal(signum, lambda number, frame: None)
+    return previous
+
+
 def main(args: list[str] | None = None) -> int:
     """Entry point (demo shape): init, spin until SIGINT/SIGTERM, close the bag, shut down."""
     argv = sys.argv if args is None else ['bag_record', *args]
@@ -263,6 +297,7 @@ def main(args: list[str] | None = None) -> int:
     if ns.all and ns.topics:
         build_parser().error('give topics or --all, not both')
     ns.output = ns.output or default_bag_name()
+    previous_handlers = _note_signals()
     rclpy.init(args=argv)
     node = None
     code = 0
@@ -284,6 +319,8 @@ def main(args: list[str] | None = None) -> int:
             # logger would try to publish to /rosout through it.
             get_logger('bag_record').info(summary)
         rclpy.try_shutdown()
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
     return code
 
 

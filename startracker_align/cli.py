@@ -140,6 +140,13 @@ def _progress_bar(total: int, unit: str) -> Any:
                 leave=False, dynamic_ncols=True)
 
 
+def _advance(bar: Any, done: int, total: int | None = None) -> None:
+    """Move a tqdm bar to ``done`` (of ``total``, if given)."""
+    if total is not None:
+        bar.total = total
+    bar.update(done - bar.n)
+
+
 def _check_output_dir(path: Path, what: str) -> None:
     parent = path.resolve().parent
     if not parent.is_dir():
@@ -177,7 +184,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         with _progress_bar(n, 'exposure') as bar:
             counts = write_scenario_bag(
                 scenario, args.duration, staging / out.name, args.storage,
-                progress=lambda done: bar.update(done - bar.n),
+                progress=lambda done: _advance(bar, done),
             )
         os.replace(staging / out.name, out)
     except BagError as exc:
@@ -197,7 +204,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_process(args: argparse.Namespace) -> int:
     """``process``: bag -> JSON (+ CSV history, + PNG plot), all renamed into place at the end."""
-    from startracker_align.bags import BagError, open_bag
+    from startracker_align.bags import BagError
     from startracker_align.offline import (
         ProcessError,
         plot_convergence,
@@ -216,11 +223,9 @@ def cmd_process(args: argparse.Namespace) -> int:
         if path.is_dir():
             raise CliError(f'output path is a directory: {path}')
     try:
-        with open_bag(args.bag) as bag:
-            total = sum(bag.message_counts.get(t, 0) for t in bag.topics)
-        with _progress_bar(total, 'msg') as bar:
+        with _progress_bar(0, 'msg') as bar:
             result = process_bag(args.bag, cfg, args.decoder,
-                                 progress=lambda done: bar.update(done - bar.n))
+                                 progress=lambda done, total: _advance(bar, done, total))
     except (BagError, ProcessError) as exc:
         raise CliError(str(exc)) from None
 

@@ -208,7 +208,7 @@ def process_bag(
     bag_path: str | os.PathLike[str],
     cfg: AlignmentConfig,
     decoder: str = 'rclpy',
-    progress: Callable[[int], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> OfflineResult:
     """Run the alignment over a bag, message by message, exactly as the live node would.
 
@@ -216,7 +216,7 @@ def process_bag(
         bag_path: rosbag2 bag (mcap or sqlite3).
         cfg: alignment configuration (reference, aligned trackers, ...).
         decoder: ``"rclpy"`` or ``"rosbags"`` (see :func:`startracker_align.bags.deserialize`).
-        progress: called with the number of messages done so far, now and then.
+        progress: called as ``progress(done, total)`` (tracker messages) now and then.
 
     Raises:
         BagError: the bag cannot be read (missing, not a bag, truncated, corrupt, empty, ...).
@@ -231,7 +231,8 @@ def process_bag(
         for name in cfg.all_trackers:
             route[f'/{name}/attitude'] = (feed.attitude, name)
             route[f'/{name}/stars'] = (feed.stars, name)
-        for i, m in enumerate(bag.messages(list(route))):
+        total = sum(bag.message_counts.get(t, 0) for t in route)
+        for i, m in enumerate(bag.messages([t for t in route if t in bag.topics])):
             handler, name = route[m.topic]
             msg = deserialize(m.msgtype, m.cdr_bytes, decoder)  # type: ignore[arg-type]
             for update in handler(name, msg, m.log_time_ns):
@@ -239,9 +240,9 @@ def process_bag(
                 result.final[update.tracker] = update
             result.messages = i + 1
             if progress is not None and i % 256 == 0:
-                progress(i + 1)
+                progress(i + 1, total)
         if progress is not None:
-            progress(result.messages)
+            progress(result.messages, total)
     result.counters = {t: dict(c) for t, c in engine.counters.items() if c}
     result.pairs_used = {n: int(p.total_pairs_used) for n, p in engine.pairs.items()}
     missing = [n for n in cfg.trackers if n not in result.final]

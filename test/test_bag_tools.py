@@ -407,6 +407,43 @@ def test_record_splits_by_duration_and_notes_late_publishers(
     } == dict(sent)
 
 
+def test_replay_loop_and_start_offset(
+    tmp_path: Path, private_ros_env: dict[str, str], ros_domain_id: int
+) -> None:
+    from startracker_align.bags import BagWriter
+
+    bag = tmp_path / 'bag'
+    t0 = 5 * 10**9
+    sent = []
+    with BagWriter(bag, 'sqlite3') as w:
+        w.add_topic('/st1/attitude', 'geometry_msgs/msg/QuaternionStamped', [QoSProfile(depth=10)])
+        for k in range(6):
+            data = serialize(_attitude(t0 + k * 100_000_000))
+            w.write('/st1/attitude', data, t0 + k * 100_000_000)
+            sent.append(data)
+    sub_side = RosHarness(ros_domain_id, 'loop_listener')
+    received: list[bytes] = []
+    try:
+        sub_side.node.create_subscription(
+            QuaternionStamped, '/st1/attitude', received.append, QoSProfile(depth=100), raw=True)
+        # skip the first 0.25 s of the bag: messages k = 3, 4, 5, played again and again
+        proc, out = _start(
+            'startracker_align.nodes.bag_replay',
+            [str(bag), '--loop', '--rate', '4', '--start-offset', '0.25',
+             '--wait-for-subscribers', '1'],
+            private_ros_env,
+        )
+        try:
+            _wait_until(lambda: len(received) >= 9, 20.0, 'three loops of the bag')
+        finally:
+            code = _stop(proc, signal.SIGINT)
+        assert code == 0, out.text()
+    finally:
+        sub_side.close()
+    assert received[:9] == sent[3:] * 3
+    assert 'done: published' in out.text()
+
+
 def test_replay_rejects_unknown_topic(tmp_path: Path, private_ros_env: dict[str, str]) -> None:
     from startracker_align.bags import BagWriter
 

@@ -19,7 +19,9 @@ What it does:
    ``t=..s frame=.. |θ̂−θ_true|=..″ largest semi-axis=..″ contained=..`` (θ_true from the
    simulators' parameter files; "contained": θ_true inside the published ellipsoid on every
    message so far);
-4. after ``--duration`` seconds sends SIGINT to the children and checks their exit codes;
+4. ``--duration`` seconds after the first estimate (so every run shows the same span of
+   convergence, whatever the start-up time; at most ``--startup-timeout`` seconds are waited
+   for that first estimate) sends SIGINT to the children and checks their exit codes;
 5. writes ``<out>/convergence.png`` (error norm and ellipsoid semi-axes vs time, log scale, like
    the paper's figure) and ``<out>/summary.json``.
 
@@ -340,7 +342,11 @@ def build_parser() -> argparse.ArgumentParser:
                     'processes; prints the convergence, writes convergence.png and '
                     'summary.json.')
     parser.add_argument('--duration', type=float, default=30.0,
-                        help='seconds to run after starting the nodes (default 30)')
+                        help='seconds of estimation, counted from the first estimate received '
+                             '(default 30)')
+    parser.add_argument('--startup-timeout', type=float, default=60.0,
+                        help='give up when no estimate arrives within this many seconds of '
+                             'starting the nodes (default 60)')
     parser.add_argument('--out', type=Path, default=Path('demo_out'),
                         help='output directory (default demo_out)')
     parser.add_argument('--params', default='alignment.yaml',
@@ -404,18 +410,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                             ['--params-file', str(params_path), '-p',
                              f'state_file:={state_file}'], env, out / 'logs'))
     t_start = time.monotonic()
+    t_first: float | None = None  # first estimate received: the --duration clock starts
     next_print = None
     failed: list[str] = []
     try:
-        while time.monotonic() - t_start < ns.duration:
+        while True:
             executor.spin_once(timeout_sec=0.05)
+            now = time.monotonic()
             failed = [n.label for n in nodes if n.process.poll() is not None]
             if failed:
                 print(f'demo: {failed} exited early', file=sys.stderr)
                 break
-            now = time.monotonic()
-            if any(t.samples for t in tracks.values()) and (next_print is None or
-                                                             now >= next_print):
+            if t_first is None:
+                if any(t.samples for t in tracks.values()):
+                    t_first = now
+                elif now - t_start > ns.startup_timeout:
+                    print(f'demo: no estimate within {ns.startup_timeout:g} s of starting the '
+                          'nodes', file=sys.stderr)
+                    break
+            if t_first is not None and now - t_first >= ns.duration:
+                break
+            if t_first is not None and (next_print is None or now >= next_print):
                 for track in tracks.values():
                     if track.samples:
                         print(_status_line(track), flush=True)

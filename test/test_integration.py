@@ -1,4 +1,4 @@
-"""Multi-process integration: ``star_tracker_sim`` x N and ``alignment_node`` as separate processes.
+"""Multi-process integration: ``star_tracker_sim`` x N and ``alignment_node``, one process each.
 
 The nodes run exactly as ``ros2 run`` runs them (the console scripts of this environment when
 installed, else ``python -m startracker_align.nodes.<name>``, see
@@ -209,8 +209,8 @@ def check_pair(result: RunResult, cfg: AlignmentConfig, scenario: Scenario, name
         assert s_rel == s_err, f'update {seq}: stamps {s_rel} != {s_err}'
         assert s_err % period_ns == 0, f'stamp {s_err} is not on the {RATE_HZ} Hz grid'
         ell = out.ellipsoid[seq]
-        assert [(d.label, d.size, d.stride) for d in ell.layout.dim] == [('rows', 3, 9),
-                                                                        ('cols', 3, 3)]
+        dims = [(d.label, d.size, d.stride) for d in ell.layout.dim]
+        assert dims == [('rows', 3, 9), ('cols', 3, 3)]
         assert ell.layout.data_offset == 0 and len(ell.data) == 9
         p = ellipsoid_to_numpy(ell)  # symmetric positive definite, finite
         # q_rel = q_err ∘ q_nom (the contract's definition of the misalignment)

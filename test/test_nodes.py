@@ -272,7 +272,7 @@ def test_valid_change_accepted_and_applied(make_harness: Callable[..., Harness])
     ({'st2.nominal_relative_attitude': [0.0, 0.0, 0.0, 2.0]}, 'expected a unit quaternion'),
 ])
 def test_invalid_start_up_parameters_stop_the_node(context: Context, extra: dict,
-                                                    message: str) -> None:
+                                                   message: str) -> None:
     with pytest.raises(ValueError, match=message):
         AlignmentNode(context=context, parameter_overrides=paper_overrides(**extra))
 

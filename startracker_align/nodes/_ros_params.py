@@ -18,7 +18,7 @@ whose default is NaN (rclpy's range check would refuse the default itself).
 from __future__ import annotations
 
 import array
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 import math
 from typing import Any
 
@@ -107,18 +107,6 @@ def declare_spec(node: Node, name: str, spec: ParameterSpec, read_only: bool = F
         node.declare_parameter(name, spec.default, descriptor)
 
 
-def declare_specs(node: Node, specs: Iterable[ParameterSpec], prefix: str = '',
-                  read_only: Iterable[str] = ()) -> list[str]:
-    """Declare every spec as ``<prefix>.<name>`` (or ``<name>``); returns the names declared."""
-    ro = set(read_only)
-    names = []
-    for spec in specs:
-        name = f'{prefix}.{spec.name}' if prefix else spec.name
-        declare_spec(node, name, spec, read_only=spec.name in ro)
-        names.append(name)
-    return names
-
-
 def python_value(value: Any, float_kind: bool) -> Any:
     """A parameter value as the core's validators take it.
 
@@ -166,7 +154,6 @@ def merged_values(current: Mapping[str, Any], changes: Sequence[Parameter],
 
 __all__ = [
     'declare_spec',
-    'declare_specs',
     'is_float_kind',
     'merged_values',
     'parameter_descriptor',

@@ -23,8 +23,11 @@ throttled); it leaves the estimate unchanged.
 Outputs (docs/interfaces.md), per aligned tracker, QoS :data:`OUTPUT_QOS` (RELIABLE, depth 10):
 ``/alignment/<name>/relative_attitude`` and ``/alignment/<name>/misalignment``
 (``QuaternionStamped``, frame ``<ref>``), ``/alignment/<name>/ellipsoid`` (``Float64MultiArray``,
-P 3 x 3 row-major, rad²). The three outputs of one update are published together, all stamped
-with the stamp of the exposure used; an update whose outputs are not finite (or that the
+P 3 x 3 row-major, rad²). The three outputs of one update are published together, back to back,
+the two quaternions stamped with the stamp of the exposure used. The ellipsoid has no header:
+each of the three publishers publishes nothing but these updates, so the outputs of one update
+carry equal publication sequence numbers (rmw message info), which is how a subscriber pairs an
+ellipsoid with its stamp. An update whose outputs are not finite (or that the
 adapters refuse) is not published at all and is counted (``non_finite_output`` /
 ``invalid_output``). ``/diagnostics`` (``DiagnosticArray``, every ``diagnostics_period_s``): one
 status per pair, named ``<ref>-<name>``, see :meth:`AlignmentNode.pair_status`.
@@ -36,7 +39,7 @@ and every aligned tracker, declared once ``trackers`` is read), plus the node's 
 
 | parameter | unit | default | range | meaning |
 |---|---|---|---|---|
-| ``state_save_period_s`` | s | 1.0 | [0, 3600] | minimum time between two saves of ``state_file`` after updates (0 = after every update) |
+| ``state_save_period_s`` | s | 1.0 | [0, 3600] | min. time between saves; 0 = every update |
 | ``diagnostics_period_s`` | s | 1.0 | [0.05, 60] | period of ``/diagnostics`` (read-only) |
 
 ``reference_tracker``, ``trackers``, ``state_file``, ``<name>.nominal_relative_attitude`` and

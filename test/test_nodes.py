@@ -393,6 +393,28 @@ def test_reset_and_save_services(make_harness: Callable[..., Harness], tmp_path:
     assert load_state_file(state_file)['pairs']['st2']['frames'] == 0
 
 
+def test_parameter_change_carries_or_restarts_the_estimate(
+        make_harness: Callable[..., Harness]) -> None:
+    h = make_harness(AlignmentNode, paper_overrides())
+    node = h.node
+    feed = Feeder(h)
+    feed.exposures(2)
+    theta = node.engine.pairs['st2'].estimator.theta_rad.copy()
+    node.engine.reject('st2', 'bad_cloud_layout')
+    # sync tolerance: not part of the state's fingerprint, the estimate is carried over
+    assert node.set_parameters([Parameter('sync_tolerance_s', value=0.002)])[0].successful
+    np.testing.assert_array_equal(node.engine.pairs['st2'].estimator.theta_rad, theta)
+    assert node.engine.pairs['st2'].frames == 2
+    # another measurement bound: the state no longer fits, every pair restarts from q_nom
+    assert node.set_parameters([Parameter('st2.measurement_bound_arcsec', value=4)])[0].successful
+    assert node.cfg.tracker('st2').measurement_bound_arcsec == 4.0
+    assert node.engine.pairs['st2'].frames == 0
+    # the drop counters survive both rebuilds, and estimation goes on
+    assert node.engine.counters['st2']['bad_cloud_layout'] == 1
+    feed.exposures(1)
+    assert node.engine.pairs['st2'].frames == 1
+
+
 def test_save_service_fails_without_state_file(make_harness: Callable[..., Harness]) -> None:
     h = make_harness(AlignmentNode, paper_overrides())
     response = h.call('/alignment_node/save')

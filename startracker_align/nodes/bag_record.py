@@ -13,13 +13,18 @@ re-discovered every ``--discovery-period-s``: ``/<name>/attitude``
 ``/diagnostics``. Given topics are recorded as soon as they appear; ``--all`` records every
 topic.
 
-Subscriptions are raw (``raw=True``): the bytes the middleware delivered are written unchanged.
+Subscriptions are raw (``raw=True``): the bytes the middleware delivered are written unchanged
+(between processes Fast DDS pads the serialized payload with 0..3 zero bytes to a multiple of
+4; ``ros2 bag record`` stores the same bytes, and every CDR reader ignores the padding).
 The log time of a message is its receive time (``received_timestamp`` of the message info,
 system clock, ns). Each subscription adopts the publishers' reliability and durability (best
 effort if any publisher is best effort, transient local only if all are), as ``ros2 bag record``
 does; the publishers' offered QoS profiles and type hash go into the bag's metadata. On
-SIGINT/SIGTERM the executor stops, the bag is closed and ``metadata.yaml`` written: every
-message received is in the bag.
+SIGINT/SIGTERM the executor stops between two callbacks, the bag is closed and
+``metadata.yaml`` written: every message received is in the bag. A process killed outright
+(SIGKILL, power loss) leaves the storage file being written without its index (MCAP) or
+uncommitted (sqlite3: the rosbags writer commits when the file is closed); split files
+(``--max-bag-size`` / ``--max-bag-duration``) bound what such a crash can lose.
 """
 
 from __future__ import annotations

@@ -189,6 +189,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         os.replace(staging / out.name, out)
     except BagError as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f'cannot write {out}: {_one_line(exc)}') from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     total = sum(counts.values())

@@ -257,7 +257,9 @@ class SetMembershipEstimator(Estimator):
         for l in np.flatnonzero(screen.keep).tolist():
             # the set still contains the truth, so |θ − θ_lin| <= sqrt(λmax P) + |θ̂ − θ_lin|;
             # λmax <= the largest absolute row sum (Gershgorin), cheap and tight for P0 = r² I
-            rad = (max(abs(a) + abs(b) + abs(c) for a, b, c in p) ** 0.5
+            (a0, a1, a2), (_, b1, b2), (_, _, c2) = p
+            rad = (max(abs(a0) + abs(a1) + abs(a2), abs(a1) + abs(b1) + abs(b2),
+                       abs(a2) + abs(b2) + abs(c2)) ** 0.5
                    + ((theta[0] - t0) ** 2 + (theta[1] - t1) ** 2 + (theta[2] - t2) ** 2) ** 0.5)
             theta, p, status = self._step(theta, p, hs[l], ys[l], ds[l] + c_lin * rad * rad,
                                           mus[l])
@@ -364,12 +366,15 @@ class GlsEstimator(Estimator):
         """``Λ⁻¹`` (rad²)."""
         return np.linalg.inv(self.information)
 
-    def update(self, ctx: ExposureContext, keep: np.ndarray | None = None) -> ExposureReport:
+    def update(self, ctx: ExposureContext, keep: np.ndarray | None = None,
+               meas: PairMeasurements | None = None) -> ExposureReport:
+        """One exposure; ``keep``/``meas`` let the hybrid share its screening and pairs."""
         if self.process_rate_rad_s > 0.0 and ctx.dt_s > 0.0:
             cov = self.covariance_rad2 + (self.process_rate_rad_s * ctx.dt_s) ** 2 * np.eye(3)
             self.information = np.linalg.inv(cov)
             self.info_vector = self.information @ self.theta_rad
-        meas = _measurements(ctx, self.linearization_point())
+        if meas is None:
+            meas = _measurements(ctx, self.linearization_point())
         report = ExposureReport(pairs_total=meas.count)
         if meas.count == 0:
             return report
@@ -487,8 +492,11 @@ class HybridEstimator(Estimator):
     def update(self, ctx: ExposureContext) -> ExposureReport:
         report = self.set_estimator.update(ctx)
         if report.pairs_total:
-            keep = self.set_estimator._last_keep
-            self.point_estimator.update(ctx, keep=keep)
+            # the GLS takes the pairs the guaranteed screening kept, linearised at the
+            # guaranteed centre (|θ_gls − θ_G| is inside the set, so the difference of the two
+            # linearisations is below ½|Δ|² ≈ 1e-8 rad even at a 60″ semi-axis)
+            self.point_estimator.update(ctx, keep=self.set_estimator._last_keep,
+                                        meas=self.set_estimator._last_meas)
         self._combine()
         return report
 

@@ -19,6 +19,8 @@ Only numpy is used; scipy's ``Rotation`` serves as an independent reference in t
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -58,6 +60,9 @@ def skew(v: ArrayLike) -> FloatArray:
     ``(0, -x3, x2)``.
     """
     a = _as_array(v, 3, "v")
+    if a.shape == (3,):
+        x, y, z = a.tolist()
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     x, y, z = a[..., 0], a[..., 1], a[..., 2]
     o = np.zeros_like(x)
     return np.stack(
@@ -121,6 +126,12 @@ def quat_to_matrix(q: ArrayLike) -> FloatArray:
     ``R(q) v`` equals the vector part of ``q ∘ (v, 0) ∘ q̄``.
     """
     a = _as_array(q, 4, "q")
+    if a.shape == (4,):  # one quaternion: plain floats (np.stack dominates otherwise)
+        x, y, z, w = a.tolist()
+        return np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
     x, y, z, w = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     return np.stack(
         [
@@ -166,6 +177,11 @@ def rotvec_to_quat(theta_rad: ArrayLike) -> FloatArray:
     Shape ``(..., 3)`` -> ``(..., 4)``; exact near zero (series for ``sin(x/2)/x``).
     """
     t = _as_array(theta_rad, 3, "theta_rad")
+    if t.shape == (3,):
+        x, y, z = t.tolist()
+        a = math.sqrt(x * x + y * y + z * z)
+        k = 0.5 - a * a / 48.0 if a < 1e-6 else math.sin(0.5 * a) / a
+        return np.array([k * x, k * y, k * z, math.cos(0.5 * a)])
     angle = np.linalg.norm(t, axis=-1, keepdims=True)
     small = angle < 1e-6
     safe = np.where(small, 1.0, angle)

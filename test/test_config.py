@@ -50,3 +50,9 @@ def test_every_parameter_has_a_description_with_unit_or_choices():
         if spec.kind is float:
             assert spec.low is not None and spec.high is not None
             assert any(u in spec.name for u in ("_arcsec", "_arcmin", "_s", "_hz")), spec.name
+
+
+def test_node_only_parameters_are_accepted_and_ignored_by_the_offline_tools():
+    cfg = AlignmentConfig.from_params({"state_save_period_s": 5.0, "tracker_timeout_s": 2.0,
+                                       "qos_overrides./st1/stars.subscription.depth": 10})
+    assert cfg.trackers == ("st2",)

@@ -4,26 +4,42 @@ One table, :data:`GLOBAL_PARAMETERS` and :data:`TRACKER_PARAMETERS`, is the sing
 ROS node's parameter declarations (descriptions, ranges) and for the offline tools, which read the
 same ROS 2 parameter YAML (``alignment_node: ros__parameters: ...``).
 
-| parameter | unit | default | range / values |
-|---|---|---|---|
-| ``reference_tracker`` | – | ``st1`` | tracker name |
-| ``trackers`` | – | ``[st2]`` | names aligned to the reference, each on its own |
-| ``<name>.measurement_bound_arcsec`` | arcsec | 3.0 | (0, 3600]: bound on one star's direction error |
-| ``<name>.noise_sigma_arcsec`` | arcsec | bound / 6 | (0, 3600]: 1-σ of the Gaussian part (weights of gls/hybrid) |
-| ``<name>.noise_model`` | – | ``isotropic`` | ``isotropic`` or ``polar_angles`` (the paper's α/β errors) |
-| ``<name>.nominal_relative_attitude`` | x y z w | absent | unit quaternion q_nom; absent/empty: from the first exposure's attitudes |
-| ``initial_bound_arcmin`` | arcmin | 30.0 | (0, 600]: P0 = r² I |
-| ``pairing`` | – | ``all`` | ``all`` or ``paper`` |
-| ``estimator`` | – | ``hybrid`` | one of ``estimators.ESTIMATORS`` |
-| ``ellipsoid_criterion`` | – | ``volume`` | ``volume`` or ``trace`` (guaranteed observer) |
-| ``misalignment_rate_bound_arcsec_s`` | arcsec/s | 0.0 | [0, 100]: process model |w| <= rate·Δt; 0 = constant misalignment |
-| ``sync_tolerance_s`` | s | 0.001 | [0, 1]: stamps of one exposure match within this |
-| ``sync_timeout_s`` | s | 2.0 | (0, 600]: an exposure still unmatched this long (in stamp time) is dropped |
-| ``max_stars_per_frame`` | – | 100 | [1, 10000]: larger clouds are refused before decoding |
-| ``stamp_future_tolerance_s`` | s | 1.0 | [0, 1e6]: stamps further ahead of the receive time are dropped |
-| ``stamp_max_age_s`` | s | 0.0 | [0, 1e9]: stamps older than receive time − this are dropped; 0 = off (bag replay) |
-| ``state_file`` | path | ``""`` | where the estimate persists; empty = no persistence |
-| ``publish_rate_limit_hz`` | Hz | 0.0 | [0, 1000]: 0 = publish every update |
+Parameters (unit, default, range or values):
+
+- ``reference_tracker`` (–, ``st1``): the reference tracker's name.
+- ``trackers`` (–, ``[st2]``): names aligned to the reference, each on its own.
+- ``<name>.measurement_bound_arcsec`` (arcsec, 3.0, (0, 3600]): bound on one star's
+  direction error.
+- ``<name>.noise_sigma_arcsec`` (arcsec, bound / 6, (0, 3600]): 1-σ of the Gaussian part
+  (the weights of gls/hybrid).
+- ``<name>.noise_model`` (–, ``isotropic``): ``isotropic`` or ``polar_angles`` (the paper's
+  α/β errors).
+- ``<name>.nominal_relative_attitude`` (x y z w, absent): unit quaternion q_nom; absent or
+  empty: from the first exposure's attitudes.
+- ``initial_bound_arcmin`` (arcmin, 30.0, (0, 600]): P0 = r² I.
+- ``pairing`` (–, ``all``): ``all`` or ``paper``.
+- ``estimator`` (–, ``hybrid``): one of ``estimators.ESTIMATORS``.
+- ``ellipsoid_criterion`` (–, ``volume``): ``volume`` or ``trace`` (guaranteed observer).
+- ``misalignment_rate_bound_arcsec_s`` (arcsec/s, 0.0, [0, 100]): process model
+  ``|w| <= rate·Δt``; 0 = constant misalignment.
+- ``sync_tolerance_s`` (s, 0.001, [0, 1]): stamps of one exposure match within this.
+- ``sync_timeout_s`` (s, 2.0, (0, 600]): an exposure still unmatched this long (in stamp
+  time) is dropped.
+- ``max_stars_per_frame`` (–, 100, [1, 10000]): larger clouds are refused before decoding.
+- ``stamp_future_tolerance_s`` (s, 1.0, [0, 1e6]): stamps further ahead of the receive time
+  are dropped.
+- ``stamp_max_age_s`` (s, 0.0, [0, 1e9]): stamps older than receive time − this are
+  dropped; 0 = off (bag replay).
+- ``state_file`` (path, ``""``): where the estimate persists; empty = no persistence.
+- ``publish_rate_limit_hz`` (Hz, 0.0, [0, 1000]): 0 = publish every update.
+
+Declared by the ``alignment_node`` only (not read by the offline tools):
+
+- ``state_save_period_s`` (s, 1.0, [0, 3600]): minimum time between two saves of
+  ``state_file`` after updates; 0 = after every update.
+- ``diagnostics_period_s`` (s, 1.0, [0.05, 60]): period of ``/diagnostics``; read-only.
+- ``tracker_timeout_s`` (s, 2.0, [0.1, 3600]): a tracker silent for longer is reported
+  (WARN) in ``/diagnostics``.
 """
 
 from __future__ import annotations
@@ -39,6 +55,10 @@ from .estimators import ESTIMATORS
 from .measurement import PAIRING_MODES
 
 NOISE_MODELS = ("isotropic", "polar_angles")
+NODE_ONLY_PARAMETERS = ("state_save_period_s", "diagnostics_period_s", "tracker_timeout_s",
+                        "use_sim_time")
+"""Parameters of the node's own scheduling: accepted in a parameter file and ignored here."""
+NODE_ONLY_PREFIXES = ("qos_overrides.",)
 CRITERIA = ("volume", "trace")
 
 
@@ -178,7 +198,8 @@ class AlignmentConfig:
                     raise ValueError(f"{name}.nominal_relative_attitude: not for the reference tracker")
                 q = _check_quat(q, f"{name}.nominal_relative_attitude")
             tcs[name] = TrackerConfig(name, bound, sigma, tkw.get("noise_model", "isotropic"), q)
-        unknown = [k for k in flat if k not in known and k.split(".", 1)[0] not in tcs]
+        unknown = [k for k in flat if k not in known and k.split(".", 1)[0] not in tcs
+                   and k not in NODE_ONLY_PARAMETERS and not k.startswith(NODE_ONLY_PREFIXES)]
         if unknown:
             raise ValueError(f"unknown parameter(s): {sorted(unknown)}")
         kw["reference_tracker"] = ref

@@ -5,10 +5,10 @@ Usage::
     ros2 run startracker_align alignment_node --ros-args \\
         --params-file config/alignment.yaml [-p state_file:=/var/lib/st_align/state.json]
 
-A thin shell around :class:`~startracker_align.core.engine.AlignmentEngine` (the same code path
-as the offline ``startracker-align process``): every message is converted and validated by
-:mod:`startracker_align.msg_adapters`, handed to the engine with the node-clock receive time,
-and whatever the engine returns is published. No estimation happens here.
+A thin shell around :class:`~startracker_align.core.engine.AlignmentEngine`: every message goes
+through :class:`startracker_align.offline.EngineFeed` -- the same adapters, checks and drop
+reasons as the offline ``startracker-align process`` -- with the node-clock receive time, and
+whatever the engine returns is published. No estimation happens here.
 
 Inputs, per tracker ``<name>`` of ``reference_tracker`` and ``trackers``: ``/<name>/attitude``
 (``QuaternionStamped``, frame ``icrf``) and ``/<name>/stars`` (``PointCloud2``, frame
@@ -17,8 +17,18 @@ Inputs, per tracker ``<name>`` of ``reference_tracker`` and ``trackers``: ``/<na
 at 10 Hz, so a burst or a short stall of this node loses nothing -- overridable per topic with
 the ``qos_overrides./<name>/<topic>.subscription.{reliability,history,depth}`` parameters
 (``QoSOverridingOptions.with_default_policies()``). A message the adapters refuse is counted in
-the engine's drop counters under a short reason (:func:`rejection_reason`) and logged (WARN,
-throttled); it leaves the estimate unchanged.
+the engine's drop counters under a short reason (:func:`rejection_reason`, re-exported from
+:mod:`startracker_align.offline`) and logged (WARN, throttled); it leaves the estimate
+unchanged.
+
+Silent trackers. The node notes the node-clock arrival of every tracker message. A tracker with
+no message for longer than ``tracker_timeout_s`` is reported silent: a WARN line once, and WARN
+in the diagnostics of every pair it belongs to (the reference: all pairs) for as long as it
+stays silent; the other pairs go on updating. When it is back, the length of the silence is
+logged and counted (``silent_gaps``, ``last_silent_gap_s``), and the pair's first update after
+it counts as an update gap (``update_gaps``, ``last_update_gap_s``, stamp time) -- the engine
+takes the new stamps as they come (exposures that lost their partner meanwhile are dropped and
+counted as ``unmatched_exposure``).
 
 Outputs (docs/interfaces.md), per aligned tracker, QoS :data:`OUTPUT_QOS` (RELIABLE, depth 10):
 ``/alignment/<name>/relative_attitude`` and ``/alignment/<name>/misalignment``
@@ -41,6 +51,7 @@ and every aligned tracker, declared once ``trackers`` is read), plus the node's 
 |---|---|---|---|---|
 | ``state_save_period_s`` | s | 1.0 | [0, 3600] | min. time between saves; 0 = every update |
 | ``diagnostics_period_s`` | s | 1.0 | [0.05, 60] | period of ``/diagnostics`` (read-only) |
+| ``tracker_timeout_s`` | s | 2.0 | [0.1, 3600] | a tracker silent this long is reported (WARN) |
 
 ``reference_tracker``, ``trackers``, ``state_file``, ``<name>.nominal_relative_attitude`` and
 ``diagnostics_period_s`` are read-only. Every other parameter may be set at run time: the merged
@@ -55,8 +66,10 @@ when ``state_file`` is empty or the write fails).
 
 Persistence (``state_file`` non-empty): the state is loaded at start-up (a missing file means a
 first start; a corrupt or mismatched one is ignored with a WARN and reported in the
-diagnostics, and estimation starts from q_nom), saved atomically after updates at most every
-``state_save_period_s``, and saved on shutdown (SIGINT).
+diagnostics, and estimation starts from q_nom; a loaded one is echoed in the diagnostics as
+``state_loaded.*``), saved atomically after updates at most every ``state_save_period_s``, and
+saved on shutdown (SIGINT). After a hard kill (SIGKILL, power loss) the node resumes from the
+last save: at most ``state_save_period_s`` of updates are lost, never the file itself.
 """
 
 from __future__ import annotations
@@ -91,11 +104,14 @@ from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateErr
 from startracker_align.core.rotations import ARCSEC_PER_RAD
 from startracker_align.msg_adapters import (AdapterError, make_diagnostic_array,
                                             numpy_to_diagnostic_status, numpy_to_ellipsoid,
-                                            numpy_to_quaternion_stamped, pointcloud2_to_stars,
-                                            quaternion_stamped_to_numpy, star_cloud_stamp_ns)
+                                            numpy_to_quaternion_stamped)
 from startracker_align.msg_adapters.diagnostics import OK, WARN
 from startracker_align.nodes._ros_params import (declare_spec, is_float_kind, merged_values,
                                                  python_value, read_parameter)
+from startracker_align.offline import EngineFeed, rejection_reason
+
+__all__ = ['AlignmentNode', 'INPUT_QOS', 'NODE_PARAMETERS', 'OUTPUT_QOS', 'main',
+           'rejection_reason']
 
 NODE_NAME = 'alignment_node'
 READY_MESSAGE = 'alignment_node ready'
@@ -122,6 +138,9 @@ NODE_PARAMETERS: tuple[ParameterSpec, ...] = (
                   'minimum time between two saves of state_file after updates, s '
                   '(0 = after every update)', 0.0, 3600.0),
     ParameterSpec('diagnostics_period_s', float, 1.0, 'period of /diagnostics, s', 0.05, 60.0),
+    ParameterSpec('tracker_timeout_s', float, 2.0,
+                  'a tracker without any message for longer than this is reported silent '
+                  '(WARN in /diagnostics), s of node clock', 0.1, 3600.0),
 )
 READ_ONLY_GLOBAL = frozenset({'reference_tracker', 'trackers', 'state_file'})
 READ_ONLY_TRACKER = frozenset({'nominal_relative_attitude'})
@@ -132,34 +151,6 @@ NOT_DROPS = frozenset({'pairs_rejected', 'ellipsoid_inflations'})
 
 #: Minimum time between two repeated WARN/ERROR lines of one kind from a callback, s.
 LOG_THROTTLE_S = 5.0
-
-
-def rejection_reason(error: AdapterError, kind: str) -> str:
-    """Short counter reason for a message refused by the adapters.
-
-    Args:
-        error: what the adapter raised (its ``field`` and ``problem``).
-        kind: ``'attitude'`` or ``'stars'``.
-
-    Returns:
-        ``wrong_frame_id``, ``bad_stamp``, ``too_many_stars``, ``non_finite_value``,
-        ``non_unit_vector`` (stars) / ``non_unit_quaternion`` (attitude),
-        ``duplicate_star_id``, else ``bad_cloud_layout`` (stars) / ``bad_attitude``.
-    """
-    fld, problem = error.field, error.problem
-    if fld == 'header.frame_id':
-        return 'wrong_frame_id'
-    if fld.startswith('header'):
-        return 'bad_stamp'
-    if 'max_points' in problem:
-        return 'too_many_stars'
-    if 'finite' in problem:
-        return 'non_finite_value'
-    if 'not a unit' in problem or 'not unit' in problem:
-        return 'non_unit_vector' if kind == 'stars' else 'non_unit_quaternion'
-    if fld == 'star_id' and 'more than once' in problem:
-        return 'duplicate_star_id'
-    return 'bad_cloud_layout' if kind == 'stars' else 'bad_attitude'
 
 
 def _check_node_parameter(spec: ParameterSpec, value: Any) -> float:
@@ -183,6 +174,24 @@ class _PairStatus:
     published: int = 0
     inconsistent_since_report: int = 0
     drops_reported: int = 0
+    #: consecutive updates further apart than tracker_timeout_s in stamp time
+    update_gaps: int = 0
+    last_update_gap_s: float = 0.0
+    #: silences (this tracker's + the reference's) and update gaps at the previous report
+    gaps_reported: int = 0
+
+
+@dataclass
+class _TrackerLink:
+    """Arrival of one tracker's messages (node clock), for the silence and gap reports."""
+
+    messages: int = 0
+    last_receive_ns: int | None = None
+    #: silences longer than tracker_timeout_s that ended (the tracker came back)
+    gaps: int = 0
+    last_gap_s: float = 0.0
+    longest_gap_s: float = 0.0
+    silent_logged: bool = False
 
 
 @dataclass
@@ -206,7 +215,11 @@ class AlignmentNode(Node):
         self._declare_parameters()
         self.cfg = AlignmentConfig.from_params(self.core_parameters())
         self.engine = AlignmentEngine(self.cfg)
+        self._feed = EngineFeed(self.engine, on_refused=self._on_refused)
         self._pairs = {name: _PairStatus() for name in self.cfg.trackers}
+        self._links = {name: _TrackerLink() for name in self.cfg.all_trackers}
+        self._start_ns = self._now_ns()
+        self._loaded: dict[str, PairUpdate] = {}
         self._state = _StateStatus()
         self._load_state()
 
@@ -301,42 +314,62 @@ class AlignmentNode(Node):
             for reason, count in per.items():
                 engine.counters[tracker][reason] = count
         self.cfg, self.engine = cfg, engine
+        self._feed.engine = engine
         self._state.dirty = True
 
     # -- inputs ----------------------------------------------------------------------------
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
-    def _refuse(self, tracker: str, kind: str, error: AdapterError) -> None:
-        reason = rejection_reason(error, kind)
-        self.engine.reject(tracker, reason)
+    def _on_refused(self, tracker: str, kind: str, reason: str, error: AdapterError) -> None:
+        """``EngineFeed`` callback: the message was counted under ``reason``; log it."""
         self.get_logger().warning(f'/{tracker}/{kind} message dropped ({reason}): {error}',
                                   throttle_duration_sec=LOG_THROTTLE_S)
 
+    def _tracker_timeout_ns(self) -> int:
+        return int(float(self.get_parameter('tracker_timeout_s').value) * 1e9)
+
+    def _heard(self, tracker: str, receive_ns: int) -> None:
+        """Bookkeeping of a message of ``tracker`` (any, also one refused later): a silence
+        longer than ``tracker_timeout_s`` that ends here is counted as a gap and logged."""
+        link = self._links.get(tracker)
+        if link is None:
+            return
+        if link.last_receive_ns is not None:
+            silence_ns = receive_ns - link.last_receive_ns
+            if silence_ns > self._tracker_timeout_ns():
+                link.gaps += 1
+                link.last_gap_s = silence_ns * 1e-9
+                link.longest_gap_s = max(link.longest_gap_s, link.last_gap_s)
+                self.get_logger().warning(f'{tracker}: messages again after a '
+                                          f'{link.last_gap_s:.3f} s silence')
+        link.silent_logged = False
+        link.last_receive_ns = receive_ns
+        link.messages += 1
+
     def _on_attitude(self, tracker: str, msg: QuaternionStamped) -> None:
         receive_ns = self._now_ns()
-        try:
-            stamp_ns, q_xyzw = quaternion_stamped_to_numpy(msg, expected_frame_id='icrf')
-        except AdapterError as exc:
-            self._refuse(tracker, 'attitude', exc)
-            return
-        self._handle(self.engine.add_attitude(tracker, stamp_ns, q_xyzw, receive_ns))
+        self._heard(tracker, receive_ns)
+        self._handle(self._feed.attitude(tracker, msg, receive_ns))
 
     def _on_stars(self, tracker: str, msg: PointCloud2) -> None:
         receive_ns = self._now_ns()
-        try:
-            stars = pointcloud2_to_stars(msg, expected_frame_id=tracker,
-                                         max_points=self.cfg.max_stars_per_frame)
-            stamp_ns = star_cloud_stamp_ns(msg)
-        except AdapterError as exc:
-            self._refuse(tracker, 'stars', exc)
-            return
-        self._handle(self.engine.add_stars(tracker, stamp_ns, stars, receive_ns))
+        self._heard(tracker, receive_ns)
+        self._handle(self._feed.stars(tracker, msg, receive_ns))
 
     # -- outputs ---------------------------------------------------------------------------
     def _handle(self, updates: list[PairUpdate]) -> None:
         for update in updates:
             status = self._pairs[update.tracker]
+            previous = status.last_update
+            if previous is not None and \
+                    update.stamp_ns - previous.stamp_ns > self._tracker_timeout_ns():
+                status.update_gaps += 1
+                status.last_update_gap_s = (update.stamp_ns - previous.stamp_ns) * 1e-9
+                self.get_logger().warning(
+                    f'{update.reference}-{update.tracker}: updates resume at stamp '
+                    f'{update.stamp_ns} after a gap of {status.last_update_gap_s:.3f} s '
+                    f'(stamp time); frames {update.frames}')
             status.last_update = update
             if not update.consistent:
                 status.inconsistent_since_report += 1
@@ -385,19 +418,38 @@ class AlignmentNode(Node):
     def pair_status(self, name: str) -> DiagnosticStatus:
         """Diagnostic status of pair ``<ref>-<name>``; resets the since-last-report counts.
 
-        Level WARN when data were dropped (either tracker's messages or exposures, stars
-        screened out) since the previous report, when an update found the ellipsoid
-        inconsistent (and inflated it) since then, or on the first report after a state file
-        was refused; OK otherwise. Values: ``frames``, totals ``pairs_used``,
-        ``pairs_rejected``, ``stars_rejected``, ``inflations``, ``semi_axes_arcsec`` (ascending),
-        ``largest_semi_axis_arcsec``, ``misalignment_rotvec_arcsec`` (θ̂), ``consistent`` (of
-        the last update), ``guaranteed``, ``last_stamp_ns``, ``published``, ``drops_total``,
+        Level WARN when, since the previous report, data were dropped (either tracker's
+        messages or exposures, stars screened out), an update found the ellipsoid inconsistent
+        (and inflated it), a silent tracker came back or the pair's updates resumed after a
+        gap; while either tracker is silent (no message for longer than
+        ``tracker_timeout_s``); on the first report after a state file was refused. OK
+        otherwise.
+
+        Values: ``frames``, totals ``pairs_used``, ``pairs_rejected``, ``stars_rejected``,
+        ``inflations``, ``semi_axes_arcsec`` (ascending), ``largest_semi_axis_arcsec``,
+        ``misalignment_rotvec_arcsec`` (θ̂), ``consistent`` (of the last update),
+        ``guaranteed``, ``last_stamp_ns``, ``published``, ``drops_total``,
         ``drops_since_last_report``, ``drops.<reason>`` (this tracker),
-        ``reference_drops.<reason>`` (the reference tracker, shared by all pairs), ``state``.
+        ``reference_drops.<reason>`` (the reference tracker, shared by all pairs).
+
+        Link health, node clock (``<t>`` = the aligned tracker, ``reference_<t>`` = the
+        reference): ``tracker_timeout_s``; ``last_message_age_s`` (s since the tracker's last
+        message of either topic, refused ones included; since start-up while none came),
+        ``messages_received``, ``silent`` (age > timeout), ``silent_gaps`` (silences longer
+        than the timeout that ended), ``last_silent_gap_s``, ``longest_silent_gap_s``, and
+        the same with the prefix ``reference_``. Pair, stamp time: ``update_gaps`` (two
+        consecutive updates more than ``tracker_timeout_s`` apart), ``last_update_gap_s``.
+
+        State: ``state`` (what happened to the state file); after a state was loaded at
+        start-up, what was loaded, floats in ``repr`` (bit-exact): ``state_loaded.frames``,
+        ``state_loaded.last_stamp_ns``, ``state_loaded.misalignment_rotvec_rad`` (θ̂, 3),
+        ``state_loaded.ellipsoid_rad2`` (P row-major, 9).
         """
         ref = self.cfg.reference_tracker
         aligner = self.engine.pairs[name]
         status = self._pairs[name]
+        now_ns = self._now_ns()
+        timeout_s = self._tracker_timeout_ns() * 1e-9
         current = aligner.output(aligner.last_stamp_ns or 0)
         drops, ref_drops = self._drops(name), self._drops(ref)
         total = sum(drops.values()) + sum(ref_drops.values())
@@ -405,9 +457,25 @@ class AlignmentNode(Node):
         status.drops_reported = total
         inconsistent = status.inconsistent_since_report
         status.inconsistent_since_report = 0
+        link, ref_link = self._links[name], self._links[ref]
+        gaps = link.gaps + ref_link.gaps + status.update_gaps
+        new_gaps = gaps - status.gaps_reported
+        status.gaps_reported = gaps
+        ages = {t: self._silence_s(t, now_ns) for t in (ref, name)}
         problems = []
+        for t in (name, ref):
+            if ages[t] > timeout_s:
+                what = 'no message yet' if self._links[t].last_receive_ns is None else \
+                    'no message'
+                problems.append(f'{t} silent: {what} for {ages[t]:.1f} s '
+                                f'(> tracker_timeout_s {timeout_s:g})')
         if new_drops > 0:
             problems.append(f'{new_drops} dropped since the last report')
+        if new_gaps > 0:
+            problems.append(
+                f'{new_gaps} gap(s) since the last report (last silence {name} '
+                f'{link.last_gap_s:.1f} s, {ref} {ref_link.last_gap_s:.1f} s; last update gap '
+                f'{status.last_update_gap_s:.1f} s)')
         if inconsistent:
             problems.append(f'ellipsoid inconsistent in {inconsistent} update(s), inflated')
         if self._state.warn_pending:
@@ -440,12 +508,54 @@ class AlignmentNode(Node):
         }
         values.update({f'drops.{k}': v for k, v in drops.items()})
         values.update({f'reference_drops.{k}': v for k, v in ref_drops.items()})
+        values['tracker_timeout_s'] = timeout_s
+        for prefix, t in (('', name), ('reference_', ref)):
+            lk = self._links[t]
+            values.update({
+                f'{prefix}last_message_age_s': ages[t],
+                f'{prefix}messages_received': lk.messages,
+                f'{prefix}silent': ages[t] > timeout_s,
+                f'{prefix}silent_gaps': lk.gaps,
+                f'{prefix}last_silent_gap_s': lk.last_gap_s,
+                f'{prefix}longest_silent_gap_s': lk.longest_gap_s,
+            })
+        values['update_gaps'] = status.update_gaps
+        values['last_update_gap_s'] = status.last_update_gap_s
         values['state'] = self._state.summary
+        loaded = self._loaded.get(name)
+        if loaded is not None:
+            values['state_loaded.frames'] = loaded.frames
+            values['state_loaded.last_stamp_ns'] = loaded.stamp_ns
+            values['state_loaded.misalignment_rotvec_rad'] = [
+                float(x) for x in loaded.misalignment_rotvec_rad]
+            values['state_loaded.ellipsoid_rad2'] = [
+                float(x) for x in np.asarray(loaded.ellipsoid_rad2).ravel()]
         pair = f'{ref}-{name}'
         return numpy_to_diagnostic_status(pair, level, message, pair, values)
 
+    def _silence_s(self, tracker: str, now_ns: int) -> float:
+        """Seconds since the last message of ``tracker`` (since start-up if none yet)."""
+        link = self._links[tracker]
+        since = self._start_ns if link.last_receive_ns is None else link.last_receive_ns
+        return max(now_ns - since, 0) * 1e-9
+
+    def _log_silences(self, now_ns: int) -> None:
+        """One WARN line when a tracker becomes silent (again in :meth:`_heard` when it is
+        back)."""
+        timeout_s = self._tracker_timeout_ns() * 1e-9
+        for tracker, link in self._links.items():
+            age_s = self._silence_s(tracker, now_ns)
+            if age_s > timeout_s and not link.silent_logged:
+                link.silent_logged = True
+                what = ('no message yet' if link.last_receive_ns is None
+                        else 'no message')
+                self.get_logger().warning(
+                    f'{tracker} silent: {what} for {age_s:.3f} s (tracker_timeout_s '
+                    f'{timeout_s:g}); the other pairs go on')
+
     def _on_diagnostics_timer(self) -> None:
         now_ns = self._now_ns()
+        self._log_silences(now_ns)
         self._save_if_due(now_ns)
         statuses = [self.pair_status(name) for name in self.cfg.trackers]
         self._state.warn_pending = False
@@ -472,6 +582,7 @@ class AlignmentNode(Node):
         self._state.summary = f'loaded from {path}'
         for update in self.engine.outputs():
             self._pairs[update.tracker].last_update = update
+            self._loaded[update.tracker] = update
             self.get_logger().info(
                 f'state loaded: {update.reference}-{update.tracker} after {update.frames} '
                 f'frames, theta = {update.misalignment_rotvec_rad * ARCSEC_PER_RAD} arcsec, '

@@ -1,4 +1,5 @@
-"""Benchmark: every estimator x pairing x scenario, against the Cramér–Rao bound and the bias floor.
+"""Benchmark: every estimator x pairing x scenario, against the Cramér–Rao bound and the bias
+floor.
 
 ``startracker-align bench`` or ``python -m startracker_align.bench``:
 
@@ -38,8 +39,7 @@ from .core.ellipsoid import mahalanobis, semi_axes_rad
 from .core.estimators import (ESTIMATORS, ExposureContext, NoiseModel, crlb_information,
                               make_estimator)
 from .core.measurement import tangent_covariances
-from .core.rotations import ARCSEC_PER_RAD, arcsec_to_rad, quat_multiply, quat_rotate, \
-    quat_to_matrix, rotvec_to_quat
+from .core.rotations import ARCSEC_PER_RAD, arcsec_to_rad, quat_to_matrix
 from .core.simulator import Scenario, TrackerSpec, load_scenario
 
 SCENARIOS = ("paper", "paper_nobias", "bounded", "catalog")
@@ -277,8 +277,9 @@ def table(summary: list[dict[str, Any]]) -> str:
             f"| {s['scenario']} | {s['pairing']} | {s['estimator']} | {_fmt(s['final_mean'])} / "
             f"{_fmt(s['final_max'])} | {_fmt(s['to5_worst'])} | {_fmt(s['to2_worst'])} | "
             f"{_fmt(s['containment_min'], '.3f')} | {_fmt(s['semi_max'], '.1f')} | "
-            f"{_fmt(s['crlb'], '.3f')} | {_fmt(s['floor'], '.3f')} | {_fmt(s['ratio_crlb_max'])} | "
-            f"{_fmt(s['ratio_floor_max'])} | {_fmt(s['us_per_exposure'], '.0f')} |")
+            f"{_fmt(s['crlb'], '.3f')} | {_fmt(s['floor'], '.3f')} | "
+            f"{_fmt(s['ratio_crlb_max'])} | {_fmt(s['ratio_floor_max'])} | "
+            f"{_fmt(s['us_per_exposure'], '.0f')} |")
     return "\n".join(lines)
 
 
@@ -342,7 +343,9 @@ def plot(curves: dict[str, Any], path: Path, title: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="startracker-align bench", description=__doc__.split("\n")[0])
+    # the docstring's summary sentence, wrapped over its first two lines
+    description = " ".join(__doc__.split("\n\n")[0].split())
+    ap = argparse.ArgumentParser(prog="startracker-align bench", description=description)
     ap.add_argument("--quick", action="store_true", help="a subset, under a minute")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--exposures", type=int, default=150)

@@ -94,8 +94,10 @@ def test_future_and_old_stamps_against_receive_time():
     cfg, scn = _cfg(stamp_max_age_s=10.0)
     eng = AlignmentEngine(cfg)
     e = scn.simulator("st1").exposure(100)
-    assert eng.add_attitude("st1", e.stamp_ns, e.attitude_xyzw, receive_ns=e.stamp_ns - 5 * 10**9) == []
-    assert eng.add_attitude("st1", e.stamp_ns, e.attitude_xyzw, receive_ns=e.stamp_ns + 60 * 10**9) == []
+    assert eng.add_attitude("st1", e.stamp_ns, e.attitude_xyzw,
+                            receive_ns=e.stamp_ns - 5 * 10**9) == []
+    assert eng.add_attitude("st1", e.stamp_ns, e.attitude_xyzw,
+                            receive_ns=e.stamp_ns + 60 * 10**9) == []
     assert eng.counters["st1"]["stamp_in_future"] == 1
     assert eng.counters["st1"]["stamp_too_old"] == 1
 
@@ -165,14 +167,16 @@ def test_three_trackers_each_pair_on_its_own():
         params[f"{t}.noise_model"] = "polar_angles"
         params[f"{t}.noise_sigma_arcsec"] = 0.5
     for t in ("st2", "st3"):
-        params[f"{t}.nominal_relative_attitude"] = list(scn.nominal_relative_attitude_xyzw("st1", t))
+        params[f"{t}.nominal_relative_attitude"] = list(
+            scn.nominal_relative_attitude_xyzw("st1", t))
     eng = AlignmentEngine(AlignmentConfig.from_params(params))
     sims = {t: scn.simulator(t) for t in ("st1", "st2", "st3")}
     last = {}
     for k in range(30):
         for t in ("st3", "st1", "st2"):
             e = sims[t].exposure(k)
-            for u in eng.add_attitude(t, e.stamp_ns, e.attitude_xyzw) + eng.add_stars(t, e.stamp_ns, e.stars):
+            for u in (eng.add_attitude(t, e.stamp_ns, e.attitude_xyzw)
+                      + eng.add_stars(t, e.stamp_ns, e.stars)):
                 last[u.tracker] = u
     for t in ("st2", "st3"):
         err = last[t].misalignment_rotvec_rad - scn.true_misalignment_rotvec_rad("st1", t)

@@ -85,7 +85,8 @@ def test_pair_bound_is_the_exact_worst_case_and_exceeds_the_printed_one():
     # ψ = 60°, δ_r = δ_s = 3": worst |cos ψ̃ − cos ψ| over |ψ̃ − ψ| <= 6"
     psi, d = np.radians(60.0), 6.0 * AS
     bound = m.angular_distance_bound(np.array([np.cos(psi)]), d)[0]
-    assert bound == pytest.approx(np.cos(psi) - np.cos(psi + d), rel=1e-12)  # widening wins for ψ < 90°
+    # widening wins for ψ < 90°
+    assert bound == pytest.approx(np.cos(psi) - np.cos(psi + d), rel=1e-12)
     assert bound == pytest.approx(d * np.sin(psi), rel=1e-4)
     # the paper's δz² <= δ_r² + δ_s² is exceeded by the attainable worst case
     assert bound > np.sqrt(2) * 3.0 * AS * np.sin(psi)

@@ -22,11 +22,11 @@ def _random_case(seed):
 
 
 def _points_in_intersection(rng, c, p, h, y, delta, n=4000):
-    l = np.linalg.cholesky(p)
+    chol = np.linalg.cholesky(p)
     u = rng.normal(size=(n, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     u *= rng.uniform(0, 1, size=(n, 1)) ** (1 / 3)
-    pts = c + u @ l.T
+    pts = c + u @ chol.T
     return pts[np.abs(y - pts @ h) <= delta]
 
 

@@ -76,7 +76,8 @@ class ParameterSpec:
 
 
 GLOBAL_PARAMETERS: tuple[ParameterSpec, ...] = (
-    ParameterSpec("reference_tracker", str, "st1", "name of the reference tracker <ref> (frame of θ and P)"),
+    ParameterSpec("reference_tracker", str, "st1",
+                  "name of the reference tracker <ref> (frame of θ and P)"),
     ParameterSpec("trackers", list, ["st2"], "trackers aligned to the reference, each on its own"),
     ParameterSpec("initial_bound_arcmin", float, 30.0,
                   "radius of the initial ball P0 = r² I, arcmin", 1e-6, 600.0),
@@ -87,7 +88,8 @@ GLOBAL_PARAMETERS: tuple[ParameterSpec, ...] = (
                   "guaranteed observer: minimal-volume or minimal-trace outer ellipsoid",
                   choices=CRITERIA),
     ParameterSpec("misalignment_rate_bound_arcsec_s", float, 0.0,
-                  "bound on the drift rate of the misalignment, arcsec/s (0 = constant)", 0.0, 100.0),
+                  "bound on the drift rate of the misalignment, arcsec/s (0 = constant)",
+                  0.0, 100.0),
     ParameterSpec("sync_tolerance_s", float, 0.001,
                   "stamps of one exposure match within this, s", 0.0, 1.0),
     ParameterSpec("sync_timeout_s", float, 2.0,
@@ -176,9 +178,11 @@ class AlignmentConfig:
         for t in trackers:
             _check_name(t, "trackers")
         if ref in trackers:
-            raise ValueError(f"trackers: the reference tracker {ref!r} cannot be aligned to itself")
+            raise ValueError(
+                f"trackers: the reference tracker {ref!r} cannot be aligned to itself")
         if len(set(trackers)) != len(trackers) or not trackers:
-            raise ValueError(f"trackers: expected distinct names, at least one, got {list(trackers)}")
+            raise ValueError(
+                f"trackers: expected distinct names, at least one, got {list(trackers)}")
         tcs: dict[str, TrackerConfig] = {}
         for name in (ref, *trackers):
             tkw: dict[str, Any] = {}
@@ -195,7 +199,8 @@ class AlignmentConfig:
             q = tkw.get("nominal_relative_attitude") or None
             if q is not None:
                 if name == ref:
-                    raise ValueError(f"{name}.nominal_relative_attitude: not for the reference tracker")
+                    raise ValueError(
+                        f"{name}.nominal_relative_attitude: not for the reference tracker")
                 q = _check_quat(q, f"{name}.nominal_relative_attitude")
             tcs[name] = TrackerConfig(name, bound, sigma, tkw.get("noise_model", "isotropic"), q)
         unknown = [k for k in flat if k not in known and k.split(".", 1)[0] not in tcs
@@ -219,8 +224,10 @@ class AlignmentConfig:
         return cls.from_params(extract_ros_parameters(doc, node_name, str(path)))
 
 
-def extract_ros_parameters(doc: Any, node_name: str, where: str = "parameters") -> dict[str, Any]:
-    """The ``ros__parameters`` mapping of ``node_name`` (also ``/node_name``, ``/**``) in ``doc``."""
+def extract_ros_parameters(doc: Any, node_name: str,
+                           where: str = "parameters") -> dict[str, Any]:
+    """The ``ros__parameters`` mapping of ``node_name`` (also ``/node_name``, ``/**``) in
+    ``doc``."""
     if not isinstance(doc, dict):
         raise ValueError(f"{where}: expected a mapping of node names")
     for key in (node_name, "/" + node_name, "/**"):

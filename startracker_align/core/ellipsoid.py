@@ -1,4 +1,5 @@
-"""Ellipsoidal sets ``E(c, P) = {θ | (θ − c)ᵀ P⁻¹ (θ − c) <= 1}`` (P symmetric positive definite)."""
+"""Ellipsoidal sets ``E(c, P) = {θ | (θ − c)ᵀ P⁻¹ (θ − c) <= 1}`` (P symmetric positive
+definite)."""
 
 from __future__ import annotations
 

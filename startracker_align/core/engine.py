@@ -91,7 +91,8 @@ class PairAligner:
         self.reference = cfg.reference_tracker
         tref, tname = cfg.tracker(self.reference), cfg.tracker(name)
         self.noise_ref = NoiseModel(float(arcsec_to_rad(tref.measurement_bound_arcsec)),
-                                    float(arcsec_to_rad(tref.noise_sigma_arcsec)), tref.noise_model)
+                                    float(arcsec_to_rad(tref.noise_sigma_arcsec)),
+                                    tref.noise_model)
         self.noise_other = NoiseModel(float(arcsec_to_rad(tname.measurement_bound_arcsec)),
                                       float(arcsec_to_rad(tname.noise_sigma_arcsec)),
                                       tname.noise_model)
@@ -125,7 +126,8 @@ class PairAligner:
                               self.cfg.pairing, dt_s)
         before = self.estimator.state_dict()
         report = self.estimator.update(ctx)
-        if not (np.all(np.isfinite(self.estimator.theta_rad)) and is_spd(self.estimator.shape_rad2)):
+        if not (np.all(np.isfinite(self.estimator.theta_rad))
+                and is_spd(self.estimator.shape_rad2)):
             # never publish NaN or a broken P: roll back this exposure (counted by the caller)
             self.estimator.load_state_dict(before)
             raise FloatingPointError("estimator produced a non-finite or non-SPD state")
@@ -207,7 +209,8 @@ class AlignmentEngine:
 
     # -- counting ---------------------------------------------------------------------
     def reject(self, tracker: str, reason: str) -> None:
-        """Count a dropped message/exposure of ``tracker`` for ``reason`` (shell-side checks too)."""
+        """Count a dropped message/exposure of ``tracker`` for ``reason`` (shell-side checks
+        too)."""
         self.counters[tracker][reason] += 1
 
     def counter_totals(self) -> dict[str, int]:
@@ -264,7 +267,8 @@ class AlignmentEngine:
             if stamp_ns - receive_ns > self.cfg.stamp_future_tolerance_s * 1e9:
                 self.reject(tracker, "stamp_in_future")
                 return None
-            if self.cfg.stamp_max_age_s > 0 and receive_ns - stamp_ns > self.cfg.stamp_max_age_s * 1e9:
+            if (self.cfg.stamp_max_age_s > 0
+                    and receive_ns - stamp_ns > self.cfg.stamp_max_age_s * 1e9):
                 self.reject(tracker, "stamp_too_old")
                 return None
         last = self._last_stamp_for(tracker)
@@ -413,7 +417,8 @@ class AlignmentEngine:
         c = self.cfg
         return {"estimator": c.estimator, "pairing": c.pairing,
                 "trackers": list(c.trackers),
-                "bounds_arcsec": {t: c.tracker(t).measurement_bound_arcsec for t in c.all_trackers}}
+                "bounds_arcsec": {t: c.tracker(t).measurement_bound_arcsec
+                                  for t in c.all_trackers}}
 
     def load_state_dict(self, d: Any) -> None:
         """Restore all pairs or none; raises :class:`StateError` saying why."""

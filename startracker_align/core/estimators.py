@@ -1,18 +1,20 @@
 """Exposure-level estimators of the misalignment θ of one tracker pair ``<ref>-<name>``.
 
 Each estimator consumes one matched exposure of both trackers at a time (an
-:class:`ExposureContext`) and keeps ``theta_rad`` (3,) and ``shape_rad2`` (3, 3):
+:class:`ExposureContext`) and keeps ``theta_rad`` (3,) and ``shape_rad2`` (3, 3). By name, its
+kind, and what its ``shape_rad2`` is:
 
-| name          | kind        | ``shape_rad2`` is                                              |
-|---------------|-------------|----------------------------------------------------------------|
-| ``guaranteed``| set-member. | the guaranteed ellipsoid (minimal volume), contains the truth   |
-| ``paper``     | set-member. | the paper's observer as printed (δ = δ_r + δ_s, the true bound)  |
-| ``paper_tuned``| set-member.| the paper's observer with δ scaled down (its "few arcsec"; not provable) |
-| ``hybrid``    | both        | GLS centre, guaranteed P scaled by (1 + d)²: contains the guaranteed set |
-| ``gls``       | point       | batch generalised LS (pair correlation under ``all``); 3-σ covariance ellipsoid |
-| ``rls``       | point       | scalar Kalman / recursive LS, pairs treated as independent; 3-σ cov. |
-| ``naive``     | point       | mean of the relative attitude from the two attitude quaternions |
-| ``wahba``     | point       | per-exposure SVD attitude of each tracker, information-weighted mean |
+* ``guaranteed`` — set-membership: the guaranteed ellipsoid (minimal volume), contains the truth.
+* ``paper`` — set-membership: the paper's observer as printed (δ = δ_r + δ_s, the true bound).
+* ``paper_tuned`` — set-membership: the paper's observer with δ scaled down (its "few arcsec";
+  not provable).
+* ``hybrid`` — both: GLS centre, guaranteed P scaled by (1 + d)²: contains the guaranteed set.
+* ``gls`` — point: batch generalised LS (pair correlation under ``all``); 3-σ covariance
+  ellipsoid.
+* ``rls`` — point: scalar Kalman / recursive LS, pairs treated as independent; 3-σ covariance
+  ellipsoid.
+* ``naive`` — point: mean of the relative attitude from the two attitude quaternions.
+* ``wahba`` — point: per-exposure SVD attitude of each tracker, information-weighted mean.
 
 "3-σ covariance ellipsoid": covariance × :data:`COVARIANCE_ELLIPSOID_SCALE` (χ²₃ at 99.73 %);
 a confidence region, not a guarantee.
@@ -224,7 +226,8 @@ class SetMembershipEstimator(Estimator):
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         if self.process_rate_rad_s > 0.0 and ctx.dt_s > 0.0:
-            self.shape_rad2 = minkowski_sum_ball(self.shape_rad2, self.process_rate_rad_s * ctx.dt_s)
+            self.shape_rad2 = minkowski_sum_ball(self.shape_rad2,
+                                                 self.process_rate_rad_s * ctx.dt_s)
         theta_lin = self.theta_rad.copy()
         meas = _measurements(ctx, theta_lin)
         report = ExposureReport(pairs_total=meas.count)
@@ -236,7 +239,8 @@ class SetMembershipEstimator(Estimator):
         for _ in range(MAX_INFLATIONS + 1):
             remainder = (LINEARIZATION_CONSTANT * float(np.linalg.eigvalsh(self.shape_rad2)[-1])
                          if self.add_remainder else 0.0)
-            sigma = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", meas.h, self.shape_rad2, meas.h), 0))
+            sigma = np.sqrt(np.maximum(
+                np.einsum("ij,jk,ik->i", meas.h, self.shape_rad2, meas.h), 0))
             e = y - meas.h @ self.theta_rad
             bad = np.abs(e) > (delta0 + remainder + sigma) * (1.0 + obs.CONSISTENCY_RTOL)
             report.inconsistent_pairs = int(np.count_nonzero(bad))
@@ -254,17 +258,17 @@ class SetMembershipEstimator(Estimator):
         hs, ys, ds, mus = meas.h.tolist(), y.tolist(), delta0.tolist(), meas.h_error_bound.tolist()
         c_lin = LINEARIZATION_CONSTANT if self.add_remainder else 0.0
         used = 0
-        for l in np.flatnonzero(screen.keep).tolist():
+        for idx in np.flatnonzero(screen.keep).tolist():
             # the set still contains the truth, so |θ − θ_lin| <= sqrt(λmax P) + |θ̂ − θ_lin|;
             # λmax <= the largest absolute row sum (Gershgorin), cheap and tight for P0 = r² I
             (a0, a1, a2), (_, b1, b2), (_, _, c2) = p
             rad = (max(abs(a0) + abs(a1) + abs(a2), abs(a1) + abs(b1) + abs(b2),
                        abs(a2) + abs(b2) + abs(c2)) ** 0.5
                    + ((theta[0] - t0) ** 2 + (theta[1] - t1) ** 2 + (theta[2] - t2) ** 2) ** 0.5)
-            theta, p, status = self._step(theta, p, hs[l], ys[l], ds[l] + c_lin * rad * rad,
-                                          mus[l])
+            theta, p, status = self._step(theta, p, hs[idx], ys[idx], ds[idx] + c_lin * rad * rad,
+                                          mus[idx])
             if status == obs.INCONSISTENT:
-                screen.keep[l] = False
+                screen.keep[idx] = False
             else:
                 used += 1
         self.theta_rad, self.shape_rad2 = np.array(theta), np.array(p)
@@ -321,7 +325,8 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
     Cholesky solves of a 2(m1+m2)-square system instead of an SVD of ``F``.
     """
     rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
-    l_r = tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad, ctx.noise_ref.model)
+    l_r = tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
+                          ctx.noise_ref.model)
     l_s = rot @ tangent_factors(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
                                 ctx.noise_other.model)
     f = pair_noise_factor(meas, l_r, l_s, ctx.ref.stars.count, ctx.other.stars.count)
@@ -349,9 +354,9 @@ def _gate(meas: PairMeasurements, theta: FloatArray, p_cov: FloatArray, ctx: Exp
 class GlsEstimator(Estimator):
     """Batch generalised least squares in information form (relinearised each exposure).
 
-    ``Λ = P0⁻¹ + Σ_k H̃_kᵀ H̃_k``, ``η = Σ_k H̃_kᵀ ỹ_k``, ``θ̂ = Λ⁻¹ η``, with ``H̃, ỹ`` whitened by
-    the exposure's pair-noise covariance (correlated under ``all``; pseudo-inverse, since its rank
-    is at most ``2 (m1 + m2)``).
+    ``Λ = P0⁻¹ + Σ_k H̃_kᵀ H̃_k``, ``η = Σ_k H̃_kᵀ ỹ_k``, ``θ̂ = Λ⁻¹ η``, with ``H̃, ỹ`` whitened
+    by the exposure's pair-noise covariance (correlated under ``all``; pseudo-inverse, since its
+    rank is at most ``2 (m1 + m2)``).
     """
 
     name = "gls"
@@ -381,7 +386,8 @@ class GlsEstimator(Estimator):
         if keep is None:
             screen = screen_pairs(meas, _gate(meas, self.theta_rad, self.covariance_rad2, ctx))
             keep = screen.keep
-            report.stars_rejected = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
+            report.stars_rejected = (len(screen.rejected_ref_stars)
+                                     + len(screen.rejected_other_stars))
         sub = meas.subset(keep)
         if sub.count:
             info, vec = _pair_information(ctx, sub)
@@ -424,7 +430,8 @@ class RlsEstimator(Estimator):
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         if self.process_rate_rad_s > 0.0 and ctx.dt_s > 0.0:
-            self.covariance_rad2 = self.covariance_rad2 + (self.process_rate_rad_s * ctx.dt_s) ** 2 * np.eye(3)
+            self.covariance_rad2 = (self.covariance_rad2
+                                    + (self.process_rate_rad_s * ctx.dt_s) ** 2 * np.eye(3))
         meas = _measurements(ctx, self.theta_rad)
         report = ExposureReport(pairs_total=meas.count)
         if meas.count == 0:
@@ -433,7 +440,8 @@ class RlsEstimator(Estimator):
         report.stars_rejected = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
         sub = meas.subset(screen.keep)
         rot = quat_to_matrix(quat_multiply(rotvec_to_quat(sub.theta_lin_rad), ctx.q_nom_xyzw))
-        cov_r = tangent_covariances(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad, ctx.noise_ref.model)
+        cov_r = tangent_covariances(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
+                                    ctx.noise_ref.model)
         cov_s = rot @ tangent_covariances(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
                                           ctx.noise_other.model) @ rot.T
         r_var = (np.einsum("ni,nij,nj->n", sub.s_hat, cov_r[sub.ref_index], sub.s_hat)
@@ -441,14 +449,14 @@ class RlsEstimator(Estimator):
         y = sub.linear_measurement
         theta, p = self.theta_rad, self.covariance_rad2
         eye = np.eye(3)
-        for l in range(sub.count):
-            h = sub.h[l]
+        for idx in range(sub.count):
+            h = sub.h[idx]
             ph = p @ h
-            s = float(h @ ph) + float(r_var[l])
+            s = float(h @ ph) + float(r_var[idx])
             k = ph / s
-            theta = theta + k * float(y[l] - h @ theta)
+            theta = theta + k * float(y[idx] - h @ theta)
             a = eye - np.outer(k, h)
-            p = symmetrize(a @ p @ a.T + float(r_var[l]) * np.outer(k, k))
+            p = symmetrize(a @ p @ a.T + float(r_var[idx]) * np.outer(k, k))
         self.theta_rad, self.covariance_rad2 = theta, p
         self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * p
         report.pairs_used = sub.count
@@ -463,7 +471,8 @@ class RlsEstimator(Estimator):
     def load_state_dict(self, d: dict[str, Any]) -> None:
         super().load_state_dict(d)
         from .ellipsoid import validate_shape_matrix
-        self.covariance_rad2 = validate_shape_matrix(np.asarray(d["covariance_rad2"]), "covariance_rad2")
+        self.covariance_rad2 = validate_shape_matrix(np.asarray(d["covariance_rad2"]),
+                                                     "covariance_rad2")
 
 
 class HybridEstimator(Estimator):
@@ -546,7 +555,8 @@ class NaiveEstimator(Estimator):
         self.sum_sq += np.outer(th, th)
         self.theta_rad = self.sum / self.count
         if self.count >= 4:
-            cov = (self.sum_sq / self.count - np.outer(self.theta_rad, self.theta_rad)) / self.count
+            cov = ((self.sum_sq / self.count - np.outer(self.theta_rad, self.theta_rad))
+                   / self.count)
             cov = symmetrize(cov) + 1e-30 * np.eye(3)
         else:
             cov = self.initial_radius_rad**2 * np.eye(3)

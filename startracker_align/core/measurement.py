@@ -104,7 +104,8 @@ class PairMeasurements:
         )
 
 
-def pair_indices(m_ref: int, m_other: int, pairing: str) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+def pair_indices(m_ref: int, m_other: int,
+                 pairing: str) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Indices ``(i, j)`` of the cross pairs for a pairing mode (see :data:`PAIRING_MODES`)."""
     if pairing == "paper":
         n = min(m_ref, m_other)

@@ -1,7 +1,7 @@
 """Ellipsoidal observers of the misalignment θ (scalar measurements, one at a time).
 
-All observers keep a centre ``θ̂`` (rad, ``<ref>`` frame) and a shape matrix ``P`` (rad²) of the set
-``E = {θ | (θ − θ̂)ᵀ P⁻¹ (θ − θ̂) <= 1}``. One scalar measurement is the strip
+All observers keep a centre ``θ̂`` (rad, ``<ref>`` frame) and a shape matrix ``P`` (rad²) of the
+set ``E = {θ | (θ − θ̂)ᵀ P⁻¹ (θ − θ̂) <= 1}``. One scalar measurement is the strip
 ``S = {θ | |y − h θ| <= δ}`` with ``y = z̃ + h θ_lin`` (see ``measurement.py``). Notation as in the
 paper: ``σ² = h P hᵀ`` (the half-width² of E's projection on h), innovation ``z̃ = y − h θ̂``,
 gain ``K = P hᵀ / σ²``.
@@ -130,7 +130,8 @@ def guaranteed_step(theta: list[float], p: list[list[float]], h: list[float], y:
     denom = d2 + lam * sigma2
     b = 1.0 + lam - lam * e_c * e_c / denom                    # scale of the family member
     g = lam * e_c / denom                                      # θ̂⁺ = θ̂ + λ P hᵀ z̃ / (δ² + λσ²)
-    c = lam / denom                                            # P⁺ = b (P − λ P hᵀ h P / (δ² + λσ²))
+    # P⁺ = b (P − λ P hᵀ h P / (δ² + λσ²))
+    c = lam / denom
     q01 = b * (p01 - c * ph0 * ph1)
     q02 = b * (p02 - c * ph0 * ph2)
     q12 = b * (p12 - c * ph1 * ph2)

@@ -90,7 +90,8 @@ def quat_normalize(q: ArrayLike) -> FloatArray:
 
 
 def quat_canonical(q: ArrayLike) -> FloatArray:
-    """The member of ``{q, -q}`` with ``w >= 0`` (for ``w == 0``, first non-zero of x, y, z > 0)."""
+    """The member of ``{q, -q}`` with ``w >= 0`` (for ``w == 0``, first non-zero of
+    x, y, z > 0)."""
     a = np.array(_as_array(q, 4, "q"), dtype=np.float64)
     flat = a.reshape(-1, 4)
     for row in flat:
@@ -153,7 +154,8 @@ def matrix_to_quat(m: ArrayLike) -> FloatArray:
     i = int(np.argmax(cands))
     if i == 3:
         w = 0.5 * np.sqrt(1.0 + tr)
-        q = np.array([(r[2, 1] - r[1, 2]), (r[0, 2] - r[2, 0]), (r[1, 0] - r[0, 1]), 0.0]) / (4 * w)
+        q = np.array([(r[2, 1] - r[1, 2]), (r[0, 2] - r[2, 0]), (r[1, 0] - r[0, 1]),
+                      0.0]) / (4 * w)
         q[3] = w
     else:
         j, k = (i + 1) % 3, (i + 2) % 3

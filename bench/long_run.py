@@ -31,9 +31,9 @@ def run(n: int, estimator: str, pairing: str, scenario: str, every: int,
     scn = load_scenario(scenario)
     bound = scn.tracker("st1").noise_bound_arcsec if scn.tracker("st1").noise_model == \
         "bounded_uniform" else 3.0
+    q_nom = scn.nominal_relative_attitude_xyzw("st1", "st2")
     params = {"reference_tracker": "st1", "trackers": ["st2"], "estimator": estimator,
-              "pairing": pairing,
-              "st2.nominal_relative_attitude": list(scn.nominal_relative_attitude_xyzw("st1", "st2"))}
+              "pairing": pairing, "st2.nominal_relative_attitude": list(q_nom)}
     for t in ("st1", "st2"):
         params[f"{t}.measurement_bound_arcsec"] = float(bound)
         params[f"{t}.noise_sigma_arcsec"] = float(bound) / 2.0
@@ -69,8 +69,9 @@ def run(n: int, estimator: str, pairing: str, scenario: str, every: int,
             err = np.linalg.norm(last.misalignment_rotvec_rad - theta_true) * ARCSEC_PER_RAD
             rate = (k + 1) / (time.perf_counter() - t0)
             if (k + 1) % (every * 10) == 0 or k + 1 == n or k + 1 == every:
-                print(f"| {k + 1} | {err:.3f} | {last.semi_axes_arcsec[-1]:.2f} | {spd} | {inside} "
-                      f"| {cur / 1024:.0f} ({(cur - base_mem) / 1024:+.0f}) | {rate:.0f} |",
+                print(f"| {k + 1} | {err:.3f} | {last.semi_axes_arcsec[-1]:.2f} | {spd} "
+                      f"| {inside} | {cur / 1024:.0f} ({(cur - base_mem) / 1024:+.0f}) "
+                      f"| {rate:.0f} |",
                       file=out, flush=True)
             ok &= spd and finite and inside
     cur, _ = tracemalloc.get_traced_memory()

@@ -19,7 +19,8 @@ FACTOR = 1.2
 
 
 def _run(estimator, misid_rate, seed):
-    scn = load_scenario("paper", overrides={"seed": seed, "misid_rate_per_exposure": misid_rate})
+    scn = load_scenario("paper", overrides={"seed": seed,
+                                            "misid_rate_per_exposure": misid_rate})
     s1, s2 = scn.simulator("st1"), scn.simulator("st2")
     noise = (assumed_noise(scn.tracker("st1")), assumed_noise(scn.tracker("st2")))
     q_nom = scn.nominal_relative_attitude_xyzw("st1", "st2")
@@ -27,7 +28,7 @@ def _run(estimator, misid_rate, seed):
     est = make_estimator(estimator, math.radians(0.5))
     inside, rejected, misid = True, 0, 0
     for k in range(N):
-        misid += (s1.truth(k)["misidentified_index"] >= 0) + (s2.truth(k)["misidentified_index"] >= 0)
+        misid += sum(s.truth(k)["misidentified_index"] >= 0 for s in (s1, s2))
         rep = est.update(ExposureContext(s1.exposure(k), s2.exposure(k), q_nom, noise[0],
                                          noise[1], "all"))
         rejected += rep.stars_rejected

@@ -6,16 +6,17 @@
 Feeds the paper scenario's exposures (bounded-noise variant by default, so that containment is
 a theorem, not a probability) through ``AlignmentEngine`` — the node's and ``process``'s code
 path — and every ``--check-every`` exposures checks: P symmetric positive definite (Cholesky),
-θ̂ finite, the truth inside the ellipsoid, and the traced Python heap (tracemalloc) against the
-level after the first check. Prints a table of the checkpoints and exits non-zero on any failure.
+θ̂ finite, the truth inside the ellipsoid, and the process's resident memory
+(``/proc/self/statm``; tracemalloc would slow the run several-fold) against the level after the
+first check. Prints a table of the checkpoints and exits non-zero on any failure.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
-import tracemalloc
 
 import numpy as np
 
@@ -24,6 +25,13 @@ from startracker_align.core.ellipsoid import mahalanobis
 from startracker_align.core.engine import AlignmentEngine
 from startracker_align.core.rotations import ARCSEC_PER_RAD
 from startracker_align.core.simulator import load_scenario
+
+
+def _rss_kib() -> float:
+    """Resident set size of this process, KiB (Linux)."""
+    with open("/proc/self/statm", encoding="ascii") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 1024
 
 
 def run(n: int, estimator: str, pairing: str, scenario: str, every: int,
@@ -40,7 +48,6 @@ def run(n: int, estimator: str, pairing: str, scenario: str, every: int,
     engine = AlignmentEngine(AlignmentConfig.from_params(params))
     sims = [scn.simulator("st1"), scn.simulator("st2")]
     theta_true = scn.true_misalignment_rotvec_rad("st1", "st2")
-    tracemalloc.start()
     base_mem = None
     ok = True
     t0 = time.perf_counter()
@@ -63,21 +70,20 @@ def run(n: int, estimator: str, pairing: str, scenario: str, every: int,
                 spd = False
             finite = bool(np.all(np.isfinite(last.misalignment_rotvec_rad)))
             inside = mahalanobis(p, last.misalignment_rotvec_rad, theta_true) <= 1.0 + 1e-9
-            cur, _ = tracemalloc.get_traced_memory()
+            cur = _rss_kib()
             if base_mem is None:
                 base_mem = cur
             err = np.linalg.norm(last.misalignment_rotvec_rad - theta_true) * ARCSEC_PER_RAD
             rate = (k + 1) / (time.perf_counter() - t0)
             if (k + 1) % (every * 10) == 0 or k + 1 == n or k + 1 == every:
                 print(f"| {k + 1} | {err:.3f} | {last.semi_axes_arcsec[-1]:.2f} | {spd} "
-                      f"| {inside} | {cur / 1024:.0f} ({(cur - base_mem) / 1024:+.0f}) "
+                      f"| {inside} | {cur:.0f} ({cur - base_mem:+.0f}) "
                       f"| {rate:.0f} |",
                       file=out, flush=True)
             ok &= spd and finite and inside
-    cur, _ = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    growth_kib = (cur - (base_mem or cur)) / 1024
-    print(f"\nfinal heap growth since the first checkpoint: {growth_kib:+.0f} KiB; "
+    cur = _rss_kib()
+    growth_kib = cur - (base_mem or cur)
+    print(f"\nfinal RSS growth since the first checkpoint: {growth_kib:+.0f} KiB; "
           f"drops: {engine.counter_totals()}", file=out)
     return ok and growth_kib < 1024
 

@@ -1,4 +1,4 @@
-"""Long runs through the engine: SPD, finite, truth inside, heap flat (short version of
+"""Long runs through the engine: SPD, finite, truth inside, memory flat (short version of
 bench/long_run.py, which runs 10⁶ exposures)."""
 
 import importlib.util

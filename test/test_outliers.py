@@ -29,8 +29,8 @@ def _run(estimator, misid_rate, seed):
     inside, rejected, misid = True, 0, 0
     for k in range(N):
         misid += sum(s.truth(k)["misidentified_index"] >= 0 for s in (s1, s2))
-        rep = est.update(ExposureContext(s1.exposure(k), s2.exposure(k), q_nom, noise[0],
-                                         noise[1], "all"))
+        ctx = ExposureContext(s1.exposure(k), s2.exposure(k), q_nom, noise[0], noise[1], "all")
+        rep = est.update(ctx)
         rejected += rep.stars_rejected
         inside &= mahalanobis(est.shape_rad2, est.theta_rad, theta) <= 1.0 + 1e-9
     err = float(np.linalg.norm(est.theta_rad - theta) * ARCSEC_PER_RAD)
@@ -44,5 +44,6 @@ def test_one_misidentified_star_per_20_exposures(estimator):
     err, inside, rejected, misid = _run(estimator, 0.025, 7)
     assert misid >= 4
     assert clean_inside and inside
-    assert rejected >= misid - 1  # each wrong match caught (one may hide inside an early, wide set)
+    # each wrong match caught (one may hide inside an early, still wide set)
+    assert rejected >= misid - 1
     assert err <= FACTOR * clean_err + 0.2

@@ -40,14 +40,8 @@ from pathlib import Path
 DEFAULT_OUTPUT = (Path(__file__).resolve().parent.parent
                   / "startracker_align" / "core" / "data" / "bsc5_compact.csv")
 
-COLUMNS = (
-    "hr",
-    "ra_deg",
-    "dec_deg",
-    "vmag",
-    "pm_ra_arcsec_per_yr",
-    "pm_dec_arcsec_per_yr",
-)
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from startracker_align.core.catalog import CATALOG_COLUMNS as COLUMNS  # noqa: E402  (one source)
 
 
 def _field(line: str, first: int, last: int) -> str:

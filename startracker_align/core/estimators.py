@@ -186,10 +186,13 @@ class Estimator:
         return {"estimator": self.name, "theta_rad": self.theta_rad.tolist(),
                 "shape_rad2": self.shape_rad2.tolist()}
 
-    def load_state_dict(self, d: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`; raises ``ValueError`` when it does not fit."""
+    def _check_estimator_name(self, d: dict[str, Any]) -> None:
         if d.get("estimator") != self.name:
             raise ValueError(f"state is for estimator {d.get('estimator')!r}, not {self.name!r}")
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; raises ``ValueError`` when it does not fit."""
+        self._check_estimator_name(d)
         theta = np.asarray(d["theta_rad"], dtype=np.float64)
         shape = np.asarray(d["shape_rad2"], dtype=np.float64)
         if theta.shape != (3,) or not np.all(np.isfinite(theta)):
@@ -521,8 +524,7 @@ class HybridEstimator(Estimator):
                 "point": self.point_estimator.state_dict()}
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
-        if d.get("estimator") != self.name:
-            raise ValueError(f"state is for estimator {d.get('estimator')!r}, not {self.name!r}")
+        self._check_estimator_name(d)
         self.set_estimator.load_state_dict(d["set"])
         self.point_estimator.load_state_dict(d["point"])
         self._combine()

@@ -199,6 +199,8 @@ class _StateStatus:
     """What happened to the state file (reported in the diagnostics)."""
 
     summary: str = 'off'
+    #: what happened at start-up (``summary`` then); kept for the node's life
+    at_start: str = 'off'
     warn_pending: bool = False
     dirty: bool = False
     last_save_ns: int | None = None
@@ -222,6 +224,7 @@ class AlignmentNode(Node):
         self._loaded: dict[str, PairUpdate] = {}
         self._state = _StateStatus()
         self._load_state()
+        self._state.at_start = self._state.summary
 
         ref = self.cfg.reference_tracker
         self._outputs: dict[str, tuple[Any, Any, Any]] = {}
@@ -341,8 +344,8 @@ class AlignmentNode(Node):
                 link.gaps += 1
                 link.last_gap_s = silence_ns * 1e-9
                 link.longest_gap_s = max(link.longest_gap_s, link.last_gap_s)
-                self.get_logger().warning(f'{tracker}: messages again after a '
-                                          f'{link.last_gap_s:.3f} s silence')
+                self.get_logger().info(f'{tracker}: messages again after a '
+                                       f'{link.last_gap_s:.3f} s silence')
         link.silent_logged = False
         link.last_receive_ns = receive_ns
         link.messages += 1
@@ -440,10 +443,12 @@ class AlignmentNode(Node):
         the same with the prefix ``reference_``. Pair, stamp time: ``update_gaps`` (two
         consecutive updates more than ``tracker_timeout_s`` apart), ``last_update_gap_s``.
 
-        State: ``state`` (what happened to the state file); after a state was loaded at
-        start-up, what was loaded, floats in ``repr`` (bit-exact): ``state_loaded.frames``,
-        ``state_loaded.last_stamp_ns``, ``state_loaded.misalignment_rotvec_rad`` (θ̂, 3),
-        ``state_loaded.ellipsoid_rad2`` (P row-major, 9).
+        State: ``state`` (what happened to the state file last), ``state_at_start`` (what
+        happened to it at start-up: ``off``, ``new (...)``, ``loaded from <path>``,
+        ``ignored (<why>)``); after a state was loaded at start-up, what was loaded, floats
+        in ``repr`` (bit-exact): ``state_loaded.frames``, ``state_loaded.last_stamp_ns``,
+        ``state_loaded.misalignment_rotvec_rad`` (θ̂, 3), ``state_loaded.ellipsoid_rad2`` (P
+        row-major, 9).
         """
         ref = self.cfg.reference_tracker
         aligner = self.engine.pairs[name]
@@ -479,7 +484,7 @@ class AlignmentNode(Node):
         if inconsistent:
             problems.append(f'ellipsoid inconsistent in {inconsistent} update(s), inflated')
         if self._state.warn_pending:
-            problems.append(f'state file {self._state.summary}')
+            problems.append(f'state file {self._state.at_start}')
         if problems:
             level, message = WARN, '; '.join(problems)
         elif aligner.frames == 0:
@@ -522,6 +527,7 @@ class AlignmentNode(Node):
         values['update_gaps'] = status.update_gaps
         values['last_update_gap_s'] = status.last_update_gap_s
         values['state'] = self._state.summary
+        values['state_at_start'] = self._state.at_start
         loaded = self._loaded.get(name)
         if loaded is not None:
             values['state_loaded.frames'] = loaded.frames
@@ -549,9 +555,16 @@ class AlignmentNode(Node):
                 link.silent_logged = True
                 what = ('no message yet' if link.last_receive_ns is None
                         else 'no message')
+                ref = self.cfg.reference_tracker
+                if tracker == ref:
+                    effect = 'no pair can update'
+                elif len(self.cfg.trackers) > 1:
+                    effect = f'pair {ref}-{tracker} waits, the other pairs go on'
+                else:
+                    effect = f'pair {ref}-{tracker} waits'
                 self.get_logger().warning(
                     f'{tracker} silent: {what} for {age_s:.3f} s (tracker_timeout_s '
-                    f'{timeout_s:g}); the other pairs go on')
+                    f'{timeout_s:g}); {effect}')
 
     def _on_diagnostics_timer(self) -> None:
         now_ns = self._now_ns()

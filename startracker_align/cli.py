@@ -5,7 +5,7 @@ Subcommands::
     startracker-align simulate --duration S --out BAG [--params FILE] [--storage mcap|sqlite3]
                                [--scenario NAME|YAML | --tracker-params ST1.yaml ST2.yaml ...]
     startracker-align process BAG --params FILE --output OUT.json [--history OUT.csv]
-                              [--plot OUT.png] [--decoder rclpy|rosbags]
+                              [--plot OUT.png] [--decoder builtin|rclpy|rosbags]
     startracker-align bench [...]          (forwarded to startracker_align.bench)
 
 ``simulate`` writes the bag the ``star_tracker_sim`` nodes would produce, straight from the
@@ -90,8 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='per-exposure θ̂ (rad) and ellipsoid semi-axes (arcsec)')
     r.add_argument('--plot', type=Path, default=None, metavar='OUT.png',
                    help='convergence figure')
-    r.add_argument('--decoder', choices=('rclpy', 'rosbags'), default='rclpy',
-                   help='CDR decoder: rclpy (default) or the pure-Python rosbags typestore')
+    r.add_argument('--decoder', choices=('builtin', 'rclpy', 'rosbags'), default='builtin',
+                   help="CDR decoder: builtin (default; this package's reader of the tracker "
+                        'messages, rclpy for anything else), rclpy, or the pure-Python rosbags '
+                        'typestore; all give the same estimate')
 
     sub.add_parser('bench', help='benchmarks (see startracker-align bench --help)',
                    add_help=False)

@@ -35,6 +35,7 @@ from startracker_align.bags import (
     ATTITUDE_MSGTYPE,
     STARS_MSGTYPE,
     BagError,
+    decode_tracker_message,
     deserialize,
     discover_trackers,
     open_bag,
@@ -56,6 +57,27 @@ HISTORY_COLUMNS: tuple[str, ...] = (
     'stamp_ns', 'tracker', 'theta_x_rad', 'theta_y_rad', 'theta_z_rad',
     'semi_axis_1_arcsec', 'semi_axis_2_arcsec', 'semi_axis_3_arcsec',
 )
+
+
+#: Decoders of :func:`process_bag`: ``builtin`` (default) is
+#: :func:`startracker_align.bags.decode_tracker_message` (this package's CDR reader of the two
+#: tracker types, falling back to rclpy for anything else); ``rclpy`` and ``rosbags`` are
+#: :func:`startracker_align.bags.deserialize`'s. All three give the same values, hence the same
+#: estimates.
+DECODERS: tuple[str, ...] = ('builtin', 'rclpy', 'rosbags')
+
+
+def message_decoder(decoder: str) -> Callable[[str, Any], Any]:
+    """``decode(msgtype, cdr_bytes) -> message`` for one of :data:`DECODERS`.
+
+    Raises:
+        BagError: unknown decoder.
+    """
+    if decoder == 'builtin':
+        return decode_tracker_message
+    if decoder in ('rclpy', 'rosbags'):
+        return lambda msgtype, data: deserialize(msgtype, data, decoder)  # type: ignore[arg-type]
+    raise BagError(f"unknown decoder {decoder!r}: expected one of {', '.join(DECODERS)}")
 
 
 class ProcessError(ValueError):
@@ -207,7 +229,7 @@ def _check_tracker_topics(topics: dict[str, str], cfg: AlignmentConfig) -> None:
 def process_bag(
     bag_path: str | os.PathLike[str],
     cfg: AlignmentConfig,
-    decoder: str = 'rclpy',
+    decoder: str = 'builtin',
     progress: Callable[[int, int], None] | None = None,
 ) -> OfflineResult:
     """Run the alignment over a bag, message by message, exactly as the live node would.
@@ -215,13 +237,15 @@ def process_bag(
     Args:
         bag_path: rosbag2 bag (mcap or sqlite3).
         cfg: alignment configuration (reference, aligned trackers, ...).
-        decoder: ``"rclpy"`` or ``"rosbags"`` (see :func:`startracker_align.bags.deserialize`).
+        decoder: one of :data:`DECODERS` (``"builtin"``, ``"rclpy"``, ``"rosbags"``).
         progress: called as ``progress(done, total)`` (tracker messages) now and then.
 
     Raises:
-        BagError: the bag cannot be read (missing, not a bag, truncated, corrupt, empty, ...).
+        BagError: the bag cannot be read (missing, not a bag, truncated, corrupt, empty, ...)
+            or a message does not decode; unknown decoder.
         ProcessError: wrong topic types, missing topics, one tracker only, no usable exposure.
     """
+    decode = message_decoder(decoder)
     result = OfflineResult(config=cfg, bag=str(bag_path))
     with open_bag(bag_path) as bag:
         _check_tracker_topics(bag.topics, cfg)
@@ -234,7 +258,7 @@ def process_bag(
         total = sum(bag.message_counts.get(t, 0) for t in route)
         for i, m in enumerate(bag.messages([t for t in route if t in bag.topics])):
             handler, name = route[m.topic]
-            msg = deserialize(m.msgtype, m.cdr_bytes, decoder)  # type: ignore[arg-type]
+            msg = decode(m.msgtype, m.cdr_bytes)
             for update in handler(name, msg, m.log_time_ns):
                 result.history.append(update)
                 result.final[update.tracker] = update

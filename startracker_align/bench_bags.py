@@ -1,0 +1,458 @@
+"""Bag throughput benchmark: ``simulate`` and ``process`` of a paper-scenario bag, on one core.
+
+``python -m startracker_align.bench_bags`` or ``startracker-align bench --bags``::
+
+    --exposures N      exposures in the benchmark bag (default 3000: 5 min at 10 Hz)
+    --out DIR          where bench_bags.json and bench_bags_profile.txt go (default bench_out)
+    --profile-top K    functions listed from the cProfile of ``process`` (default 20)
+    --no-pin           do not pin the process to one CPU core
+
+What is measured (wall time of this process, pinned to one core with ``sched_setaffinity``
+unless ``--no-pin``; the machine may be shared, so the figures are what this run saw):
+
+* ``simulate``: :func:`startracker_align.offline.write_scenario_bag` of the paper scenario (two
+  trackers, 5 and 10 stars per exposure) for mcap and sqlite3: simulator, message building,
+  rclpy serialisation, storage writes.
+* ``process``: :func:`startracker_align.offline.process_bag` of the mcap bag with the
+  alignment parameters of ``config/alignment.yaml``, for pairing ``all`` and ``paper`` and the
+  estimators ``hybrid`` (the default), ``guaranteed`` and ``gls``, with the built-in CDR reader
+  (the default) and, for comparison, rclpy's deserialiser.
+* where the time of ``process`` goes: each stage alone over the same messages, in the same
+  order -- bag read (:meth:`BagReader.messages`), deserialisation, the msg_adapters
+  (``quaternion_stamped_to_numpy`` / ``pointcloud2_to_stars``, as :class:`EngineFeed` calls
+  them), the engine (:class:`AlignmentEngine` fed the adapters' arrays with the log time as
+  receive time) -- and the rest (``EngineFeed`` dispatch, the loop, result bookkeeping) as the
+  end-to-end time minus the four stages. The staged engine pass must end with exactly the
+  estimate of the end-to-end run (checked: it is the same computation).
+* the per-scalar-update cost of the observers (``core.observers.guaranteed_step``, the hot
+  loop, and the numpy API), as the main benchmark prints it
+  (:func:`startracker_align.bench.scalar_update_cost_us`).
+* the extrapolated time of a 24-hour bag at 10 Hz (864 000 exposures) against the target of
+  2 minutes (>= 7200 exposures/s with pairing ``all``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Iterator
+import contextlib
+import cProfile
+import dataclasses
+import io
+import json
+import os
+from pathlib import Path
+import pstats
+import shutil
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+from startracker_align.bags import decode_tracker_message, deserialize, open_bag
+from startracker_align.core.config import AlignmentConfig
+from startracker_align.core.engine import AlignmentEngine, PairUpdate
+from startracker_align.core.simulator import load_scenario
+from startracker_align.msg_adapters import (
+    pointcloud2_to_stars,
+    quaternion_stamped_to_numpy,
+    star_cloud_stamp_ns,
+)
+from startracker_align.offline import (
+    ATTITUDE_FRAME_ID,
+    OfflineResult,
+    process_bag,
+    write_scenario_bag,
+)
+
+#: Exposures in the benchmark bag by default (5 minutes of the paper scenario at 10 Hz).
+DEFAULT_EXPOSURES = 3000
+#: A 24-hour bag at 10 Hz.
+DAY_EXPOSURES = 864_000
+#: The target time for processing :data:`DAY_EXPOSURES`, s.
+TARGET_S = 120.0
+#: The target throughput, exposures/s (pairing ``all``).
+TARGET_EXPOSURES_PER_S = DAY_EXPOSURES / TARGET_S
+#: (pairing, estimator, decoder) of the end-to-end ``process`` runs; the first is the default.
+PROCESS_RUNS: tuple[tuple[str, str, str], ...] = (
+    ('all', 'hybrid', 'builtin'),
+    ('paper', 'hybrid', 'builtin'),
+    ('all', 'guaranteed', 'builtin'),
+    ('paper', 'guaranteed', 'builtin'),
+    ('all', 'gls', 'builtin'),
+    ('paper', 'gls', 'builtin'),
+    ('all', 'hybrid', 'rclpy'),
+)
+#: (pairing, estimator) whose stages are timed one by one.
+STAGED_RUNS: tuple[tuple[str, str], ...] = (('all', 'hybrid'), ('paper', 'hybrid'))
+#: Repeats of the cheap stages (read, deserialise, adapters); the minimum is reported.
+CHEAP_STAGE_REPEATS = 3
+
+
+# --------------------------------------------------------------------------------------------
+# set-up
+# --------------------------------------------------------------------------------------------
+
+
+def paper_config(pairing: str = 'all', estimator: str = 'hybrid') -> AlignmentConfig:
+    """``config/alignment.yaml`` (the paper scenario's node parameters) with ``pairing`` and
+    ``estimator`` replaced.
+
+    Raises:
+        FileNotFoundError: the file is neither in the source tree nor installed.
+        ValueError: unknown pairing or estimator.
+    """
+    from startracker_align.demo import config_path
+
+    base = AlignmentConfig.from_yaml(config_path('alignment.yaml'))
+    params = {'pairing': pairing, 'estimator': estimator}
+    AlignmentConfig.from_params(params)  # validates the two values (ValueError naming the key)
+    return dataclasses.replace(base, **params)
+
+
+@contextlib.contextmanager
+def one_core(enabled: bool) -> Iterator[str]:
+    """Pin this process (every thread) to the CPU it runs on; restore the mask afterwards.
+
+    Yields a description of the pinning for the report.
+    """
+    if not enabled or not hasattr(os, 'sched_setaffinity'):
+        yield 'not pinned'
+        return
+    before = os.sched_getaffinity(0)
+    cpu = min(before)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        yield f'pinned to CPU {cpu} (of {len(before)} allowed)'
+    finally:
+        os.sched_setaffinity(0, before)
+
+
+def _timed(fn: Callable[[], Any]) -> tuple[float, Any]:
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
+    """Shortest of ``repeats`` runs of ``fn`` and the last result."""
+    best, out = float('inf'), None
+    for _ in range(repeats):
+        dt, out = _timed(fn)
+        best = min(best, dt)
+    return best, out
+
+
+# --------------------------------------------------------------------------------------------
+# the measurements
+# --------------------------------------------------------------------------------------------
+
+
+def time_simulate(exposures: int, storage: str, out: Path) -> float:
+    """Seconds to write ``exposures`` exposures of the paper scenario to bag ``out``."""
+    scenario = load_scenario('paper')
+    duration_s = exposures * scenario.period_ns / 1e9
+    dt, counts = _timed(lambda: write_scenario_bag(scenario, duration_s, out, storage))
+    written = min(counts.values())
+    if written != exposures:
+        raise RuntimeError(f'simulate wrote {written} exposures per topic, expected {exposures}')
+    return dt
+
+
+@dataclasses.dataclass
+class Stages:
+    """Seconds spent in each stage of ``process`` (each stage timed alone)."""
+
+    read_s: float
+    decode_s: float
+    adapters_s: float
+    engine_s: float
+    total_s: float
+
+    @property
+    def rest_s(self) -> float:
+        """End-to-end minus the four stages: EngineFeed dispatch, loop, bookkeeping."""
+        return self.total_s - self.read_s - self.decode_s - self.adapters_s - self.engine_s
+
+
+def _tracker(topic: str) -> str:
+    return topic.split('/')[1]
+
+
+def time_cheap_stages(bag: Path, cfg: AlignmentConfig, decoder: str
+                      ) -> tuple[float, float, float, list[tuple[Any, ...]]]:
+    """Bag read (open included), deserialisation and adapters alone (best of
+    :data:`CHEAP_STAGE_REPEATS`).
+
+    Returns the three times and the adapted inputs of the engine, in bag order:
+    ``(kind, tracker, stamp_ns, q_xyzw | StarFrame, log_time_ns)``.
+    """
+    topics = [f'/{n}/{k}' for n in cfg.all_trackers for k in ('attitude', 'stars')]
+
+    def read_all() -> list[Any]:
+        with open_bag(bag) as reader:
+            return list(reader.messages(topics))
+
+    read_s, msgs = _best(read_all, CHEAP_STAGE_REPEATS)
+    if decoder == 'builtin':
+        def decode_all() -> list[Any]:
+            return [decode_tracker_message(m.msgtype, m.cdr_bytes) for m in msgs]
+    else:
+        def decode_all() -> list[Any]:
+            return [deserialize(m.msgtype, m.cdr_bytes, decoder) for m in msgs]  # type: ignore
+    decode_s, decoded = _best(decode_all, CHEAP_STAGE_REPEATS)
+    max_points = cfg.max_stars_per_frame
+
+    def adapt_all() -> list[tuple[Any, ...]]:
+        out = []
+        for m, msg in zip(msgs, decoded):
+            tracker = _tracker(m.topic)
+            if m.topic.endswith('/attitude'):
+                stamp_ns, q = quaternion_stamped_to_numpy(msg, expected_frame_id=ATTITUDE_FRAME_ID)
+                out.append(('attitude', tracker, stamp_ns, q, m.log_time_ns))
+            else:
+                stars = pointcloud2_to_stars(msg, expected_frame_id=tracker, max_points=max_points)
+                out.append(('stars', tracker, star_cloud_stamp_ns(msg), stars, m.log_time_ns))
+        return out
+
+    adapters_s, adapted = _best(adapt_all, CHEAP_STAGE_REPEATS)
+    return read_s, decode_s, adapters_s, adapted
+
+
+def time_engine(cfg: AlignmentConfig, adapted: list[tuple[Any, ...]]
+                ) -> tuple[float, PairUpdate | None]:
+    """The engine alone fed the adapted inputs; returns the time and the last update."""
+    engine = AlignmentEngine(cfg)
+
+    def run() -> PairUpdate | None:
+        last = None
+        add = {'attitude': engine.add_attitude, 'stars': engine.add_stars}
+        for kind, tracker, stamp_ns, value, log_ns in adapted:
+            for update in add[kind](tracker, stamp_ns, value, log_ns):
+                last = update
+        return last
+
+    return _timed(run)
+
+
+def time_process(bag: Path, cfg: AlignmentConfig, decoder: str) -> tuple[float, OfflineResult]:
+    """End-to-end :func:`process_bag`."""
+    return _timed(lambda: process_bag(bag, cfg, decoder))
+
+
+def profile_process(bag: Path, cfg: AlignmentConfig, top: int) -> tuple[str, list[dict]]:
+    """cProfile of :func:`process_bag` (builtin decoder); the report text and the top rows."""
+    prof = cProfile.Profile()
+    prof.enable()
+    process_bag(bag, cfg, 'builtin')
+    prof.disable()
+    text = io.StringIO()
+    stats = pstats.Stats(prof, stream=text)
+    stats.sort_stats('tottime').print_stats(top)
+    stats.sort_stats('cumulative').print_stats(top)
+    rows = []
+    for (path, line, func), (_, ncalls, tottime, cumtime, _) in sorted(
+            stats.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:top]:  # type: ignore
+        rows.append({'function': f'{_short_path(path)}:{line}({func})', 'calls': ncalls,
+                     'tottime_s': tottime, 'cumtime_s': cumtime})
+    return text.getvalue(), rows
+
+
+def _short_path(path: str) -> str:
+    for marker in ('startracker_align/', 'site-packages/'):
+        if marker in path:
+            return path.split(marker, 1)[1] if marker == 'site-packages/' else \
+                marker + path.split(marker, 1)[1]
+    return path
+
+
+def _same_estimate(a: PairUpdate | None, b: PairUpdate | None) -> bool:
+    return a is not None and b is not None and a.stamp_ns == b.stamp_ns and \
+        np.array_equal(a.misalignment_xyzw, b.misalignment_xyzw) and \
+        np.array_equal(a.ellipsoid_rad2, b.ellipsoid_rad2)
+
+
+# --------------------------------------------------------------------------------------------
+# report
+# --------------------------------------------------------------------------------------------
+
+
+def _day(rate: float) -> str:
+    seconds = DAY_EXPOSURES / rate
+    return f'{seconds / 60:.1f} min' if seconds < 5400 else f'{seconds / 3600:.2f} h'
+
+
+def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], None]
+        ) -> dict[str, Any]:
+    """Every measurement; returns the JSON-able results."""
+    from startracker_align.bench import scalar_update_cost_us
+
+    results: dict[str, Any] = {'exposures': exposures, 'simulate': [], 'process': [],
+                               'stages': [], 'read_by_storage': {}}
+    bags = {}
+    for storage in ('mcap', 'sqlite3'):
+        log(f'simulate {storage}: {exposures} exposures')
+        bag = workdir / f'paper_{storage}'
+        dt = time_simulate(exposures, storage, bag)
+        bags[storage] = bag
+        results['simulate'].append({'storage': storage, 'seconds': dt,
+                                    'exposures_per_s': exposures / dt})
+    bag = bags['mcap']
+    for storage, path in bags.items():
+        def read(path: Path = path) -> int:
+            with open_bag(path) as reader:
+                return sum(1 for _ in reader.messages())
+
+        read_s, _ = _best(read, CHEAP_STAGE_REPEATS)
+        results['read_by_storage'][storage] = read_s / exposures * 1e6
+
+    # first, so that every module the end-to-end runs need is imported and warm
+    cheap: dict[str, tuple[float, float, float, list]] = {}
+    for decoder in ('builtin', 'rclpy'):
+        log(f'stages: read, deserialise ({decoder}), adapters')
+        cheap[decoder] = time_cheap_stages(bag, paper_config(), decoder)
+    results['decode_rclpy_us'] = cheap['rclpy'][1] / exposures * 1e6
+
+    finals: dict[tuple[str, str, str], PairUpdate] = {}
+    for pairing, estimator, decoder in PROCESS_RUNS:
+        log(f'process: pairing {pairing}, estimator {estimator}, decoder {decoder}')
+        cfg = paper_config(pairing, estimator)
+        dt, res = time_process(bag, cfg, decoder)
+        finals[(pairing, estimator, decoder)] = res.final['st2']
+        results['process'].append({
+            'pairing': pairing, 'estimator': estimator, 'decoder': decoder, 'seconds': dt,
+            'exposures_per_s': exposures / dt, 'frames': res.final['st2'].frames,
+            'day_s': DAY_EXPOSURES / (exposures / dt),
+        })
+    results['decoders_identical'] = _same_estimate(finals[('all', 'hybrid', 'builtin')],
+                                                   finals[('all', 'hybrid', 'rclpy')])
+
+    for pairing, estimator in STAGED_RUNS:
+        log(f'stages: engine alone, pairing {pairing}, estimator {estimator}')
+        cfg = paper_config(pairing, estimator)
+        read_s, decode_s, adapters_s, adapted = cheap['builtin']
+        engine_s, last = time_engine(cfg, adapted)
+        total = next(r['seconds'] for r in results['process']
+                     if (r['pairing'], r['estimator'], r['decoder']) ==
+                     (pairing, estimator, 'builtin'))
+        st = Stages(read_s, decode_s, adapters_s, engine_s, total)
+        results['stages'].append({
+            'pairing': pairing, 'estimator': estimator,
+            **{k: v / exposures * 1e6 for k, v in (
+                ('read_us', st.read_s), ('decode_us', st.decode_s),
+                ('adapters_us', st.adapters_s), ('engine_us', st.engine_s),
+                ('rest_us', st.rest_s), ('total_us', st.total_s))},
+            'engine_matches_process': _same_estimate(last, finals[(pairing, estimator,
+                                                                   'builtin')]),
+        })
+
+    log('observers: per-scalar-update cost')
+    results['scalar_update_us'] = scalar_update_cost_us()
+
+    log('profile of process (pairing all, estimator hybrid)')
+    text, rows = profile_process(bag, paper_config(), profile_top)
+    results['profile_text'] = text
+    results['profile_top'] = rows
+    return results
+
+
+def report(results: dict[str, Any], pinning: str) -> str:
+    """The markdown tables of :func:`run`'s results."""
+    n = results['exposures']
+    lines = [f'## Bag throughput (paper scenario, {n} exposures per bag, {pinning})', '']
+    lines += ['| command | storage / pairing | estimator | decoder | exposures/s | µs/exposure '
+              '| 24 h bag (864 000 exposures) | 2-min target (≥ 7200/s) |',
+              '|---|---|---|---|---|---|---|---|']
+    for r in results['simulate']:
+        rate = r['exposures_per_s']
+        lines.append(f"| simulate | {r['storage']} | – | – | {rate:.0f} | {1e6 / rate:.0f} | "
+                     f'{_day(rate)} | – |')
+    for r in results['process']:
+        rate = r['exposures_per_s']
+        verdict = ('PASS' if rate >= TARGET_EXPOSURES_PER_S else
+                   f'FAIL ({TARGET_EXPOSURES_PER_S / rate:.0f}× short)')
+        lines.append(f"| process | {r['pairing']} | {r['estimator']} | {r['decoder']} | "
+                     f'{rate:.0f} | {1e6 / rate:.0f} | {_day(rate)} | '
+                     f"{verdict if r['pairing'] == 'all' else '–'} |")
+    lines += ['', '### Where the time of `process` goes (µs per exposure, each stage alone)', '',
+              '| pairing | estimator | bag read | deserialise | adapters | engine | '
+              'EngineFeed + loop | total |', '|---|---|---|---|---|---|---|---|']
+    for s in results['stages']:
+        total = s['total_us']
+
+        def cell(key: str, s: dict = s, total: float = total) -> str:
+            return f'{s[key]:.0f} ({100 * s[key] / total:.0f} %)'
+        lines.append(f"| {s['pairing']} | {s['estimator']} | {cell('read_us')} | "
+                     f"{cell('decode_us')} | {cell('adapters_us')} | {cell('engine_us')} | "
+                     f"{cell('rest_us')} | {total:.0f} |")
+    lines.append('')
+    reads = ', '.join(f'{k} {v:.0f} µs/exposure' for k, v in results['read_by_storage'].items())
+    lines.append(f"deserialise with rclpy instead of the built-in reader: "
+                 f"{results['decode_rclpy_us']:.0f} µs/exposure; bag read alone (open "
+                 f'included): {reads}.')
+    checks = [('built-in reader and rclpy give the identical estimate',
+               results['decoders_identical'])]
+    checks += [(f"staged engine pass ({s['pairing']}/{s['estimator']}) ends at the end-to-end "
+                'estimate', s['engine_matches_process']) for s in results['stages']]
+    for what, ok in checks:
+        lines.append(f"{'PASS' if ok else 'FAIL'}  {what}")
+    cost = results['scalar_update_us']
+    costs = ', '.join(f'{k} {v:.2f} µs' for k, v in cost.items())
+    lines += ['', f'per-scalar-update cost: {costs}']
+    step = next((v for k, v in cost.items() if k.startswith('guaranteed_step')), None)
+    if step is not None:
+        lines.append(f'  pairing all, 5 × 10 = 50 scalar updates per exposure: {50 * step:.0f} '
+                     f'µs/exposure in guaranteed_step; pairing paper, 5: {5 * step:.0f} µs')
+    lines += ['', '### cProfile of `process` (pairing all, estimator hybrid), top by own time',
+              '', '| function | calls | own s | cumulative s |', '|---|---|---|---|']
+    for r in results['profile_top']:
+        lines.append(f"| `{r['function']}` | {r['calls']} | {r['tottime_s']:.3f} | "
+                     f"{r['cumtime_s']:.3f} |")
+    return '\n'.join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='startracker-align bench --bags',
+                                description=__doc__.split('\n')[0])
+    p.add_argument('--exposures', type=int, default=DEFAULT_EXPOSURES,
+                   help=f'exposures in the benchmark bag (default {DEFAULT_EXPOSURES})')
+    p.add_argument('--out', type=Path, default=Path('bench_out'),
+                   help='directory of bench_bags.json and bench_bags_profile.txt')
+    p.add_argument('--profile-top', type=int, default=20, metavar='K',
+                   help='functions listed from the profile (default 20)')
+    p.add_argument('--no-pin', action='store_true', help='do not pin to one CPU core')
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark, print the tables, write the JSON and the full profile."""
+    args = build_parser().parse_args(argv)
+    if args.exposures < 10:
+        build_parser().error(f'--exposures must be >= 10, got {args.exposures}')
+    t0 = time.perf_counter()
+
+    def log(text: str) -> None:
+        print(f'  [{time.perf_counter() - t0:5.1f} s] {text}', file=sys.stderr, flush=True)
+
+    workdir = Path(tempfile.mkdtemp(prefix='startracker_align-bench_bags-'))
+    try:
+        with one_core(not args.no_pin) as pinning:
+            results = run(args.exposures, workdir, args.profile_top, log)
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+    print(report(results, pinning))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / 'bench_bags_profile.txt').write_text(results.pop('profile_text'),
+                                                     encoding='utf-8')
+    results['pinning'] = pinning
+    (args.out / 'bench_bags.json').write_text(json.dumps(results, indent=1), encoding='utf-8')
+    print(f'\nbag benchmark in {time.perf_counter() - t0:.1f} s; wrote '
+          f"{args.out / 'bench_bags.json'}, {args.out / 'bench_bags_profile.txt'}",
+          file=sys.stderr)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

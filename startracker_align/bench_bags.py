@@ -8,7 +8,8 @@
     --no-pin           do not pin the process to one CPU core
 
 What is measured (wall time of this process, pinned to one core with ``sched_setaffinity``
-unless ``--no-pin``; the machine may be shared, so the figures are what this run saw):
+unless ``--no-pin``, the one that was idle longest just before; the machine may be shared, so
+the figures are what this run saw):
 
 * ``simulate``: :func:`startracker_align.offline.write_scenario_bag` of the paper scenario (two
   trackers, 5 and 10 stars per exposure) for mcap and sqlite3: simulator, message building,
@@ -16,7 +17,8 @@ unless ``--no-pin``; the machine may be shared, so the figures are what this run
 * ``process``: :func:`startracker_align.offline.process_bag` of the mcap bag with the
   alignment parameters of ``config/alignment.yaml``, for pairing ``all`` and ``paper`` and the
   estimators ``hybrid`` (the default), ``guaranteed`` and ``gls``, with the built-in CDR reader
-  (the default) and, for comparison, rclpy's deserialiser.
+  (the default) and, for comparison, rclpy's deserialiser; one run each, the shorter of two
+  for the configurations whose stages are timed.
 * where the time of ``process`` goes: each stage alone over the same messages, in the same
   order -- bag read (:meth:`BagReader.messages`), deserialisation, the msg_adapters
   (``quaternion_stamped_to_numpy`` / ``pointcloud2_to_stars``, as :class:`EngineFeed` calls
@@ -89,6 +91,8 @@ PROCESS_RUNS: tuple[tuple[str, str, str], ...] = (
 STAGED_RUNS: tuple[tuple[str, str], ...] = (('all', 'hybrid'), ('paper', 'hybrid'))
 #: Repeats of the cheap stages (read, deserialise, adapters); the minimum is reported.
 CHEAP_STAGE_REPEATS = 3
+#: Runs of the engine alone and of the end-to-end process for :data:`STAGED_RUNS`.
+STAGED_REPEATS = 2
 
 
 # --------------------------------------------------------------------------------------------
@@ -112,9 +116,33 @@ def paper_config(pairing: str = 'all', estimator: str = 'hybrid') -> AlignmentCo
     return dataclasses.replace(base, **params)
 
 
+def _idle_ticks() -> dict[int, int]:
+    """Idle + iowait ticks per CPU from ``/proc/stat`` (empty where there is none)."""
+    out = {}
+    try:
+        with open('/proc/stat', encoding='ascii') as f:
+            for line in f:
+                name, *ticks = line.split()
+                if name.startswith('cpu') and name[3:].isdigit():
+                    out[int(name[3:])] = int(ticks[3]) + int(ticks[4])
+    except (OSError, ValueError, IndexError):
+        return {}
+    return out
+
+
+def least_busy_cpu(allowed: set[int], sample_s: float = 0.3) -> int:
+    """The CPU of ``allowed`` that was idle longest over ``sample_s`` (the machine may be
+    shared); the lowest-numbered one if ``/proc/stat`` cannot tell."""
+    before = _idle_ticks()
+    time.sleep(sample_s)
+    after = _idle_ticks()
+    idle = {c: after[c] - before[c] for c in allowed if c in before and c in after}
+    return max(sorted(idle), key=lambda c: idle[c]) if idle else min(allowed)
+
+
 @contextlib.contextmanager
 def one_core(enabled: bool) -> Iterator[str]:
-    """Pin this process (every thread) to the CPU it runs on; restore the mask afterwards.
+    """Pin this process (every thread) to the least busy CPU; restore the mask afterwards.
 
     Yields a description of the pinning for the report.
     """
@@ -122,7 +150,7 @@ def one_core(enabled: bool) -> Iterator[str]:
         yield 'not pinned'
         return
     before = os.sched_getaffinity(0)
-    cpu = min(before)
+    cpu = least_busy_cpu(before)
     os.sched_setaffinity(0, {cpu})
     try:
         yield f'pinned to CPU {cpu} (of {len(before)} allowed)'
@@ -223,10 +251,10 @@ def time_cheap_stages(bag: Path, cfg: AlignmentConfig, decoder: str
 
 def time_engine(cfg: AlignmentConfig, adapted: list[tuple[Any, ...]]
                 ) -> tuple[float, PairUpdate | None]:
-    """The engine alone fed the adapted inputs; returns the time and the last update."""
-    engine = AlignmentEngine(cfg)
-
+    """The engine alone (a new one) fed the adapted inputs; returns the time and the last
+    update."""
     def run() -> PairUpdate | None:
+        engine = AlignmentEngine(cfg)
         last = None
         add = {'attitude': engine.add_attitude, 'stars': engine.add_stars}
         for kind, tracker, stamp_ns, value, log_ns in adapted:
@@ -333,10 +361,20 @@ def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], No
         log(f'stages: engine alone, pairing {pairing}, estimator {estimator}')
         cfg = paper_config(pairing, estimator)
         read_s, decode_s, adapters_s, adapted = cheap['builtin']
-        engine_s, last = time_engine(cfg, adapted)
-        total = next(r['seconds'] for r in results['process']
-                     if (r['pairing'], r['estimator'], r['decoder']) ==
-                     (pairing, estimator, 'builtin'))
+        # engine alone and end-to-end alternately, the shortest of each: the rest is their
+        # difference, so both should see the same machine
+        row = next(r for r in results['process']
+                   if (r['pairing'], r['estimator'], r['decoder']) ==
+                   (pairing, estimator, 'builtin'))
+        total = row['seconds']
+        engine_s = float('inf')
+        for repeat in range(STAGED_REPEATS):
+            dt, last = time_engine(cfg, adapted)
+            engine_s = min(engine_s, dt)
+            if repeat:
+                total = min(total, time_process(bag, cfg, 'builtin')[0])
+        row.update(seconds=total, exposures_per_s=exposures / total,
+                   day_s=DAY_EXPOSURES * total / exposures)
         st = Stages(read_s, decode_s, adapters_s, engine_s, total)
         results['stages'].append({
             'pairing': pairing, 'estimator': estimator,
@@ -387,6 +425,9 @@ def report(results: dict[str, Any], pinning: str) -> str:
         lines.append(f"| {s['pairing']} | {s['estimator']} | {cell('read_us')} | "
                      f"{cell('decode_us')} | {cell('adapters_us')} | {cell('engine_us')} | "
                      f"{cell('rest_us')} | {total:.0f} |")
+    lines.append('(EngineFeed + loop = end-to-end minus the four stages, each the shortest of '
+                 'several runs: dispatch, bookkeeping and timing noise; near zero or negative '
+                 'means too small to measure.)')
     lines.append('')
     reads = ', '.join(f'{k} {v:.0f} µs/exposure' for k, v in results['read_by_storage'].items())
     lines.append(f"deserialise with rclpy instead of the built-in reader: "

@@ -325,8 +325,12 @@ def test_alignment_node_fed_by_bag_replay_equals_offline_processing(
                         f'{len(misalignment)}/{len(ellipsoid)} of {len(history)}; logs {logs}; '
                         f'bag_replay: {replay_log[-2000:]}')
 
-        spin_until(lambda: all(s.get_publisher_count() >= 1 for s in subs),
-                   'the alignment node to publish its outputs')
+        spin_until(lambda: all(s.get_publisher_count() >= 1 for s in subs) and all(
+            collector.get_subscriptions_info_by_topic(t) for t in TRACKER_TOPICS),
+            'the alignment node to publish its outputs and subscribe to the trackers')
+        for topic in TRACKER_TOPICS:  # the override took effect: reliable inputs
+            (info,) = collector.get_subscriptions_info_by_topic(topic)  # the node's only
+            assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE, topic
         with open(replay_log_path, 'wb') as log:
             replay = subprocess.Popen(
                 [*node_command('bag_replay'), str(bag), '--rate', str(REPLAY_RATE),

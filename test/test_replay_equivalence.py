@@ -375,3 +375,27 @@ def test_alignment_node_fed_by_bag_replay_equals_offline_processing(
         assert (stamp_ns, q_err.tolist(), list(ellipsoid[seq].data)) == \
                (upd.stamp_ns, upd.misalignment_xyzw.tolist(),
                 upd.ellipsoid_rad2.ravel().tolist()), f'update {seq}'
+
+
+def test_bench_bags_small_run_checks_its_own_equivalences(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``startracker-align bench --bags`` on a small bag: every row, and its own checks (the
+    built-in reader and rclpy give the same estimate; the staged engine pass ends where the
+    end-to-end run does) pass."""
+    from startracker_align import bench_bags
+
+    assert bench_bags.main(['--exposures', '20', '--out', str(tmp_path), '--no-pin',
+                            '--profile-top', '5']) == 0
+    text = capsys.readouterr().out
+    results = json.loads((tmp_path / 'bench_bags.json').read_text())
+    assert [(r['pairing'], r['estimator'], r['decoder']) for r in results['process']] == \
+        list(bench_bags.PROCESS_RUNS)
+    assert all(r['frames'] == 20 and r['exposures_per_s'] > 0 for r in results['process'])
+    assert [r['storage'] for r in results['simulate']] == ['mcap', 'sqlite3']
+    assert results['decoders_identical'] is True
+    assert [s['engine_matches_process'] for s in results['stages']] == [True, True]
+    assert len(results['profile_top']) == 5
+    assert 'guaranteed_step (hot loop, floats)' in results['scalar_update_us']
+    assert 'FAIL  ' not in text and text.count('PASS  ') == 3
+    assert '| process | all | hybrid | builtin |' in text
+    assert 'tottime' in (tmp_path / 'bench_bags_profile.txt').read_text()

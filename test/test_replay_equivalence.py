@@ -18,7 +18,8 @@ The unit tests below prove the premise that the offline decoders agree with rclp
 what the node's subscriptions use: the built-in reader
 (:func:`startracker_align.bags.decode_tracker_message`) gives rclpy's values for the two tracker
 types, in little- and big-endian CDR, for random layouts, and leaves what it does not take as
-plain CDR to rclpy.
+plain CDR to rclpy. The last test runs the bag throughput benchmark on a small bag; its own
+checks are equivalences of the same kind.
 """
 
 from __future__ import annotations

@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from startracker_align.bags import decode_tracker_message, deserialize, open_bag
+from startracker_align.bags import BagMessage, decode_tracker_message, deserialize, open_bag
 from startracker_align.core.config import AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
 from startracker_align.core.simulator import load_scenario
@@ -209,28 +209,38 @@ def _tracker(topic: str) -> str:
     return topic.split('/')[1]
 
 
-def time_cheap_stages(bag: Path, cfg: AlignmentConfig, decoder: str
-                      ) -> tuple[float, float, float, list[tuple[Any, ...]]]:
-    """Bag read (open included), deserialisation and adapters alone (best of
-    :data:`CHEAP_STAGE_REPEATS`).
-
-    Returns the three times and the adapted inputs of the engine, in bag order:
-    ``(kind, tracker, stamp_ns, q_xyzw | StarFrame, log_time_ns)``.
-    """
+def time_read(bag: Path, cfg: AlignmentConfig) -> tuple[float, list[BagMessage]]:
+    """Bag read alone, open included (best of :data:`CHEAP_STAGE_REPEATS`): the tracker
+    messages in log-time order."""
     topics = [f'/{n}/{k}' for n in cfg.all_trackers for k in ('attitude', 'stars')]
 
-    def read_all() -> list[Any]:
+    def read_all() -> list[BagMessage]:
         with open_bag(bag) as reader:
             return list(reader.messages(topics))
 
-    read_s, msgs = _best(read_all, CHEAP_STAGE_REPEATS)
+    return _best(read_all, CHEAP_STAGE_REPEATS)
+
+
+def time_decode(msgs: list[BagMessage], decoder: str) -> tuple[float, list[Any]]:
+    """Deserialisation alone with ``decoder`` (``builtin`` or a :func:`deserialize` decoder),
+    best of :data:`CHEAP_STAGE_REPEATS`."""
     if decoder == 'builtin':
         def decode_all() -> list[Any]:
             return [decode_tracker_message(m.msgtype, m.cdr_bytes) for m in msgs]
     else:
         def decode_all() -> list[Any]:
             return [deserialize(m.msgtype, m.cdr_bytes, decoder) for m in msgs]  # type: ignore
-    decode_s, decoded = _best(decode_all, CHEAP_STAGE_REPEATS)
+    return _best(decode_all, CHEAP_STAGE_REPEATS)
+
+
+def time_adapters(msgs: list[BagMessage], decoded: list[Any], cfg: AlignmentConfig
+                  ) -> tuple[float, list[tuple[Any, ...]]]:
+    """The msg_adapters alone, called as :class:`EngineFeed` calls them (best of
+    :data:`CHEAP_STAGE_REPEATS`).
+
+    Returns the time and the engine's inputs in bag order:
+    ``(kind, tracker, stamp_ns, q_xyzw | StarFrame, log_time_ns)``.
+    """
     max_points = cfg.max_stars_per_frame
 
     def adapt_all() -> list[tuple[Any, ...]]:
@@ -245,8 +255,7 @@ def time_cheap_stages(bag: Path, cfg: AlignmentConfig, decoder: str
                 out.append(('stars', tracker, star_cloud_stamp_ns(msg), stars, m.log_time_ns))
         return out
 
-    adapters_s, adapted = _best(adapt_all, CHEAP_STAGE_REPEATS)
-    return read_s, decode_s, adapters_s, adapted
+    return _best(adapt_all, CHEAP_STAGE_REPEATS)
 
 
 def time_engine(cfg: AlignmentConfig, adapted: list[tuple[Any, ...]]
@@ -337,11 +346,12 @@ def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], No
         results['read_by_storage'][storage] = read_s / exposures * 1e6
 
     # first, so that every module the end-to-end runs need is imported and warm
-    cheap: dict[str, tuple[float, float, float, list]] = {}
-    for decoder in ('builtin', 'rclpy'):
-        log(f'stages: read, deserialise ({decoder}), adapters')
-        cheap[decoder] = time_cheap_stages(bag, paper_config(), decoder)
-    results['decode_rclpy_us'] = cheap['rclpy'][1] / exposures * 1e6
+    log('stages: bag read, deserialise (builtin, rclpy), adapters')
+    read_s, msgs = time_read(bag, paper_config())
+    decode_s, decoded = time_decode(msgs, 'builtin')
+    results['decode_rclpy_us'] = time_decode(msgs, 'rclpy')[0] / exposures * 1e6
+    adapters_s, adapted = time_adapters(msgs, decoded, paper_config())
+    del msgs, decoded
 
     finals: dict[tuple[str, str, str], PairUpdate] = {}
     for pairing, estimator, decoder in PROCESS_RUNS:
@@ -360,7 +370,6 @@ def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], No
     for pairing, estimator in STAGED_RUNS:
         log(f'stages: engine alone, pairing {pairing}, estimator {estimator}')
         cfg = paper_config(pairing, estimator)
-        read_s, decode_s, adapters_s, adapted = cheap['builtin']
         # engine alone and end-to-end alternately, the shortest of each: the rest is their
         # difference, so both should see the same machine
         row = next(r for r in results['process']
@@ -425,6 +434,7 @@ def report(results: dict[str, Any], pinning: str) -> str:
         lines.append(f"| {s['pairing']} | {s['estimator']} | {cell('read_us')} | "
                      f"{cell('decode_us')} | {cell('adapters_us')} | {cell('engine_us')} | "
                      f"{cell('rest_us')} | {total:.0f} |")
+    lines.append('')
     lines.append('(EngineFeed + loop = end-to-end minus the four stages, each the shortest of '
                  'several runs: dispatch, bookkeeping and timing noise; near zero or negative '
                  'means too small to measure.)')

@@ -690,18 +690,29 @@ def main(args: list[str] | None = None) -> int:
 
     Returns 0 on a normal shutdown, 1 when the parameters are invalid or the final save failed
     (reason logged).
+
+    SIGINT: rclpy's handler shuts the context down and raises ``KeyboardInterrupt``. When the
+    signal lands while Python runs a ``__del__`` (the executor wraps every callback in a task,
+    collected all the time) the interpreter swallows that exception, and the spin loop fails on
+    the next wait set of the shut-down context instead: an exception with the context no
+    longer ok is that same shutdown, not a fault.
     """
     rclpy.init(args=args)
     node = None
     code = 0
     try:
-        node = AlignmentNode()
-        rclpy.spin(node)
+        try:
+            node = AlignmentNode()
+        except (ValueError, ParameterException) as exc:
+            get_logger(NODE_NAME).fatal(f'invalid parameters: {exc}')
+            code = 1
+        else:
+            rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, ParameterException) as exc:
-        get_logger(NODE_NAME).fatal(f'invalid parameters: {exc}')
-        code = 1
+    except Exception:
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             saved, what = node.save_state_on_shutdown()

@@ -126,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='seconds of exposures first published and not measured')
     p.add_argument('--out', type=Path, default=None,
                    help='directory for latency.md, the node logs and profiles')
+    p.add_argument('--node-nice', type=int, default=None, metavar='N',
+                   help='run the node with this nice value (negative values need root): on a '
+                        'shared machine, shows what the node does when it gets a core')
     p.add_argument('--profile', type=Path, default=None, metavar='DIR',
                    help='run the node under cProfile, write DIR/<case>.prof and print the top '
                         'functions')
@@ -143,7 +146,8 @@ def proc_cpu_s(pid: int) -> float:
 
 
 def start_alignment_node(case: Case, env: dict[str, str], log_path: Path,
-                         profile_path: Path | None) -> subprocess.Popen:
+                         profile_path: Path | None, nice: int | None = None
+                         ) -> subprocess.Popen:
     ros_args = ['--ros-args', '--params-file', str(PARAMS[case.trackers]),
                 '-p', 'diagnostics_period_s:=1.0']
     if profile_path is None:
@@ -152,6 +156,8 @@ def start_alignment_node(case: Case, env: dict[str, str], log_path: Path,
     else:
         command = [sys.executable, '-m', 'cProfile', '-o', str(profile_path),
                    '-m', 'startracker_align.nodes.alignment_node', *ros_args]
+    if nice is not None:
+        command = ['nice', '-n', str(nice), *command]  # nice execs: the pid stays the node's
     log_path.parent.mkdir(parents=True, exist_ok=True)
     log = open(log_path, 'wb')  # noqa: SIM115 - the child owns it
     return subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT,
@@ -199,7 +205,7 @@ def open_free_domain() -> tuple[int, Any]:
 # -- one case ---------------------------------------------------------------------------------
 
 def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
-             profile_dir: Path | None) -> CaseResult:
+             profile_dir: Path | None, nice: int | None = None) -> CaseResult:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import QuaternionStamped
     from rclpy.executors import SingleThreadedExecutor
@@ -258,7 +264,7 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
         profile_path.parent.mkdir(parents=True, exist_ok=True)
     env = child_environment(domain_id)
     process = start_alignment_node(case, env, log_dir / f'alignment_node_{tag}.log',
-                                   profile_path)
+                                   profile_path, nice)
     try:
         deadline = time.monotonic() + 60.0
         topics = [f'/alignment/{n}/{k}' for n in cfg.trackers
@@ -428,7 +434,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = []
     for case in ns.cases:
         print(f'{case.label}: {ns.warmup:g} s warm-up + {ns.duration:g} s ...', flush=True)
-        r = run_case(case, ns.duration, ns.warmup, ns.out, ns.profile)
+        r = run_case(case, ns.duration, ns.warmup, ns.out, ns.profile, ns.node_nice)
         results.append(r)
         print(f'  node drop counters: {r.node_drops or "(no diagnostics received)"}')
         if ns.profile is not None:

@@ -31,6 +31,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
@@ -41,7 +42,10 @@ from startracker_align.core.rotations import ARCSEC_PER_RAD, quat_to_rotvec
 from startracker_align.core.simulator import Scenario, TrackerSimulator, TrackerSpec
 from startracker_align.demo import NodeProcess, scenario_from_files, start_node, stop_nodes
 from startracker_align.msg_adapters import (diagnostic_array_to_dicts,
-                                            quaternion_stamped_to_numpy, star_cloud_stamp_ns)
+                                            numpy_to_quaternion_stamped,
+                                            quaternion_stamped_to_numpy, star_cloud_stamp_ns,
+                                            stars_to_pointcloud2)
+from startracker_align.nodes.alignment_node import AlignmentNode
 from test_integration import CONFIG, MIN_UPDATES, RATE_HZ, PairOutputs, RunResult, check_pair
 
 pytestmark = pytest.mark.ros
@@ -204,7 +208,7 @@ def test_tracker_killed_and_restarted(make_rig: Callable[[AlignmentConfig], Rig]
     While st3 is silent: st1-st3 reports it (WARN, ``silent``, message age above
     ``tracker_timeout_s``), st1-st2 goes on updating without a gap. After the restart: st1-st3
     updates again (new stamps on the grid), the silence and the update gap are counted and
-    reported once (WARN), the gap value equals the stamp gap of the published updates; both
+    reported (WARN), the gap value equals the stamp gap of the published updates; both
     pairs keep every contract property and converge (:func:`check_pair`).
     """
     params = CONFIG / 'alignment_3trackers.yaml'
@@ -245,8 +249,11 @@ def test_tracker_killed_and_restarted(make_rig: Callable[[AlignmentConfig], Rig]
         for s in rig.statuses('st3')), 'st1-st3 to resume and report the gap')
 
     after = [s for s in rig.statuses('st3') if s['values']['update_gaps'] == '1']
-    gap_reports = [s for s in after if 'gap(s) since the last report' in s['message']]
-    assert len(gap_reports) == 1 and gap_reports[0]['level'] == 1, after
+    # the silence ends with st3's first message, the update gap with its first update: one
+    # report, or two when a report falls between them
+    gap_reports = [s for s in rig.statuses('st3')
+                   if 'gap(s) since the last report' in s['message']]
+    assert 1 <= len(gap_reports) <= 2 and all(s['level'] == 1 for s in gap_reports), after
     values = after[-1]['values']
     assert int(values['silent_gaps']) == 1
     assert float(values['last_silent_gap_s']) > TIMEOUT_S
@@ -477,3 +484,43 @@ def test_ten_percent_of_star_messages_lost(make_rig: Callable[[AlignmentConfig],
     print(f'with 10 % of st2 stars lost: {figures}, lost {len(relay.dropped_stamps_ns)} of '
           f'{relay.received}')
     assert all(rig.stop(label) == 0 for label in list(rig.running))
+
+
+# -- a bug in the message path ---------------------------------------------------------------
+
+def test_a_bug_in_the_message_path_does_not_stop_the_node(ros_domain_id: int) -> None:
+    """An exception that is not an adapter refusal (a bug in decoding or estimation) drops
+    that one message, counted as ``internal_error`` (WARN in the diagnostics); the next
+    messages are processed as before. In-process: the node's callbacks called directly."""
+    import yaml
+
+    doc = yaml.safe_load((CONFIG / 'alignment.yaml').read_text(encoding='utf-8'))
+    overrides = [Parameter(k, value=v)
+                 for k, v in doc['alignment_node']['ros__parameters'].items()]
+    context = Context()
+    rclpy.init(context=context, domain_id=ros_domain_id)
+    node = None
+    try:
+        node = AlignmentNode(context=context, parameter_overrides=overrides)
+
+        def broken(tracker: str, msg: Any, receive_ns: int | None = None) -> list:
+            raise RuntimeError('a decoder bug')
+
+        scenario = scenario_from_files([CONFIG / f'{t}.yaml' for t in ('st1', 'st2')])
+        exposures = {t: TrackerSimulator(scenario, t).exposure(5) for t in ('st1', 'st2')}
+        node._feed.stars = broken  # type: ignore[method-assign]
+        node._on_stars('st2', stars_to_pointcloud2(exposures['st2'].stamp_ns, 'st2',
+                                                   exposures['st2'].stars))
+        del node._feed.stars  # the class's method again
+        assert dict(node.engine.counters['st2']) == {'internal_error': 1}
+        status = node.pair_status('st2')
+        values = {kv.key: kv.value for kv in status.values}
+        assert status.level == bytes([1]) and values['drops.internal_error'] == '1'
+        for t, e in exposures.items():
+            node._on_attitude(t, numpy_to_quaternion_stamped(e.stamp_ns, e.attitude_xyzw, 'icrf'))
+            node._on_stars(t, stars_to_pointcloud2(e.stamp_ns, t, e.stars))
+        assert node.engine.pairs['st2'].frames == 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)

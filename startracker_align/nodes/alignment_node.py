@@ -19,7 +19,8 @@ the ``qos_overrides./<name>/<topic>.subscription.{reliability,history,depth}`` p
 (``QoSOverridingOptions.with_default_policies()``). A message the adapters refuse is counted in
 the engine's drop counters under a short reason (:func:`rejection_reason`, re-exported from
 :mod:`startracker_align.offline`) and logged (WARN, throttled); it leaves the estimate
-unchanged.
+unchanged. Any other exception raised while a message is processed is a bug: the message is
+counted as ``internal_error``, the traceback logged (ERROR, throttled), and the node carries on.
 
 Silent trackers. The node notes the node-clock arrival of every tracker message. A tracker with
 no message for longer than ``tracker_timeout_s`` is reported silent: a WARN line once, and WARN
@@ -74,10 +75,12 @@ last save: at most ``state_save_period_s`` of updates are lost, never the file i
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 import os
 import sys
+import traceback
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -351,14 +354,32 @@ class AlignmentNode(Node):
         link.messages += 1
 
     def _on_attitude(self, tracker: str, msg: QuaternionStamped) -> None:
-        receive_ns = self._now_ns()
-        self._heard(tracker, receive_ns)
-        self._handle(self._feed.attitude(tracker, msg, receive_ns))
+        self._on_message(tracker, 'attitude', self._feed.attitude, msg)
 
     def _on_stars(self, tracker: str, msg: PointCloud2) -> None:
+        self._on_message(tracker, 'stars', self._feed.stars, msg)
+
+    def _on_message(self, tracker: str, kind: str, feed: Callable[..., list[PairUpdate]],
+                    msg: Any) -> None:
+        """One tracker message: bookkeeping, the feed, publishing what it returns.
+
+        An exception other than the adapters' (which the feed counts itself) is a bug in the
+        decoding or estimation path: the message is dropped and counted (``internal_error``),
+        the traceback logged (ERROR, throttled), and the node goes on with the next message
+        rather than dying on it.
+        """
         receive_ns = self._now_ns()
         self._heard(tracker, receive_ns)
-        self._handle(self._feed.stars(tracker, msg, receive_ns))
+        try:
+            updates = feed(tracker, msg, receive_ns)
+        except Exception as exc:  # noqa: BLE001 - one message must never stop the node
+            self.engine.reject(tracker, 'internal_error')
+            self.get_logger().error(
+                f'/{tracker}/{kind} message dropped (internal_error): '
+                f'{type(exc).__name__}: {exc}\n{traceback.format_exc()}',
+                throttle_duration_sec=LOG_THROTTLE_S)
+            return
+        self._handle(updates)
 
     # -- outputs ---------------------------------------------------------------------------
     def _handle(self, updates: list[PairUpdate]) -> None:

@@ -182,3 +182,20 @@ def test_three_trackers_each_pair_on_its_own():
         err = last[t].misalignment_rotvec_rad - scn.true_misalignment_rotvec_rad("st1", t)
         assert np.linalg.norm(err) * ARCSEC_PER_RAD < 3.0
         assert last[t].frames == 30
+
+
+def test_reference_exposures_used_by_one_pair_are_not_counted_lost_when_another_is_silent():
+    scn = load_scenario("paper_3trackers")
+    params = {"reference_tracker": "st1", "trackers": ["st2", "st3"], "sync_timeout_s": 0.5}
+    for t in ("st2", "st3"):
+        params[f"{t}.nominal_relative_attitude"] = list(
+            scn.nominal_relative_attitude_xyzw("st1", t))
+    eng = AlignmentEngine(AlignmentConfig.from_params(params))
+    sims = {t: scn.simulator(t) for t in ("st1", "st2")}  # st3 silent
+    for k in range(20):
+        for t, sim in sims.items():
+            e = sim.exposure(k)
+            eng.add_attitude(t, e.stamp_ns, e.attitude_xyzw)
+            eng.add_stars(t, e.stamp_ns, e.stars)
+    assert eng.pairs["st2"].frames == 20
+    assert eng.counters["st1"].get("unmatched_exposure", 0) == 0

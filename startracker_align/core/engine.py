@@ -386,9 +386,9 @@ class AlignmentEngine:
         for tracker, pend in self._pending.items():
             for s in [s for s in pend if s < limit]:
                 slot = pend.pop(s)
-                if tracker == self.cfg.reference_tracker and len(slot.used_by) == len(self.pairs):
-                    continue
-                if tracker != self.cfg.reference_tracker and slot.used_by:
+                if slot.used_by:
+                    # a reference exposure that some pair used is not lost: a silent aligned
+                    # tracker is reported by its own silence, not by the healthy pairs' drops
                     continue
                 self.reject(tracker, "unmatched_exposure" if slot.stars is not None and
                             slot.attitude is not None else "incomplete_exposure")

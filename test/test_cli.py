@@ -295,12 +295,13 @@ def test_engine_feed_refuses_oversized_clouds_before_decoding(work: Path) -> Non
 
 
 def test_rejection_reasons_match_the_node() -> None:
-    """Until alignment_node imports the reason table from offline, both must agree."""
+    """The node and `process` share one reason table (offline.rejection_reason), and it maps
+    each kind of adapter error to its documented reason."""
     node_mod = pytest.importorskip('startracker_align.nodes.alignment_node')
-    if not hasattr(node_mod, 'rejection_reason'):
-        pytest.skip('alignment_node uses offline.rejection_reason directly')
     from startracker_align.msg_adapters import AdapterError
     from startracker_align.offline import rejection_reason
+
+    assert node_mod.rejection_reason is rejection_reason
 
     errors = [
         AdapterError('header.frame_id', "expected 'icrf', got 'st2'"),

@@ -187,19 +187,27 @@ class StarTrackerSim(Node):
 def main(args: list[str] | None = None) -> int:
     """Entry point (demo shape): init, spin until SIGINT, destroy, shut down.
 
-    Returns 0 on a normal shutdown, 1 when the parameters are invalid (reason logged).
+    Returns 0 on a normal shutdown, 1 when the parameters are invalid (reason logged). A SIGINT
+    swallowed inside a ``__del__`` makes the spin fail on the shut-down context instead of
+    raising ``KeyboardInterrupt``: with the context no longer ok that is the same shutdown
+    (as in ``alignment_node``).
     """
     rclpy.init(args=args)
     node = None
     code = 0
     try:
-        node = StarTrackerSim()
-        rclpy.spin(node)
+        try:
+            node = StarTrackerSim()
+        except (ValueError, ParameterException) as exc:
+            get_logger(NODE_NAME).fatal(f'invalid parameters: {exc}')
+            code = 1
+        else:
+            rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, ParameterException) as exc:
-        get_logger(NODE_NAME).fatal(f'invalid parameters: {exc}')
-        code = 1
+    except Exception:
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

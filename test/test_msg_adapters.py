@@ -5,6 +5,7 @@ from __future__ import annotations
 import array
 import math
 from types import SimpleNamespace
+import warnings
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -15,6 +16,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Float64MultiArray, Header
 
+from startracker_align.core.rotations import validate_unit_quat
 from startracker_align.core.types import StarFrame
 from startracker_align.msg_adapters import (
     AdapterError,
@@ -33,6 +35,7 @@ from startracker_align.msg_adapters import (
     stars_to_pointcloud2,
     time_to_stamp_ns,
 )
+from startracker_align.msg_adapters import star_cloud
 
 NS = 1_000_000_000
 F64, U32, F32 = PointField.FLOAT64, PointField.UINT32, PointField.FLOAT32
@@ -482,6 +485,136 @@ def test_star_cloud_writer_rejects_invalid_stars():
         stars_to_pointcloud2(1, 'st1', stars.measured_unit)
     with pytest.raises(AdapterError, match=r'frame_id: expected a non-empty frame name'):
         stars_to_pointcloud2(1, '', stars)
+
+
+# ------------------------------------------------- star cloud fast paths (same behaviour)
+
+def _fields_ns(msg: PointCloud2, **changes_by_name) -> list[SimpleNamespace]:
+    out = []
+    for f in msg.fields:
+        attrs = dict(name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
+        attrs.update(changes_by_name.get(f.name, {}))
+        out.append(SimpleNamespace(**attrs))
+    return out
+
+
+@pytest.mark.parametrize('changes, match', [
+    (dict(y=dict(offset=4)), r"^fields\[y\].offset: field 'y' overlaps field 'x'"),
+    (dict(y=dict(offset=8.0)), r'^fields\[y\].offset: expected an integer, got float'),
+    (dict(z=dict(count=True)), r'^fields\[z\].count: expected an integer, got bool'),
+    (dict(z=dict(count=2)), r'^fields\[z\].count: expected 1, got 2'),
+    (dict(cat_x=dict(datatype=np.float64(8))), r'^fields\[cat_x\].datatype: expected an integer'),
+    (dict(star_id=dict(datatype=F32)), r'^fields\[star_id\].datatype: expected UINT32 \(6\)'),
+    (dict(magnitude=dict(name=b'magnitude')), r'^fields\[7\].name: expected a string'),
+    (dict(cat_z=dict(name='cat_y')), r'^fields\[cat_y\]: field appears more than once'),
+    (dict(cat_z=dict(name='extra')), r"^fields: missing required field\(s\) \['cat_z'\]"),
+])
+def test_star_cloud_cached_layout_still_rejects_later_malformed_messages(changes, match):
+    """A layout decoded once is cached; a later message that differs in any field attribute
+    (value or type) is validated in full and gets the error it always got."""
+    msg = _contract_cloud(m=4)
+    good = as_namespace(msg, fields=_fields_ns(msg))
+    first = pointcloud2_to_stars(good)
+    with pytest.raises(AdapterError, match=match):
+        pointcloud2_to_stars(as_namespace(msg, fields=_fields_ns(msg, **changes)))
+    assert_stars_equal(pointcloud2_to_stars(good), first)  # and the cached layout still works
+
+
+def test_star_cloud_cached_layout_keyed_by_point_step_and_values():
+    msg = _contract_cloud(m=4)
+    pointcloud2_to_stars(msg)
+    with pytest.raises(AdapterError, match=r'^point_step: expected at least 56 \(extent'):
+        pointcloud2_to_stars(as_namespace(msg, point_step=52, row_step=52 * 4,
+                                          data=bytes(msg.data)[:52 * 4]))
+    # non-plain integer types (numpy ints) are accepted as before, through the general path
+    numpy_ints = [SimpleNamespace(name=f.name, offset=np.uint32(f.offset),
+                                  datatype=np.uint8(f.datatype), count=np.int64(f.count))
+                  for f in msg.fields]
+    assert_stars_equal(pointcloud2_to_stars(as_namespace(msg, fields=numpy_ints)),
+                       pointcloud2_to_stars(msg))
+
+
+def test_star_cloud_layout_cache_is_bounded_and_stays_correct():
+    stars = random_stars(np.random.default_rng(17), 3)
+    for pad in range(star_cloud._LAYOUT_CACHE_MAX + 10):
+        msg = encode_cloud(stars, point_step=56 + pad)
+        assert_stars_equal(pointcloud2_to_stars(msg), stars)
+        assert len(star_cloud._LAYOUT_CACHE) <= star_cloud._LAYOUT_CACHE_MAX
+
+
+def test_star_cloud_decoded_arrays_are_fresh_c_contiguous_copies():
+    """Read-only zero-copy data (the bag reader's memoryview) gives writeable arrays of their
+    own, in both the contract layout and a layout whose vectors are not consecutive."""
+    stars = random_stars(np.random.default_rng(18), 5)
+    scattered = {'x': (0, F64), 'cat_x': (8, F64), 'y': (16, F64), 'cat_y': (24, F64),
+                 'z': (32, F64), 'cat_z': (40, F64), 'star_id': (48, U32), 'magnitude': (52, F32)}
+    for msg in (stars_to_pointcloud2(1, 'st1', stars), encode_cloud(stars, scattered)):
+        raw = bytes(msg.data)
+        back = pointcloud2_to_stars(as_namespace(msg, data=memoryview(raw)))
+        assert_stars_equal(back, stars)
+        for a in (back.measured_unit, back.catalog_unit, back.star_id, back.magnitude):
+            assert a.flags.c_contiguous and a.flags.writeable
+            assert not np.shares_memory(a, np.frombuffer(raw, np.uint8))
+
+
+def test_star_cloud_signalling_nan_rejected_without_warning():
+    msg = _contract_cloud(m=3)
+    raw = bytearray(msg.data)
+    raw[56 + 8:56 + 16] = np.array([0x7FF0000000000001], '<u8').tobytes()  # point 1, y
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        with pytest.raises(AdapterError, match=r'^x/y/z: non-finite value in 1 point\(s\), '
+                                               r'first at point 1'):
+            pointcloud2_to_stars(as_namespace(msg, data=bytes(raw)))
+
+
+def test_star_value_fast_check_agrees_with_the_general_checks():
+    """``_stars_pass`` (the vectorised accept test) accepts exactly what ``_check_stars``
+    accepts on valid-looking data near the tolerance, duplicate ids and infinite magnitudes
+    included; the general check decides (and words the error) whenever it refuses."""
+    rng = np.random.default_rng(19)
+    tol = star_cloud.STAR_UNIT_TOLERANCE
+    outcomes = set()
+    for k in range(400):
+        m = int(rng.integers(0, 9))
+        v = random_unit(rng, 2 * m).reshape(2, m, 3)
+        v *= 1.0 + rng.uniform(-1.5 * tol, 1.5 * tol, size=(2, m, 1))
+        ids = rng.integers(0, 12, size=m).astype(np.uint32)
+        mag = rng.uniform(0.0, 6.0, size=m).astype(np.float32)
+        if m and k % 7 == 0:
+            mag[0] = np.inf
+        args = (np.ascontiguousarray(v[0]), np.ascontiguousarray(v[1]), ids, mag, tol)
+        try:
+            star_cloud._check_stars(*args, prefix='')
+            general = True
+        except AdapterError:
+            general = False
+        assert star_cloud._stars_pass(*args) == general
+        outcomes.add(general)
+    assert outcomes == {True, False}
+
+
+def test_quaternion_reader_unit_check_matches_validate_unit_quat():
+    rng = np.random.default_rng(20)
+    outcomes = set()
+    for _ in range(500):
+        q = rng.normal(size=4)
+        q *= (1.0 + rng.uniform(-2e-6, 2e-6)) / np.linalg.norm(q)
+        try:
+            validate_unit_quat(q)
+            expected = True
+        except ValueError:
+            expected = False
+        try:
+            _, back = quaternion_stamped_to_numpy(_quat_msg(*q.tolist()))
+            assert back.tobytes() == q.tobytes()
+            got = True
+        except AdapterError as err:
+            assert err.field == 'quaternion' and 'not unit' in err.problem
+            got = False
+        assert got == expected
+        outcomes.add(got)
+    assert outcomes == {True, False}
 
 
 # ------------------------------------------------------------------------- ellipsoid

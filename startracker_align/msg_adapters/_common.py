@@ -30,6 +30,10 @@ def get_field(msg: Any, name: str, path: str) -> Any:
 
 def as_int(value: Any, path: str, lo: int, hi: int) -> int:
     """Return ``value`` as ``int`` if it is an integer (not bool) in ``[lo, hi]``."""
+    # Fast path for a plain int in range (what rclpy and the bag reader give): the ABC checks
+    # below cost about a microsecond a call. Anything else takes the general path unchanged.
+    if type(value) is int and lo <= value <= hi:
+        return value
     if isinstance(value, bool) or not isinstance(value, Integral):
         raise AdapterError(path, f'expected an integer, got {type(value).__name__} {value!r}')
     v = int(value)
@@ -40,6 +44,8 @@ def as_int(value: Any, path: str, lo: int, hi: int) -> int:
 
 def as_finite_float(value: Any, path: str) -> float:
     """Return ``value`` as ``float`` if it is a finite real number (not bool)."""
+    if type(value) is float and math.isfinite(value):  # fast path, as in as_int
+        return value
     if isinstance(value, bool) or not isinstance(value, Real):
         raise AdapterError(path, f'expected a float, got {type(value).__name__} {value!r}')
     v = float(value)
@@ -50,6 +56,8 @@ def as_finite_float(value: Any, path: str) -> float:
 
 def as_str(value: Any, path: str) -> str:
     """Return ``value`` if it is a ``str``."""
+    if type(value) is str:  # fast path
+        return value
     if not isinstance(value, str):
         raise AdapterError(path, f'expected a string, got {type(value).__name__} {value!r}')
     return value

@@ -7,6 +7,7 @@ Used for ``/<name>/attitude`` (frame ``icrf``) and the alignment node's
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from geometry_msgs.msg import Quaternion, QuaternionStamped
@@ -24,6 +25,7 @@ from startracker_align.msg_adapters._common import (
 from startracker_align.msg_adapters.errors import AdapterError
 
 _COMPONENTS = ('x', 'y', 'z', 'w')
+_COMPONENT_PATHS = tuple(f'quaternion.{c}' for c in _COMPONENTS)
 
 
 def _unit_quat(q: ArrayLike, path: str, unit_tolerance: float) -> FloatArray:
@@ -56,11 +58,16 @@ def quaternion_stamped_to_numpy(
     """
     stamp_ns, _ = read_header(msg, expected_frame_id)
     quat = get_field(msg, 'quaternion', 'quaternion')
-    q = np.array(
-        [as_finite_float(get_field(quat, c, f'quaternion.{c}'), f'quaternion.{c}')
-         for c in _COMPONENTS],
-        dtype=np.float64,
-    )
+    components = [as_finite_float(get_field(quat, c, path), path)
+                  for c, path in zip(_COMPONENTS, _COMPONENT_PATHS)]
+    q = np.array(components, dtype=np.float64)
+    # Fast path of the unit check: the components are finite, and bounded so the dot product
+    # cannot overflow (no warning); the norm is computed as validate_unit_quat computes it
+    # (np.linalg.norm of a 1-D array: sqrt of the same dot product, correctly rounded both
+    # ways), so the same quaternions pass. Anything else goes through validate_unit_quat.
+    if type(unit_tolerance) is float and max(map(abs, components)) <= 2.0:
+        if not abs(math.sqrt(q.dot(q)) - 1.0) > unit_tolerance:
+            return stamp_ns, q
     return stamp_ns, _unit_quat(q, 'quaternion', unit_tolerance)
 
 

@@ -13,11 +13,23 @@ magnitude   52      FLOAT32 (7)   visual magnitude, NaN = unknown (optional)
 
 The reader finds fields by name (any order, any offsets, extra fields ignored) and decodes
 the whole cloud with one numpy structured dtype: no per-point Python loop.
+
+Speed (the offline tools decode millions of clouds): a field list of plain values (``str``
+names, ``int`` offsets / datatypes / counts, as rclpy and the bag reader give) is checked with
+exact-type tests and its decoding layout is cached, keyed by ``point_step`` and the
+``(name, offset)`` of the fields read, so that the full field validation, the layout check and
+the dtype are done once per layout; x/y/z and cat_x/cat_y/cat_z at consecutive offsets (the
+contract) are read as two ``(3,)`` sub-arrays; the value checks try one vectorised test of the
+whole cloud first. Every such fast path only ever *accepts* what the general path accepts, with
+identical results; anything it does not accept goes through the general path, which gives the
+error.
 """
 
 from __future__ import annotations
 
 import array
+from dataclasses import dataclass
+import math
 from typing import Any
 
 import numpy as np
@@ -71,15 +83,19 @@ def _datatype_name(code: int) -> str:
     return f"{_DATATYPE_NAMES.get(code, 'unknown')} ({code})"
 
 
-def _read_fields(msg: Any) -> dict[str, tuple[int, int]]:
-    """Return ``{name: (offset, datatype)}`` of the fields we read, validated."""
+def _field_list(msg: Any) -> list[Any]:
+    """``msg.fields`` as a list."""
     fields = get_field(msg, 'fields', 'fields')
     try:
-        fields = list(fields)
+        return list(fields)
     except TypeError:
         raise AdapterError(
             'fields', f'expected a sequence of PointField, got {type(fields).__name__}'
         ) from None
+
+
+def _read_fields(fields: list[Any]) -> dict[str, tuple[int, int]]:
+    """Return ``{name: (offset, datatype)}`` of the fields we read, validated."""
     wanted = set(_EXPECTED_DATATYPE)
     found: dict[str, tuple[int, int]] = {}
     for i, f in enumerate(fields):
@@ -129,6 +145,108 @@ def _check_layout(fields: dict[str, tuple[int, int]], point_step: int) -> None:
                                f'field {name_b!r} overlaps field {name_a!r}')
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """How to decode a validated field layout (see :func:`_layout`)."""
+
+    #: structured dtype of one point (``itemsize = point_step``); the vector fields are either
+    #: two ``(3,)`` float64 sub-arrays ``'measured'`` / ``'catalog'`` (x, y, z and cat_x, cat_y,
+    #: cat_z at consecutive offsets) or the six scalar fields by name.
+    dtype: np.dtype
+    vectors_as_subarrays: bool
+    has_star_id: bool
+    has_magnitude: bool
+
+
+#: Layouts that passed :func:`_read_fields` and :func:`_check_layout`, by :func:`_layout_key`.
+_LAYOUT_CACHE: dict[tuple[Any, ...], _Layout] = {}
+#: Bound on :data:`_LAYOUT_CACHE` (a real system has one layout per tracker).
+_LAYOUT_CACHE_MAX = 64
+
+
+def _layout_key(fields: list[Any], point_step: int) -> tuple[Any, ...] | None:
+    """``(point_step, (name, offset), ...)`` of the fields we read, in message order, if every
+    field passes the per-field checks of :func:`_read_fields` with plain values (exact ``str``
+    name, exact ``int`` offset / datatype / count, the expected datatype, count 1, no repeat);
+    ``None`` otherwise, and the caller takes the general path.
+
+    Reads the same attributes in the same order as :func:`_read_fields` and stops no later
+    than it would raise. Given the key, datatype and count of each field are fixed by its
+    name, so equal keys mean identical validation results.
+    """
+    key: list[Any] = [point_step]
+    seen: set[str] = set()
+    for f in fields:
+        name = getattr(f, 'name', None)
+        if type(name) is not str:
+            return None
+        expected = _EXPECTED_DATATYPE.get(name)
+        if expected is None:
+            continue  # extra field: only its name is read
+        if name in seen:
+            return None
+        seen.add(name)
+        offset = getattr(f, 'offset', None)
+        if type(offset) is not int or not 0 <= offset <= UINT32_MAX:
+            return None
+        datatype = getattr(f, 'datatype', None)
+        if type(datatype) is not int or datatype != expected:
+            return None
+        count = getattr(f, 'count', None)
+        if type(count) is not int or count != 1:
+            return None
+        key.append((name, offset))
+    return tuple(key)
+
+
+def _consecutive(fields: dict[str, tuple[int, int]], names: tuple[str, str, str]) -> int | None:
+    """Offset of ``names[0]`` if the three float64 fields follow one another, else None."""
+    first = fields[names[0]][0]
+    if fields[names[1]][0] == first + 8 and fields[names[2]][0] == first + 16:
+        return first
+    return None
+
+
+def _build_layout(fields: dict[str, tuple[int, int]], point_step: int) -> _Layout:
+    """The decoding layout of validated ``fields``."""
+    measured_at = _consecutive(fields, ('x', 'y', 'z'))
+    catalog_at = _consecutive(fields, ('cat_x', 'cat_y', 'cat_z'))
+    subarrays = measured_at is not None and catalog_at is not None
+    if subarrays:
+        optional = [name for name in fields if name in OPTIONAL_FIELDS]
+        names = ['measured', 'catalog'] + optional
+        formats: list[Any] = [('<f8', (3,)), ('<f8', (3,))]
+        formats += [_DATATYPES[fields[name][1]][1] for name in optional]
+        offsets = [measured_at, catalog_at] + [fields[name][0] for name in optional]
+    else:  # as before: every field read, by name
+        names = list(fields)
+        formats = [_DATATYPES[datatype][1] for _, datatype in fields.values()]
+        offsets = [offset for offset, _ in fields.values()]
+    dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
+                      'itemsize': point_step})
+    return _Layout(dtype=dtype, vectors_as_subarrays=subarrays,
+                   has_star_id='star_id' in fields, has_magnitude='magnitude' in fields)
+
+
+def _layout(msg: Any, point_step: int) -> _Layout:
+    """Validate the fields of ``msg`` (:func:`_read_fields`, :func:`_check_layout`) and return
+    the decoding layout; a plain layout seen before is looked up instead of re-validated."""
+    fields = _field_list(msg)
+    key = _layout_key(fields, point_step)
+    if key is not None:
+        layout = _LAYOUT_CACHE.get(key)
+        if layout is not None:
+            return layout
+    found = _read_fields(fields)
+    _check_layout(found, point_step)
+    layout = _build_layout(found, point_step)
+    if key is not None:
+        if len(_LAYOUT_CACHE) >= _LAYOUT_CACHE_MAX:
+            _LAYOUT_CACHE.clear()
+        _LAYOUT_CACHE[key] = layout
+    return layout
+
+
 def _data_bytes(data: Any) -> NDArray[np.uint8]:
     """The cloud's ``data`` as a 1-D uint8 array (a view where the buffer allows it)."""
     if isinstance(data, np.ndarray):
@@ -145,6 +263,76 @@ def _data_bytes(data: Any) -> NDArray[np.uint8]:
     )
 
 
+#: Up to this many values, the fast value checks compare Python floats (cheaper than a few
+#: more numpy calls on small arrays); beyond it, numpy reductions.
+_SMALL = 64
+
+
+def _is_vector_array(vectors: Any) -> bool:
+    return (type(vectors) is np.ndarray and vectors.dtype == np.float64 and vectors.ndim == 2
+            and vectors.shape[1] == 3 and vectors.flags.c_contiguous)
+
+
+def _unit_vectors_pass(measured: Any, catalog: Any, unit_tolerance: float) -> bool:
+    """True only if both ``(m, 3)`` arrays pass the finiteness and unit-norm checks of
+    :func:`_check_stars`; False for anything else (C-contiguous float64 arrays only).
+
+    The row norms are computed as ``np.linalg.norm(v, axis=1)`` computes them,
+    ``sqrt(add.reduce(v * v, axis=1))`` on a C-contiguous float64 array (here the rows of both
+    arrays stacked: the reduction of a row does not depend on the other rows), so they are the
+    same bits, and each ``| ||v|| - 1 |`` is compared with the tolerance in float64 as there.
+    A NaN or Inf component makes its norm NaN or Inf, which fails a finite tolerance, so
+    finiteness needs no test of its own.
+    """
+    if not (_is_vector_array(measured) and _is_vector_array(catalog)):
+        return False
+    rows = np.concatenate((measured, catalog))
+    if rows.shape[0] == 0:
+        return True
+    # overflow (a huge component) and invalid (a signalling NaN in the data) fail the test and
+    # must not warn: the general path rejects those values without multiplying them
+    with np.errstate(over='ignore', invalid='ignore'):
+        norm = np.sqrt(np.add.reduce(rows * rows, axis=1))
+        if norm.shape[0] > _SMALL:
+            return bool(np.maximum.reduce(np.abs(norm - 1.0)) <= unit_tolerance)
+    for n in norm.tolist():
+        if not abs(n - 1.0) <= unit_tolerance:
+            return False
+    return True
+
+
+def _stars_pass(
+    measured: Any,
+    catalog: Any,
+    star_id: Any,
+    magnitude: Any,
+    unit_tolerance: Any,
+) -> bool:
+    """True only if :func:`_check_stars` would accept the stars (a cheaper test of the common
+    valid case); False means "not known", and the caller runs :func:`_check_stars`."""
+    if type(unit_tolerance) is not float or not math.isfinite(unit_tolerance):
+        return False
+    if not _unit_vectors_pass(measured, catalog, unit_tolerance):
+        return False
+    if type(magnitude) is not np.ndarray or magnitude.dtype != np.float32:
+        return False
+    if magnitude.ndim == 1 and magnitude.size <= _SMALL:
+        if any(map(math.isinf, magnitude.tolist())):
+            return False
+    elif magnitude.size and np.logical_or.reduce(np.isinf(magnitude), axis=None):
+        return False
+    if type(star_id) is not np.ndarray or star_id.dtype != np.uint32 or star_id.ndim != 1:
+        return False
+    ids = star_id.tolist()
+    n_known = len(ids) - ids.count(0)
+    if n_known:
+        distinct = set(ids)
+        distinct.discard(0)
+        if len(distinct) != n_known:
+            return False
+    return True
+
+
 def _validate_stars(
     measured: np.ndarray,
     catalog: np.ndarray,
@@ -154,6 +342,19 @@ def _validate_stars(
     prefix: str,
 ) -> None:
     """Contract value checks shared by the reader and the writer."""
+    if not _stars_pass(measured, catalog, star_id, magnitude, unit_tolerance):
+        _check_stars(measured, catalog, star_id, magnitude, unit_tolerance, prefix)
+
+
+def _check_stars(
+    measured: np.ndarray,
+    catalog: np.ndarray,
+    star_id: np.ndarray,
+    magnitude: np.ndarray,
+    unit_tolerance: float,
+    prefix: str,
+) -> None:
+    """The contract value checks, each with its own error (the general path)."""
     for name, vectors in (('x/y/z', measured), ('cat_x/cat_y/cat_z', catalog)):
         bad = ~np.all(np.isfinite(vectors), axis=1)
         if bad.any():
@@ -235,8 +436,7 @@ def pointcloud2_to_stars(
     if max_points is not None and n_points > max_points:
         raise AdapterError('width', f'cloud of {height} x {width} = {n_points} points exceeds '
                            f'max_points = {max_points}')
-    fields = _read_fields(msg)
-    _check_layout(fields, point_step)
+    layout = _layout(msg, point_step)
     packed_row = width * point_step
     if row_step < packed_row:
         raise AdapterError('row_step', f'expected at least width * point_step = {width} * '
@@ -247,12 +447,7 @@ def pointcloud2_to_stars(
         raise AdapterError('data', f'expected height * row_step = {height} * {row_step} = '
                            f'{expected_len} bytes, got {raw.size}')
 
-    dtype = np.dtype({
-        'names': list(fields),
-        'formats': [_DATATYPES[datatype][1] for _, datatype in fields.values()],
-        'offsets': [offset for offset, _ in fields.values()],
-        'itemsize': point_step,
-    })
+    dtype = layout.dtype
     if n_points == 0:
         points = np.zeros(0, dtype=dtype)
     elif row_step == packed_row:
@@ -261,12 +456,17 @@ def pointcloud2_to_stars(
         rows = raw.reshape(height, row_step)[:, :packed_row]
         points = np.ascontiguousarray(rows).view(dtype).reshape(n_points)
 
-    measured = np.stack([points['x'], points['y'], points['z']], axis=1).astype(np.float64)
-    catalog = np.stack([points['cat_x'], points['cat_y'], points['cat_z']],
-                       axis=1).astype(np.float64)
-    star_id = (points['star_id'].astype(np.uint32) if 'star_id' in fields
+    # fresh C-contiguous native arrays, whatever the layout (the buffer may be read-only)
+    if layout.vectors_as_subarrays:
+        measured = np.array(points['measured'], dtype=np.float64, order='C')
+        catalog = np.array(points['catalog'], dtype=np.float64, order='C')
+    else:
+        measured = np.stack([points['x'], points['y'], points['z']], axis=1).astype(np.float64)
+        catalog = np.stack([points['cat_x'], points['cat_y'], points['cat_z']],
+                           axis=1).astype(np.float64)
+    star_id = (points['star_id'].astype(np.uint32) if layout.has_star_id
                else np.zeros(n_points, np.uint32))
-    magnitude = (points['magnitude'].astype(np.float32) if 'magnitude' in fields
+    magnitude = (points['magnitude'].astype(np.float32) if layout.has_magnitude
                  else np.full(n_points, np.nan, np.float32))
     _validate_stars(measured, catalog, star_id, magnitude, unit_tolerance, prefix='')
     return StarFrame(measured_unit=measured, catalog_unit=catalog, star_id=star_id,

@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from . import observers as obs
 from .ellipsoid import mahalanobis, minkowski_sum_ball, symmetrize
@@ -325,7 +324,7 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
 
     ``F`` ``(n, 2(m1+m2))`` has full column rank for generic geometry, so for vectors in its range
     (``H`` is: a rigid rotation of the P1 stars mimics θ) ``C⁺ = F G⁻² Fᵀ``, ``G = Fᵀ F``: two
-    Cholesky solves of a 2(m1+m2)-square system instead of an SVD of ``F``.
+    solves of a 2(m1+m2)-square system (one LU) instead of an SVD of ``F``.
     """
     rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
     l_r = tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
@@ -337,8 +336,7 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
     g += (1e-12 * float(np.trace(g)) / len(g)) * np.eye(len(g))
     a = f.T @ np.column_stack([meas.h, meas.linear_measurement])   # [Fᵀ H, Fᵀ y]
     try:
-        x = scipy.linalg.cho_solve(scipy.linalg.cho_factor(g, check_finite=False), a,
-                                   check_finite=False)
+        x = np.linalg.solve(g, a)
     except np.linalg.LinAlgError:
         x = np.linalg.pinv(g, hermitian=True) @ a
     hx, yx = x[:, :3], x[:, 3]

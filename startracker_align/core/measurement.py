@@ -40,6 +40,8 @@ aligned tracker P2; a tilde marks a measured vector, no mark a catalogue vector 
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,16 +108,29 @@ class PairMeasurements:
 
 def pair_indices(m_ref: int, m_other: int,
                  pairing: str) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """Indices ``(i, j)`` of the cross pairs for a pairing mode (see :data:`PAIRING_MODES`)."""
+    """Indices ``(i, j)`` of the cross pairs for a pairing mode (see :data:`PAIRING_MODES`).
+
+    The arrays are cached per ``(m_ref, m_other, pairing)`` and read-only.
+    """
+    if pairing not in PAIRING_MODES:
+        raise ValueError(f"Expected pairing to be one of {PAIRING_MODES}, got {pairing!r}.")
+    return _pair_indices(int(m_ref), int(m_other), pairing)
+
+
+@functools.lru_cache(maxsize=256)
+def _pair_indices(m_ref: int, m_other: int,
+                  pairing: str) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     if pairing == "paper":
         n = min(m_ref, m_other)
-        idx = np.arange(n, dtype=np.intp)
-        return idx, idx.copy()
-    if pairing == "all":
+        i = np.arange(n, dtype=np.intp)
+        j = i.copy()
+    else:
         i, j = np.meshgrid(np.arange(m_ref, dtype=np.intp), np.arange(m_other, dtype=np.intp),
                            indexing="ij")
-        return i.reshape(-1), j.reshape(-1)
-    raise ValueError(f"Expected pairing to be one of {PAIRING_MODES}, got {pairing!r}.")
+        i, j = i.reshape(-1), j.reshape(-1)
+    i.flags.writeable = False
+    j.flags.writeable = False
+    return i, j
 
 
 def angular_distance_bound(cos_psi: FloatArray, d_rad: FloatArray | float) -> FloatArray:
@@ -162,10 +177,14 @@ def build_pair_measurements(
     s_hat_all = other.measured_unit @ rot.T  # (m2, 3) P2 -> P1 with the estimate
     r_meas = ref.measured_unit[i]
     s_hat = s_hat_all[j]
-    cos_cat = np.einsum("ij,ij->i", ref.catalog_unit[i], other.catalog_unit[j])
-    cos_meas = np.einsum("ij,ij->i", r_meas, s_hat)
+    # all m1 x m2 dot products by one small matmul each, then the pairs picked out
+    cos_cat = (ref.catalog_unit @ other.catalog_unit.T)[i, j]
+    cos_meas = (ref.measured_unit @ s_hat_all.T)[i, j]
     innovation = cos_cat - cos_meas
-    h = np.cross(s_hat, r_meas) @ left_jacobian(theta)
+    sx, sy, sz = s_hat.T
+    rx, ry, rz = r_meas.T
+    cross = np.column_stack([sy * rz - sz * ry, sz * rx - sx * rz, sx * ry - sy * rx])  # ŝ × r̃
+    h = cross @ left_jacobian(theta)
     d = float(bound_ref_rad) + float(bound_other_rad)
     noise_bound = angular_distance_bound(cos_cat, d)
     mu = np.full(innovation.shape, d)
@@ -195,15 +214,18 @@ def tangent_factors(unit: FloatArray, sigma_rad: float, model: str) -> FloatArra
     """
     u = np.asarray(unit, dtype=np.float64).reshape(-1, 3)
     sig = float(sigma_rad)
-    alpha = np.arctan2(u[:, 1], u[:, 0])
-    beta = np.arctan2(np.hypot(u[:, 0], u[:, 1]), u[:, 2])
-    e_beta = np.stack([np.cos(alpha) * np.cos(beta), np.sin(alpha) * np.cos(beta),
-                       -np.sin(beta)], -1)
-    e_alpha = np.stack([-np.sin(alpha), np.cos(alpha), np.zeros_like(alpha)], -1)
+    x, y, z = u.T
+    rho = np.hypot(x, y)                      # sin β (β the off-boresight angle)
+    on_axis = rho < 1e-15
+    safe = np.where(on_axis, 1.0, rho)
+    ca = np.where(on_axis, 1.0, x / safe)     # cos α, sin α of the azimuth (α = 0 on the axis)
+    sa = np.where(on_axis, 0.0, y / safe)
+    e_beta = np.column_stack([ca * z, sa * z, -rho])          # ∂u/∂β
+    e_alpha = np.column_stack([-sa, ca, np.zeros_like(ca)])   # ∂u/∂α / sin β
     if model == "isotropic":
         return sig * np.stack([e_beta, e_alpha], -1)
     if model == "polar_angles":
-        return sig * np.stack([e_beta, np.sin(beta)[:, None] * e_alpha], -1)
+        return sig * np.stack([e_beta, rho[:, None] * e_alpha], -1)
     raise ValueError(f"Expected noise model 'isotropic' or 'polar_angles', got {model!r}.")
 
 

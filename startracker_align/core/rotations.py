@@ -112,6 +112,13 @@ def quat_multiply(p: ArrayLike, q: ArrayLike) -> FloatArray:
     """Hamilton product ``p ∘ q`` (x, y, z, w order), shapes broadcast over ``(..., 4)``."""
     a = _as_array(p, 4, "p")
     b = _as_array(q, 4, "q")
+    if a.shape == (4,) and b.shape == (4,):  # one product: plain floats
+        x1, y1, z1, w1 = a.tolist()
+        x2, y2, z2, w2 = b.tolist()
+        return np.array([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                         w1 * y2 + y1 * w2 + z1 * x2 - x1 * z2,
+                         w1 * z2 + z1 * w2 + x1 * y2 - y1 * x2,
+                         w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2])
     x1, y1, z1, w1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     x2, y2, z2, w2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     # written out (p_w q_v + q_w p_v + p_v × q_v, p_w q_w − p_v·q_v): np.cross dominates otherwise

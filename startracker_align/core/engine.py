@@ -448,17 +448,22 @@ class AlignmentEngine:
 
 
 def _star_problem(stars: StarFrame, max_stars: int) -> str | None:
-    """Reason string when a star frame is unusable, else ``None`` (cheap checks)."""
+    """Reason string when a star frame is unusable, else ``None``.
+
+    Cheap re-checks of what the adapters already validate, so that any caller of the engine
+    (not only the ROS shell) is held to the contract: one stacked array, one pass each.
+    """
     if stars.count > max_stars:
         return "too_many_stars"
-    m, c = stars.measured_unit, stars.catalog_unit
-    if not (np.all(np.isfinite(m)) and np.all(np.isfinite(c))):
+    if stars.count == 0:
+        return None
+    v = np.concatenate([stars.measured_unit, stars.catalog_unit])
+    if not np.isfinite(v).all():
         return "non_finite_value"
-    if stars.count and (np.max(np.abs(np.einsum("ij,ij->i", m, m) - 1.0)) > 2 * UNIT_TOLERANCE or
-                        np.max(np.abs(np.einsum("ij,ij->i", c, c) - 1.0)) > 2 * UNIT_TOLERANCE):
+    if np.abs(np.einsum("ij,ij->i", v, v) - 1.0).max() > 2 * UNIT_TOLERANCE:
         return "non_unit_vector"
-    ids = stars.star_id[stars.star_id != 0]
-    if ids.size != np.unique(ids).size:
+    ids = stars.star_id[stars.star_id != 0].tolist()
+    if len(set(ids)) != len(ids):
         return "duplicate_star_id"
     return None
 

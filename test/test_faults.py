@@ -221,10 +221,12 @@ def test_tracker_killed_and_restarted(make_rig: Callable[[AlignmentConfig], Rig]
     rig.spin_until(lambda: rig.count('st2') >= 50 and rig.count('st3') >= 50,
                    'both pairs updating')
 
+    first_after_kill = len(rig.diagnostics)
     rig.kill('st3_sim')
 
     def silent_report() -> dict[str, Any] | None:
-        for array in reversed(rig.diagnostics):
+        # only reports after the kill: at start-up a tracker not heard from yet is silent too
+        for array in reversed(rig.diagnostics[first_after_kill:]):
             by_name = {s['name']: s for s in array}
             if by_name.get('st1-st3', {}).get('values', {}).get('silent') == 'true':
                 return by_name
@@ -236,6 +238,7 @@ def test_tracker_killed_and_restarted(make_rig: Callable[[AlignmentConfig], Rig]
     st13, st12 = report['st1-st3'], report['st1-st2']
     assert st13['level'] == 1 and 'st3 silent' in st13['message'], st13
     assert float(st13['values']['last_message_age_s']) > TIMEOUT_S
+    assert int(st13['values']['messages_received']) > 0
     assert st13['values']['reference_silent'] == 'false'
     assert st12['values']['silent'] == 'false' and st12['values']['reference_silent'] == 'false'
     assert 'silent' not in st12['message']

@@ -86,10 +86,6 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import QuaternionStamped
 import numpy as np
-import rclpy
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
@@ -109,6 +105,7 @@ from startracker_align.msg_adapters import (AdapterError, make_diagnostic_array,
                                             numpy_to_diagnostic_status, numpy_to_ellipsoid,
                                             numpy_to_quaternion_stamped)
 from startracker_align.msg_adapters.diagnostics import OK, WARN
+from startracker_align.nodes._main import run_node
 from startracker_align.nodes._ros_params import (declare_spec, is_float_kind, merged_values,
                                                  python_value, read_parameter)
 from startracker_align.offline import EngineFeed, rejection_reason
@@ -707,44 +704,13 @@ class AlignmentNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point (demo shape): init, spin until SIGINT, save the state, destroy, shut down.
+    """Entry point (demo shape, ``_main.run_node``): spin until SIGINT, save the state, destroy.
 
     Returns 0 on a normal shutdown, 1 when the parameters are invalid or the final save failed
     (reason logged).
-
-    SIGINT: rclpy's handler shuts the context down and raises ``KeyboardInterrupt``. When the
-    signal lands while Python runs a ``__del__`` (the executor wraps every callback in a task,
-    collected all the time) the interpreter swallows that exception, and the spin loop fails on
-    the next wait set of the shut-down context instead: an exception with the context no
-    longer ok is that same shutdown, not a fault.
     """
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        try:
-            node = AlignmentNode()
-        except (ValueError, ParameterException) as exc:
-            get_logger(NODE_NAME).fatal(f'invalid parameters: {exc}')
-            code = 1
-        else:
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            saved, what = node.save_state_on_shutdown()
-            node.destroy_node()
-            if not saved:
-                get_logger(NODE_NAME).error(what)
-                code = 1
-            elif what:
-                get_logger(NODE_NAME).info(what)
-        rclpy.try_shutdown()
-    return code
+    return run_node(AlignmentNode, NODE_NAME, args,
+                    before_destroy=lambda node: node.save_state_on_shutdown())
 
 
 if __name__ == '__main__':

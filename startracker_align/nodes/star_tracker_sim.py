@@ -38,10 +38,6 @@ import sys
 from typing import Any
 
 from geometry_msgs.msg import QuaternionStamped
-import rclpy
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
@@ -49,6 +45,7 @@ from sensor_msgs.msg import PointCloud2
 from startracker_align.core.config import ParameterSpec
 from startracker_align.core.simulator import TrackerSimulator, TrackerSpec
 from startracker_align.msg_adapters import numpy_to_quaternion_stamped, stars_to_pointcloud2
+from startracker_align.nodes._main import run_node
 from startracker_align.nodes._ros_params import declare_spec, is_float_kind, read_parameter
 
 NODE_NAME = 'star_tracker_sim'
@@ -185,34 +182,11 @@ class StarTrackerSim(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point (demo shape): init, spin until SIGINT, destroy, shut down.
+    """Entry point (demo shape, ``_main.run_node``): spin until SIGINT, destroy, shut down.
 
-    Returns 0 on a normal shutdown, 1 when the parameters are invalid (reason logged). A SIGINT
-    swallowed inside a ``__del__`` makes the spin fail on the shut-down context instead of
-    raising ``KeyboardInterrupt``: with the context no longer ok that is the same shutdown
-    (as in ``alignment_node``).
+    Returns 0 on a normal shutdown, 1 when the parameters are invalid (reason logged).
     """
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        try:
-            node = StarTrackerSim()
-        except (ValueError, ParameterException) as exc:
-            get_logger(NODE_NAME).fatal(f'invalid parameters: {exc}')
-            code = 1
-        else:
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(StarTrackerSim, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -53,6 +53,7 @@ from startracker_align.bags import (
     message_class,
     qos_to_rosbags,
 )
+from startracker_align.nodes._argtypes import positive_float, positive_int
 
 #: Depth of each recording subscription: room for bursts while the bag is being written.
 SUBSCRIPTION_DEPTH = 1000
@@ -237,20 +238,6 @@ class BagRecord(Node):
         return f'{self.progress_line()}; bag closed: {self._writer.path}'
 
 
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f'expected a positive number, got {text!r}')
-    return value
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f'expected a positive integer, got {text!r}')
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Command line of ``bag_record`` (ROS arguments are removed before parsing)."""
     p = argparse.ArgumentParser(
@@ -262,19 +249,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('-o', '--output', help='bag directory to create (default: rosbag2_<time>)')
     p.add_argument('-s', '--storage', choices=STORAGES, default='mcap', help='default: mcap')
     p.add_argument(
-        '--max-bag-size', type=_positive_int, default=None, metavar='BYTES',
+        '--max-bag-size', type=positive_int, default=None, metavar='BYTES',
         help='start a new storage file when the payload would exceed BYTES',
     )
     p.add_argument(
-        '--max-bag-duration', type=_positive_float, default=None, metavar='S',
+        '--max-bag-duration', type=positive_float, default=None, metavar='S',
         help='start a new storage file every S seconds of log time',
     )
     p.add_argument(
-        '--discovery-period-s', type=_positive_float, default=1.0, metavar='S',
+        '--discovery-period-s', type=positive_float, default=1.0, metavar='S',
         help='period of topic discovery (default 1.0 s)',
     )
     p.add_argument(
-        '--progress-period-s', type=_positive_float, default=5.0, metavar='S',
+        '--progress-period-s', type=positive_float, default=5.0, metavar='S',
         help='period of the progress line (default 5.0 s)',
     )
     return p

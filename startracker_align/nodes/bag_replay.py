@@ -35,6 +35,7 @@ from rclpy.task import Future
 from rclpy.utilities import remove_ros_args
 
 from startracker_align.bags import BagError, BagReader, message_class, open_bag
+from startracker_align.nodes._argtypes import non_negative_float, positive_float
 
 _NS_PER_S = 1_000_000_000
 #: Longest single sleep while waiting for a message's time: keeps SIGINT responsive.
@@ -226,27 +227,13 @@ class BagReplay(Node):
         return f'done: published {self._published} of {self._total} messages'
 
 
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f'expected a positive number, got {text!r}')
-    return value
-
-
-def _non_negative_float(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f'expected a number >= 0, got {text!r}')
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Command line of ``bag_replay`` (ROS arguments are removed before parsing)."""
     p = argparse.ArgumentParser(
         prog='bag_replay', description='Publish a rosbag2 bag with its original timing.'
     )
     p.add_argument('bag', help='bag directory (or .mcap/.db3 file)')
-    p.add_argument('--rate', type=_positive_float, default=1.0, help='playback speed factor')
+    p.add_argument('--rate', type=positive_float, default=1.0, help='playback speed factor')
     p.add_argument('--loop', action='store_true', help='play again from the start when done')
     p.add_argument('--topics', nargs='+', default=[], metavar='T', help='topics to play')
     p.add_argument(
@@ -254,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
         help='publish bag topic /FROM as /TO (repeatable)',
     )
     p.add_argument(
-        '--start-offset', type=_non_negative_float, default=0.0, metavar='S',
+        '--start-offset', type=non_negative_float, default=0.0, metavar='S',
         help='skip the first S seconds of the bag',
     )
     p.add_argument(
@@ -262,11 +249,11 @@ def build_parser() -> argparse.ArgumentParser:
         help='before playing, wait until every publisher has N subscribers',
     )
     p.add_argument(
-        '--wait-timeout-s', type=_non_negative_float, default=10.0, metavar='S',
+        '--wait-timeout-s', type=non_negative_float, default=10.0, metavar='S',
         help='longest wait for subscribers (default 10 s)',
     )
     p.add_argument(
-        '--progress-period-s', type=_positive_float, default=2.0, metavar='S',
+        '--progress-period-s', type=positive_float, default=2.0, metavar='S',
         help='period of the progress line (default 2 s)',
     )
     return p

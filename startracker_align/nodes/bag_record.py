@@ -301,6 +301,12 @@ def main(args: list[str] | None = None) -> int:
     except BagError as exc:
         print(f'bag_record: error: {exc}', file=sys.stderr)
         code = 2
+    except Exception:
+        # A signal that shuts the context down between the spin loop's ok() check and its
+        # next wait set makes rclpy raise RCLError ("context is not valid"): with the context
+        # no longer ok that is the requested shutdown, not a fault (as in nodes/_main.py).
+        if rclpy.ok():
+            raise
     except SystemExit as exc:
         code = int(exc.code or 0)
     finally:

@@ -18,8 +18,11 @@ share = os.path.join('share', package_name)
 setup(
     name=package_name,
     version='0.1.0',
-    # Only our own package tree: test/, bench/ and anything else at the top are never installed.
-    packages=find_packages(include=[package_name, package_name + '.*']),
+    # Only our own package trees: test/, bench/ and anything else at the top are never installed.
+    # msg_adapters/ (ROS message <-> numpy) is a top-level package of its own, as the design
+    # card lays it out.
+    packages=find_packages(include=[package_name, package_name + '.*',
+                                    'msg_adapters', 'msg_adapters.*']),
     package_data={
         f'{package_name}.core': ['data/*.csv', 'data/*.yaml', 'data/*/*.csv', 'data/*/*.yaml'],
     },

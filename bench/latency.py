@@ -219,9 +219,9 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
                                                   scenario_from_tracker_params,
                                                   tracker_params_from_ros_yaml)
     from startracker_align.demo import child_environment
-    from startracker_align.msg_adapters import (diagnostic_array_to_dicts,
-                                                numpy_to_quaternion_stamped,
-                                                stars_to_pointcloud2)
+    from msg_adapters import (diagnostic_array_to_dicts,
+                              numpy_to_quaternion_stamped,
+                              stars_to_pointcloud2)
     from startracker_align.nodes.star_tracker_sim import TRACKER_QOS
 
     cfg = AlignmentConfig.from_yaml(PARAMS[case.trackers])
@@ -396,7 +396,7 @@ PROFILE_PARTS: tuple[tuple[str, str, str], ...] = (
      '<built-in method rclpy._rclpy_pybind11.wait>'),
     ('executor: take_message', 'rclpy/executors.py', '_take_subscription'),
     ('callbacks: /<name>/stars', 'alignment_node.py', '_on_stars'),
-    ('  EngineFeed.stars (decode + engine)', 'startracker_align/offline.py', 'stars'),
+    ('  EngineFeed.stars (decode + engine)', 'startracker_align/feed.py', 'stars'),
     ('    pointcloud2_to_stars (decode, validate)', 'star_cloud.py', 'pointcloud2_to_stars'),
     ('    PairAligner.update (estimator)', 'core/engine.py', 'update'),
     ('  publishing the three outputs', 'alignment_node.py', '_publish_update'),

@@ -50,7 +50,7 @@ import os
 import re
 import shutil
 import struct
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -1189,3 +1189,24 @@ def discover_trackers(
                 got = ', '.join(sorted(types[topic])) or 'unknown'
                 raise BagError(f'topic {topic} has type {got}, expected {msgtype}')
     return result
+
+
+#: Decoders of :func:`startracker_align.offline.process.process_bag`: ``builtin`` (default) is
+#: :func:`startracker_align.bags.decode_tracker_message` (this package's CDR reader of the two
+#: tracker types, falling back to rclpy for anything else); ``rclpy`` and ``rosbags`` are
+#: :func:`startracker_align.bags.deserialize`'s. All three give the same values, hence the same
+#: estimates.
+DECODERS: tuple[str, ...] = ('builtin', 'rclpy', 'rosbags')
+
+
+def message_decoder(decoder: str) -> Callable[[str, Any], Any]:
+    """``decode(msgtype, cdr_bytes) -> message`` for one of :data:`DECODERS`.
+
+    Raises:
+        BagError: unknown decoder.
+    """
+    if decoder == 'builtin':
+        return decode_tracker_message
+    if decoder in ('rclpy', 'rosbags'):
+        return lambda msgtype, data: deserialize(msgtype, data, decoder)  # type: ignore[arg-type]
+    raise BagError(f"unknown decoder {decoder!r}: expected one of {', '.join(DECODERS)}")

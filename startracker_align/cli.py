@@ -6,12 +6,12 @@ Subcommands::
                                [--scenario NAME|YAML | --tracker-params ST1.yaml ST2.yaml ...]
     startracker-align process BAG --params FILE --output OUT.json [--history OUT.csv]
                               [--plot OUT.png] [--decoder builtin|rclpy|rosbags]
-    startracker-align bench [...]          (forwarded to startracker_align.bench)
+    startracker-align bench [...]          (forwarded to startracker_align.benchmarks)
 
 ``simulate`` writes the bag the ``star_tracker_sim`` nodes would produce, straight from the
-simulator (see :func:`startracker_align.offline.write_scenario_bag`). ``process`` runs the
+simulator (see :func:`startracker_align.offline.simulate.write_scenario_bag`). ``process`` runs the
 alignment over a bag through the same message -> engine path as ``alignment_node``
-(:class:`startracker_align.offline.EngineFeed`) and writes the contract's JSON result.
+(:class:`startracker_align.feed.EngineFeed`) and writes the contract's JSON result.
 
 Bad input (missing or unreadable bag or parameter file, wrong topic types, missing topics, one
 tracker only, truncated / corrupt / empty bag, unknown storage, ...) ends with one line
@@ -163,7 +163,7 @@ def _check_output_dir(path: Path, what: str) -> None:
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``simulate``: scenario -> bag (written next to ``--out`` and renamed when complete)."""
     from startracker_align.bags import BagError
-    from startracker_align.offline import write_scenario_bag
+    from startracker_align.offline.simulate import write_scenario_bag
 
     scenario = _load_scenario(args)
     if args.params is not None:
@@ -209,7 +209,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_process(args: argparse.Namespace) -> int:
     """``process``: bag -> JSON (+ CSV history, + PNG plot), all renamed into place at the end."""
     from startracker_align.bags import BagError
-    from startracker_align.offline import (
+    from startracker_align.offline.process import (
         ProcessError,
         plot_convergence,
         process_bag,
@@ -269,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``startracker-align``; returns the exit code (0 ok, 2 bad input)."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     if args_list and args_list[0] == 'bench':
-        from startracker_align import bench
+        from startracker_align.benchmarks import accuracy as bench
 
         return int(bench.main(args_list[1:]) or 0)
     parser = build_parser()

@@ -218,8 +218,8 @@ def make_monitor(context: Any, tracks: dict[str, Track], t0: float) -> Any:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
 
-    from startracker_align.msg_adapters import (diagnostic_array_to_dicts, ellipsoid_to_numpy,
-                                                quaternion_stamped_to_numpy)
+    from msg_adapters import (diagnostic_array_to_dicts, ellipsoid_to_numpy,
+                              quaternion_stamped_to_numpy)
 
     node = Node('demo_monitor', context=context)
     qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)

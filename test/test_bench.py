@@ -2,7 +2,7 @@
 
 import json
 
-from startracker_align import bench
+from startracker_align.benchmarks import accuracy as bench
 
 
 def test_bench_subset_writes_rows_and_figure(tmp_path):

@@ -30,15 +30,13 @@ from startracker_align.core.config import AlignmentConfig  # noqa: E402
 from startracker_align.core.engine import AlignmentEngine  # noqa: E402
 from startracker_align.core.rotations import ARCSEC_PER_RAD  # noqa: E402
 from startracker_align.core.simulator import load_scenario  # noqa: E402
-from startracker_align.msg_adapters import (  # noqa: E402
+from msg_adapters import (  # noqa: E402
     numpy_to_quaternion_stamped,
     stars_to_pointcloud2,
 )
-from startracker_align.offline import (  # noqa: E402
-    HISTORY_COLUMNS,
-    EngineFeed,
-    write_scenario_bag,
-)
+from startracker_align.feed import EngineFeed  # noqa: E402
+from startracker_align.offline.process import HISTORY_COLUMNS  # noqa: E402
+from startracker_align.offline.simulate import write_scenario_bag  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DURATION_S = 2.0  # 20 exposures of the paper scenario (10 Hz)
@@ -298,8 +296,8 @@ def test_rejection_reasons_match_the_node() -> None:
     """The node and `process` share one reason table (offline.rejection_reason), and it maps
     each kind of adapter error to its documented reason."""
     node_mod = pytest.importorskip('startracker_align.nodes.alignment_node')
-    from startracker_align.msg_adapters import AdapterError
-    from startracker_align.offline import rejection_reason
+    from msg_adapters import AdapterError
+    from startracker_align.feed import rejection_reason
 
     assert node_mod.rejection_reason is rejection_reason
 

@@ -41,10 +41,10 @@ from startracker_align.core.engine import AlignmentEngine, load_state_file
 from startracker_align.core.rotations import ARCSEC_PER_RAD, quat_to_rotvec
 from startracker_align.core.simulator import Scenario, TrackerSimulator, TrackerSpec
 from startracker_align.demo import NodeProcess, scenario_from_files, start_node, stop_nodes
-from startracker_align.msg_adapters import (diagnostic_array_to_dicts,
-                                            numpy_to_quaternion_stamped,
-                                            quaternion_stamped_to_numpy, star_cloud_stamp_ns,
-                                            stars_to_pointcloud2)
+from msg_adapters import (diagnostic_array_to_dicts,
+                          numpy_to_quaternion_stamped,
+                          quaternion_stamped_to_numpy, star_cloud_stamp_ns,
+                          stars_to_pointcloud2)
 from startracker_align.nodes.alignment_node import AlignmentNode
 from test_integration import CONFIG, MIN_UPDATES, RATE_HZ, PairOutputs, RunResult, check_pair
 

@@ -45,8 +45,8 @@ from startracker_align.core.simulator import (Scenario, TrackerSimulator, Tracke
                                               load_scenario)
 from startracker_align.demo import (NodeProcess, scenario_from_files, start_node,
                                     stop_nodes)
-from startracker_align.msg_adapters import (diagnostic_array_to_dicts, ellipsoid_to_numpy,
-                                            quaternion_stamped_to_numpy)
+from msg_adapters import (diagnostic_array_to_dicts, ellipsoid_to_numpy,
+                          quaternion_stamped_to_numpy)
 
 pytestmark = pytest.mark.ros
 

@@ -1,4 +1,4 @@
-"""Tests of startracker_align.msg_adapters: round trips and every validation error."""
+"""Tests of msg_adapters: round trips and every validation error."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from std_msgs.msg import Float64MultiArray, Header
 
 from startracker_align.core.rotations import validate_unit_quat
 from startracker_align.core.types import StarFrame
-from startracker_align.msg_adapters import (
+from msg_adapters import (
     AdapterError,
     diagnostic_array_stamp_ns,
     diagnostic_array_to_dicts,
@@ -35,7 +35,7 @@ from startracker_align.msg_adapters import (
     stars_to_pointcloud2,
     time_to_stamp_ns,
 )
-from startracker_align.msg_adapters import star_cloud
+from msg_adapters import star_cloud
 
 NS = 1_000_000_000
 F64, U32, F32 = PointField.FLOAT64, PointField.UINT32, PointField.FLOAT32

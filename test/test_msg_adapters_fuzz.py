@@ -11,8 +11,8 @@ from sensor_msgs.msg import PointField
 from test_msg_adapters import assert_stars_equal, encode_cloud, NP_TYPES
 
 from startracker_align.core.types import StarFrame
-from startracker_align.msg_adapters import AdapterError, pointcloud2_to_stars, stamp_ns_to_time
-from startracker_align.msg_adapters.star_cloud import STAR_UNIT_TOLERANCE
+from msg_adapters import AdapterError, pointcloud2_to_stars, stamp_ns_to_time
+from msg_adapters.star_cloud import STAR_UNIT_TOLERANCE
 
 F64, U32, F32 = PointField.FLOAT64, PointField.UINT32, PointField.FLOAT32
 REQUIRED = ['x', 'y', 'z', 'cat_x', 'cat_y', 'cat_z']

@@ -33,9 +33,9 @@ from startracker_align.core.engine import AlignmentEngine, load_state_file
 from startracker_align.core.simulator import (TrackerSimulator, TrackerSpec, load_scenario,
                                               tracker_params_from_ros_yaml)
 from startracker_align.core.types import StarFrame
-from startracker_align.msg_adapters import (AdapterError, numpy_to_quaternion_stamped,
-                                            pointcloud2_to_stars, quaternion_stamped_to_numpy,
-                                            star_cloud_stamp_ns, stars_to_pointcloud2)
+from msg_adapters import (AdapterError, numpy_to_quaternion_stamped,
+                          pointcloud2_to_stars, quaternion_stamped_to_numpy,
+                          star_cloud_stamp_ns, stars_to_pointcloud2)
 from startracker_align.nodes.alignment_node import (NODE_PARAMETERS, AlignmentNode,
                                                     rejection_reason)
 from startracker_align.nodes.star_tracker_sim import (PARAMETER_DESCRIPTIONS, TRACKER_QOS,

@@ -64,11 +64,12 @@ from startracker_align.bags import (  # noqa: E402
 from startracker_align.core.config import AlignmentConfig  # noqa: E402
 from startracker_align.core.simulator import load_scenario  # noqa: E402
 from startracker_align.demo import child_environment, node_command, start_node, stop_nodes  # noqa: E402,E501
-from startracker_align.msg_adapters import (  # noqa: E402
+from msg_adapters import (  # noqa: E402
     ellipsoid_to_numpy,
     quaternion_stamped_to_numpy,
 )
-from startracker_align.offline import process_bag, write_scenario_bag  # noqa: E402
+from startracker_align.offline.process import process_bag  # noqa: E402
+from startracker_align.offline.simulate import write_scenario_bag  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 PARAMS = REPO / 'config' / 'alignment.yaml'
@@ -383,7 +384,7 @@ def test_bench_bags_small_run_checks_its_own_equivalences(
     """``startracker-align bench --bags`` on a small bag: every row, and its own checks (the
     built-in reader and rclpy give the same estimate; the staged engine pass ends where the
     end-to-end run does) pass."""
-    from startracker_align import bench_bags
+    from startracker_align.benchmarks import throughput as bench_bags
 
     assert bench_bags.main(['--exposures', '20', '--out', str(tmp_path), '--no-pin',
                             '--profile-top', '5']) == 0

@@ -6,7 +6,7 @@ Usage::
         --params-file config/alignment.yaml [-p state_file:=/var/lib/st_align/state.json]
 
 A thin shell around :class:`~startracker_align.core.engine.AlignmentEngine`: every message goes
-through :class:`startracker_align.offline.EngineFeed` -- the same adapters, checks and drop
+through :class:`startracker_align.feed.EngineFeed` -- the same adapters, checks and drop
 reasons as the offline ``startracker-align process`` -- with the node-clock receive time, and
 whatever the engine returns is published. No estimation happens here.
 
@@ -18,7 +18,7 @@ at 10 Hz, so a burst or a short stall of this node loses nothing -- overridable 
 the ``qos_overrides./<name>/<topic>.subscription.{reliability,history,depth}`` parameters
 (``QoSOverridingOptions.with_default_policies()``). A message the adapters refuse is counted in
 the engine's drop counters under a short reason (:func:`rejection_reason`, re-exported from
-:mod:`startracker_align.offline`) and logged (WARN, throttled); it leaves the estimate
+:mod:`startracker_align.feed`) and logged (WARN, throttled); it leaves the estimate
 unchanged. Any other exception raised while a message is processed is a bug: the message is
 counted as ``internal_error``, the traceback logged (ERROR, throttled), and the node carries on.
 
@@ -101,14 +101,14 @@ from startracker_align.core.config import (GLOBAL_PARAMETERS, TRACKER_PARAMETERS
 from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateError,
                                            load_state_file, save_state_file)
 from startracker_align.core.rotations import ARCSEC_PER_RAD
-from startracker_align.msg_adapters import (AdapterError, make_diagnostic_array,
-                                            numpy_to_diagnostic_status, numpy_to_ellipsoid,
-                                            numpy_to_quaternion_stamped)
-from startracker_align.msg_adapters.diagnostics import OK, WARN
+from msg_adapters import (AdapterError, make_diagnostic_array,
+                          numpy_to_diagnostic_status, numpy_to_ellipsoid,
+                          numpy_to_quaternion_stamped)
+from msg_adapters.diagnostics import OK, WARN
 from startracker_align.nodes._main import run_node
 from startracker_align.nodes._ros_params import (declare_spec, is_float_kind, merged_values,
                                                  python_value, read_parameter)
-from startracker_align.offline import EngineFeed, rejection_reason
+from startracker_align.feed import EngineFeed, rejection_reason
 
 __all__ = ['AlignmentNode', 'INPUT_QOS', 'NODE_PARAMETERS', 'OUTPUT_QOS', 'main',
            'rejection_reason']

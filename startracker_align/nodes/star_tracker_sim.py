@@ -44,7 +44,7 @@ from sensor_msgs.msg import PointCloud2
 
 from startracker_align.core.config import ParameterSpec
 from startracker_align.core.simulator import TrackerSimulator, TrackerSpec
-from startracker_align.msg_adapters import numpy_to_quaternion_stamped, stars_to_pointcloud2
+from msg_adapters import numpy_to_quaternion_stamped, stars_to_pointcloud2
 from startracker_align.nodes._main import run_node
 from startracker_align.nodes._ros_params import declare_spec, is_float_kind, read_parameter
 

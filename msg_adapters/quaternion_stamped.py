@@ -16,13 +16,13 @@ from numpy.typing import ArrayLike
 
 from startracker_align.core.rotations import UNIT_QUAT_TOLERANCE, validate_unit_quat
 from startracker_align.core.types import FloatArray
-from startracker_align.msg_adapters._common import (
+from msg_adapters._common import (
     as_finite_float,
     get_field,
     make_header,
     read_header,
 )
-from startracker_align.msg_adapters.errors import AdapterError
+from msg_adapters.errors import AdapterError
 
 _COMPONENTS = ('x', 'y', 'z', 'w')
 _COMPONENT_PATHS = tuple(f'quaternion.{c}' for c in _COMPONENTS)

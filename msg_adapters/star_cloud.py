@@ -37,14 +37,14 @@ from numpy.typing import NDArray
 from sensor_msgs.msg import PointCloud2, PointField
 
 from startracker_align.core.types import StarFrame
-from startracker_align.msg_adapters._common import (
+from msg_adapters._common import (
     UINT32_MAX,
     as_int,
     get_field,
     make_header,
     read_header,
 )
-from startracker_align.msg_adapters.errors import AdapterError
+from msg_adapters.errors import AdapterError
 
 #: Contract tolerance on ``| ||v|| - 1 |`` of the star unit vectors.
 STAR_UNIT_TOLERANCE: float = 1e-6

@@ -1,6 +1,6 @@
 """Bag throughput benchmark: ``simulate`` and ``process`` of a paper-scenario bag, on one core.
 
-``python -m startracker_align.bench_bags`` or ``startracker-align bench --bags``::
+``python -m startracker_align.benchmarks.throughput`` or ``startracker-align bench --bags``::
 
     --exposures N      exposures in the benchmark bag (default 3000: 5 min at 10 Hz)
     --out DIR          where bench_bags.json and bench_bags_profile.txt go (default bench_out)
@@ -11,10 +11,10 @@ What is measured (wall time of this process, pinned to one core with ``sched_set
 unless ``--no-pin``, the one that was idle longest just before; the machine may be shared, so
 the figures are what this run saw):
 
-* ``simulate``: :func:`startracker_align.offline.write_scenario_bag` of the paper scenario (two
-  trackers, 5 and 10 stars per exposure) for mcap and sqlite3: simulator, message building,
-  rclpy serialisation, storage writes.
-* ``process``: :func:`startracker_align.offline.process_bag` of the mcap bag with the
+* ``simulate``: :func:`startracker_align.offline.simulate.write_scenario_bag` of the paper
+  scenario (two trackers, 5 and 10 stars per exposure) for mcap and sqlite3: simulator, message
+  building, rclpy serialisation, storage writes.
+* ``process``: :func:`startracker_align.offline.process.process_bag` of the mcap bag with the
   alignment parameters of ``config/alignment.yaml``, for pairing ``all`` and ``paper`` and the
   estimators ``hybrid`` (the default), ``guaranteed`` and ``gls``, with the built-in CDR reader
   (the default) and, for comparison, rclpy's deserialiser; one run each, the shorter of two
@@ -28,7 +28,7 @@ the figures are what this run saw):
   estimate of the end-to-end run (checked: it is the same computation).
 * the per-scalar-update cost of the observers (``core.observers.guaranteed_step``, the hot
   loop, and the numpy API), as the main benchmark prints it
-  (:func:`startracker_align.bench.scalar_update_cost_us`).
+  (:func:`startracker_align.benchmarks.update_cost.scalar_update_cost_us`).
 * the extrapolated time of a 24-hour bag at 10 Hz (864 000 exposures) against the target of
   2 minutes (>= 7200 exposures/s with pairing ``all``).
 """
@@ -57,17 +57,15 @@ from startracker_align.bags import BagMessage, decode_tracker_message, deseriali
 from startracker_align.core.config import AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
 from startracker_align.core.simulator import load_scenario
-from startracker_align.msg_adapters import (
+from msg_adapters import (
     pointcloud2_to_stars,
     quaternion_stamped_to_numpy,
     star_cloud_stamp_ns,
 )
-from startracker_align.offline import (
-    ATTITUDE_FRAME_ID,
-    OfflineResult,
-    process_bag,
-    write_scenario_bag,
-)
+from startracker_align.benchmarks.update_cost import scalar_update_cost_us
+from startracker_align.feed import ATTITUDE_FRAME_ID
+from startracker_align.offline.process import OfflineResult, process_bag
+from startracker_align.offline.simulate import write_scenario_bag
 
 #: Exposures in the benchmark bag by default (5 minutes of the paper scenario at 10 Hz).
 DEFAULT_EXPOSURES = 3000
@@ -324,7 +322,6 @@ def _day(rate: float) -> str:
 def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], None]
         ) -> dict[str, Any]:
     """Every measurement; returns the JSON-able results."""
-    from startracker_align.bench import scalar_update_cost_us
 
     results: dict[str, Any] = {'exposures': exposures, 'simulate': [], 'process': [],
                                'stages': [], 'read_by_storage': {}}

@@ -1,7 +1,7 @@
 """Benchmark: every estimator x pairing x scenario, against the Cramér–Rao bound and the bias
 floor.
 
-``startracker-align bench`` or ``python -m startracker_align.bench``:
+``startracker-align bench`` or ``python -m startracker_align.benchmarks``:
 
     --quick            a subset (2 seeds, 60 exposures, paper + bounded) in well under a minute
     --seeds N          seeds per scenario (default 5)
@@ -34,13 +34,13 @@ from typing import Any
 
 import numpy as np
 
-from .core import observers as obs
-from .core.ellipsoid import mahalanobis, semi_axes_rad
-from .core.estimators import (ESTIMATORS, ExposureContext, NoiseModel, crlb_information,
-                              make_estimator)
-from .core.measurement import tangent_covariances
-from .core.rotations import ARCSEC_PER_RAD, arcsec_to_rad, quat_to_matrix
-from .core.simulator import Scenario, TrackerSpec, load_scenario
+from startracker_align.core.ellipsoid import mahalanobis, semi_axes_rad
+from startracker_align.core.estimators import (ESTIMATORS, ExposureContext, NoiseModel,
+                                               crlb_information, make_estimator)
+from startracker_align.core.measurement import tangent_covariances
+from startracker_align.core.rotations import ARCSEC_PER_RAD, arcsec_to_rad, quat_to_matrix
+from startracker_align.core.simulator import Scenario, TrackerSpec, load_scenario
+from startracker_align.benchmarks.update_cost import scalar_update_cost_us
 
 SCENARIOS = ("paper", "paper_nobias", "bounded", "catalog")
 PAIRINGS = ("paper", "all")
@@ -166,27 +166,6 @@ def run_estimator(estimator: str, ctxs: list[ExposureContext], theta_true: np.nd
     return {"error_arcsec": err, "inside": inside, "semi_arcsec": semi,
             "us_per_exposure": dt / len(ctxs) * 1e6,
             "us_per_pair": dt / max(pairs, 1) * 1e6 if estimator not in PAIRING_FREE else None}
-
-
-def scalar_update_cost_us(repeats: int = 20000) -> dict[str, float]:
-    """Time of one scalar update of each observer (µs), on a typical mid-run state."""
-    rng = np.random.default_rng(0)
-    p = np.diag([3e-8, 2e-9, 5e-10])
-    c = np.zeros(3)
-    hs = rng.normal(size=(repeats, 3))
-    ys = rng.normal(size=repeats) * 1e-5
-    out = {}
-    pl, cl = p.tolist(), c.tolist()
-    for name, fn in (("guaranteed_step (hot loop, floats)",
-                      lambda h, y: obs.guaranteed_step(cl, pl, h.tolist(), float(y), 3e-5)),
-                     ("guaranteed_update (numpy API)",
-                      lambda h, y: obs.guaranteed_update(c, p, h, y, 3e-5)),
-                     ("paper_update", lambda h, y: obs.paper_update(c, p, h, y, 3e-5, 3e-5))):
-        t0 = time.perf_counter()
-        for h, y in zip(hs, ys):
-            fn(h, y)
-        out[name] = (time.perf_counter() - t0) / repeats * 1e6
-    return out
 
 
 def run(scenarios: tuple[str, ...], seeds: int, n: int, estimators: tuple[str, ...],
@@ -381,8 +360,8 @@ def main(argv: list[str] | None = None) -> int:
         plot(curves, args.out / "convergence.png",
              f"{scen[0]} scenario, pairing all, seed 0: misalignment error vs exposure")
     if args.bags:
-        from . import bench_bags  # noqa: PLC0415  (optional part, needs rclpy)
-        bench_bags.main([])
+        from . import throughput  # noqa: PLC0415  (optional part, needs rclpy)
+        throughput.main([])
     print(f"\n{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {json_path}, "
           f"{args.out / 'convergence.png'}", file=sys.stderr)
     return 0

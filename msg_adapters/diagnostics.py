@@ -15,14 +15,14 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 
-from startracker_align.msg_adapters._common import (
+from msg_adapters._common import (
     as_int,
     as_str,
     get_field,
     make_header,
     read_header,
 )
-from startracker_align.msg_adapters.errors import AdapterError
+from msg_adapters.errors import AdapterError
 
 OK = 0
 WARN = 1

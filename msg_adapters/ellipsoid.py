@@ -16,8 +16,8 @@ from numpy.typing import ArrayLike
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from startracker_align.core.types import FloatArray
-from startracker_align.msg_adapters._common import as_int, as_str, get_field
-from startracker_align.msg_adapters.errors import AdapterError
+from msg_adapters._common import as_int, as_str, get_field
+from msg_adapters.errors import AdapterError
 
 #: Largest accepted ``max|P - Pᵀ| / max|P|``.
 SYMMETRY_RTOL: float = 1e-9

@@ -9,7 +9,7 @@ from typing import Any
 from builtin_interfaces.msg import Time
 from std_msgs.msg import Header
 
-from startracker_align.msg_adapters.errors import AdapterError
+from msg_adapters.errors import AdapterError
 
 NS_PER_S = 1_000_000_000
 INT32_MAX = 2**31 - 1

@@ -4,8 +4,8 @@ One module per message type, one ``x_to_numpy`` / ``numpy_to_x`` pair each; ever
 an :class:`AdapterError` (a ``ValueError``) naming the field and what was wrong.
 """
 
-from startracker_align.msg_adapters._common import stamp_ns_to_time, time_to_stamp_ns
-from startracker_align.msg_adapters.diagnostics import (
+from msg_adapters._common import stamp_ns_to_time, time_to_stamp_ns
+from msg_adapters.diagnostics import (
     diagnostic_array_stamp_ns,
     diagnostic_array_to_dicts,
     diagnostic_status_to_dict,
@@ -13,13 +13,13 @@ from startracker_align.msg_adapters.diagnostics import (
     make_diagnostic_array,
     numpy_to_diagnostic_status,
 )
-from startracker_align.msg_adapters.ellipsoid import ellipsoid_to_numpy, numpy_to_ellipsoid
-from startracker_align.msg_adapters.errors import AdapterError
-from startracker_align.msg_adapters.quaternion_stamped import (
+from msg_adapters.ellipsoid import ellipsoid_to_numpy, numpy_to_ellipsoid
+from msg_adapters.errors import AdapterError
+from msg_adapters.quaternion_stamped import (
     numpy_to_quaternion_stamped,
     quaternion_stamped_to_numpy,
 )
-from startracker_align.msg_adapters.star_cloud import (
+from msg_adapters.star_cloud import (
     pointcloud2_to_stars,
     star_cloud_stamp_ns,
     stars_to_pointcloud2,

@@ -1,0 +1,2 @@
+"""Offline tools: ``process`` (bag -> estimate, the node's code path) and ``simulate``
+(scenario -> bag)."""

@@ -1,0 +1,240 @@
+"""``startracker-align process``: a bag run through the alignment exactly as the live node would.
+
+:func:`process_bag` (bag -> :class:`OfflineResult`) feeds every tracker message through
+:class:`startracker_align.feed.EngineFeed`, the node's own glue; :func:`result_json`,
+:func:`write_history_csv` and :func:`plot_convergence` write the contract's offline outputs.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+import io
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from startracker_align.bags import (
+    ATTITUDE_MSGTYPE,
+    STARS_MSGTYPE,
+    BagError,
+    discover_trackers,
+    message_decoder,
+    open_bag,
+)
+from startracker_align.core.config import AlignmentConfig
+from startracker_align.core.engine import AlignmentEngine, PairUpdate
+from startracker_align.feed import EngineFeed
+
+#: Columns of the ``--history`` CSV, one row per estimate update.
+HISTORY_COLUMNS: tuple[str, ...] = (
+    'stamp_ns', 'tracker', 'theta_x_rad', 'theta_y_rad', 'theta_z_rad',
+    'semi_axis_1_arcsec', 'semi_axis_2_arcsec', 'semi_axis_3_arcsec',
+)
+
+
+class ProcessError(ValueError):
+    """Input that cannot be processed (a bag, parameter or data problem); one-line message."""
+
+
+@dataclass
+class OfflineResult:
+    """What :func:`process_bag` found.
+
+    Attributes:
+        config: the alignment configuration used.
+        final: last update of every aligned tracker that got one, ``{name: PairUpdate}``.
+        history: every update, in order.
+        pairs_used: total star pairs used per aligned tracker over all exposures.
+        counters: drop counters by tracker and reason (engine's and :class:`EngineFeed`'s).
+        messages: tracker messages fed.
+        bag: the bag's path.
+    """
+
+    config: AlignmentConfig
+    final: dict[str, PairUpdate] = field(default_factory=dict)
+    history: list[PairUpdate] = field(default_factory=list)
+    pairs_used: dict[str, int] = field(default_factory=dict)
+    counters: dict[str, dict[str, int]] = field(default_factory=dict)
+    messages: int = 0
+    bag: str = ''
+
+
+def _check_tracker_topics(topics: dict[str, str], cfg: AlignmentConfig) -> None:
+    """Raise :class:`ProcessError` naming the first problem with the bag's tracker topics."""
+    expected = {'attitude': ATTITUDE_MSGTYPE, 'stars': STARS_MSGTYPE}
+    for name in cfg.all_trackers:
+        for kind, msgtype in expected.items():
+            topic = f'/{name}/{kind}'
+            if topic in topics and topics[topic] != msgtype:
+                raise ProcessError(f'topic {topic} has type {topics[topic]}, expected {msgtype}')
+    found = discover_trackers(topics)
+    if not found:
+        raise ProcessError(
+            'bag has no star tracker topics (/<name>/attitude QuaternionStamped + '
+            '/<name>/stars PointCloud2)'
+        )
+    if len(found) == 1:
+        (only,) = found
+        raise ProcessError(
+            f'bag has only one star tracker ({only}); alignment needs the reference '
+            f'{cfg.reference_tracker} and at least one of {", ".join(cfg.trackers)}'
+        )
+    try:
+        discover_trackers(topics, required=cfg.all_trackers)
+    except BagError as exc:
+        raise ProcessError(f'{exc} (bag trackers: {", ".join(found)})') from None
+
+
+def process_bag(
+    bag_path: str | os.PathLike[str],
+    cfg: AlignmentConfig,
+    decoder: str = 'builtin',
+    progress: Callable[[int, int], None] | None = None,
+) -> OfflineResult:
+    """Run the alignment over a bag, message by message, exactly as the live node would.
+
+    Args:
+        bag_path: rosbag2 bag (mcap or sqlite3).
+        cfg: alignment configuration (reference, aligned trackers, ...).
+        decoder: one of :data:`DECODERS` (``"builtin"``, ``"rclpy"``, ``"rosbags"``).
+        progress: called as ``progress(done, total)`` (tracker messages) now and then.
+
+    Raises:
+        BagError: the bag cannot be read (missing, not a bag, truncated, corrupt, empty, ...)
+            or a message does not decode; unknown decoder.
+        ProcessError: wrong topic types, missing topics, one tracker only, no usable exposure.
+    """
+    decode = message_decoder(decoder)
+    result = OfflineResult(config=cfg, bag=str(bag_path))
+    with open_bag(bag_path) as bag:
+        _check_tracker_topics(bag.topics, cfg)
+        engine = AlignmentEngine(cfg)
+        feed = EngineFeed(engine)
+        route: dict[str, tuple[Callable[..., list[PairUpdate]], str]] = {}
+        for name in cfg.all_trackers:
+            route[f'/{name}/attitude'] = (feed.attitude, name)
+            route[f'/{name}/stars'] = (feed.stars, name)
+        total = sum(bag.message_counts.get(t, 0) for t in route)
+        for i, m in enumerate(bag.messages([t for t in route if t in bag.topics])):
+            handler, name = route[m.topic]
+            msg = decode(m.msgtype, m.cdr_bytes)
+            for update in handler(name, msg, m.log_time_ns):
+                result.history.append(update)
+                result.final[update.tracker] = update
+            result.messages = i + 1
+            if progress is not None and i % 256 == 0:
+                progress(i + 1, total)
+        if progress is not None:
+            progress(result.messages, total)
+    result.counters = {t: dict(c) for t, c in engine.counters.items() if c}
+    result.pairs_used = {n: int(p.total_pairs_used) for n, p in engine.pairs.items()}
+    missing = [n for n in cfg.trackers if n not in result.final]
+    if missing:
+        why = '; '.join(
+            f'{t}: ' + ', '.join(f'{k} {v}' for k, v in sorted(c.items()))
+            for t, c in sorted(result.counters.items())
+        ) or 'no exposure pairs matched'
+        raise ProcessError(
+            f'no estimate for {", ".join(missing)}: no usable exposure in the bag ({why})'
+        )
+    return result
+
+
+def _floats(a: Any) -> Any:
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+def result_json(result: OfflineResult) -> dict[str, Any]:
+    """The contract's offline result (``docs/interfaces.md``), plus provenance and counters.
+
+    ``{"trackers": {<name>: {"reference", "frames", "pairs_used", "relative_attitude_xyzw",
+    "misalignment_xyzw", "misalignment_rotvec_rad", "ellipsoid_rad2", "stamp_ns",
+    "semi_axes_arcsec"}}, "bag", "estimator", "drop_counters"}``; ``pairs_used`` is the total
+    over all exposures, ``stamp_ns`` that of the last exposure used.
+    """
+    trackers = {}
+    for name in result.config.trackers:
+        u = result.final[name]
+        trackers[name] = {
+            'reference': u.reference,
+            'frames': int(u.frames),
+            'pairs_used': int(result.pairs_used.get(name, 0)),
+            'relative_attitude_xyzw': _floats(u.relative_attitude_xyzw),
+            'misalignment_xyzw': _floats(u.misalignment_xyzw),
+            'misalignment_rotvec_rad': _floats(u.misalignment_rotvec_rad),
+            'ellipsoid_rad2': _floats(u.ellipsoid_rad2),
+            'stamp_ns': int(u.stamp_ns),
+            'semi_axes_arcsec': _floats(u.semi_axes_arcsec),
+        }
+    return {
+        'trackers': trackers,
+        'bag': result.bag,
+        'estimator': result.config.estimator,
+        'drop_counters': result.counters,
+    }
+
+
+def history_rows(history: Iterable[PairUpdate]) -> list[list[Any]]:
+    """Rows of :data:`HISTORY_COLUMNS`, one per update."""
+    rows = []
+    for u in history:
+        theta = np.asarray(u.misalignment_rotvec_rad, dtype=np.float64)
+        axes = np.asarray(u.semi_axes_arcsec, dtype=np.float64)
+        rows.append([int(u.stamp_ns), u.tracker, *map(repr, theta.tolist()),
+                     *map(repr, axes.tolist())])
+    return rows
+
+
+def write_history_csv(history: Iterable[PairUpdate], stream: io.TextIOBase) -> None:
+    """Write the per-exposure history as CSV (header :data:`HISTORY_COLUMNS`)."""
+    writer = csv.writer(stream, lineterminator='\n')
+    writer.writerow(HISTORY_COLUMNS)
+    writer.writerows(history_rows(history))
+
+
+def plot_convergence(result: OfflineResult, path: str | os.PathLike[str]) -> None:
+    """Convergence figure (PNG via matplotlib's Agg backend), one column per aligned tracker:
+    the three components of θ̂ (top) and the three semi-axes of P on a log scale (bottom), in
+    arcsec against time since the first exposure."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    from startracker_align.core.rotations import ARCSEC_PER_RAD
+
+    names = list(result.config.trackers)
+    fig, axes = plt.subplots(2, len(names), figsize=(6.0 * len(names), 6.5), squeeze=False,
+                             sharex='col')
+    t0 = min(u.stamp_ns for u in result.history)
+    for col, name in enumerate(names):
+        ups = [u for u in result.history if u.tracker == name]
+        t_s = np.array([(u.stamp_ns - t0) / 1e9 for u in ups])
+        theta = np.array([u.misalignment_rotvec_rad for u in ups]) * ARCSEC_PER_RAD
+        semi = np.array([u.semi_axes_arcsec for u in ups])
+        ax = axes[0][col]
+        for i, label in enumerate(('x', 'y', 'z')):
+            ax.plot(t_s, theta[:, i], label=f'θ̂_{label}')
+        ax.set_ylabel('θ̂ (arcsec)')
+        ax.set_title(f'{name} relative to {ups[0].reference}')
+        ax.legend(loc='best')
+        ax.grid(True, alpha=0.3)
+        ax = axes[1][col]
+        for i in range(3):
+            ax.semilogy(t_s, semi[:, i], label=f'semi-axis {i + 1}')
+        ax.set_ylabel('ellipsoid semi-axes (arcsec)')
+        ax.set_xlabel('time since first exposure (s)')
+        ax.legend(loc='best')
+        ax.grid(True, which='both', alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.fspath(path), format='png', dpi=100)
+    plt.close(fig)
+
+
+def tmp_path_for(path: Path) -> Path:
+    """A temporary sibling of ``path`` (same directory, so a rename is atomic)."""
+    return path.with_name(f'.{path.name}.{os.getpid()}.tmp')

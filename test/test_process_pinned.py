@@ -1,0 +1,63 @@
+"""``startracker-align process`` output pinned bit for bit on a small bag.
+
+A restructuring must not change what ``process`` computes: the JSON result of a small simulated
+bag (paper scenario, 3 s at 10 Hz) is compared, every float by its ``repr``, with the result
+that release 0.1.0 (commit 5b30178) wrote, stored in ``test/data/process_pinned.json``. A change
+of the estimators that is meant to change the numbers regenerates the file with
+``python test/test_process_pinned.py --regenerate`` and says why in its commit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+import sys
+from typing import Any
+
+import pytest
+
+pytest.importorskip('rclpy')
+
+from startracker_align.core.config import AlignmentConfig  # noqa: E402
+from startracker_align.core.simulator import load_scenario  # noqa: E402
+from startracker_align.offline.process import process_bag, result_json  # noqa: E402
+from startracker_align.offline.simulate import write_scenario_bag  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+PINNED = Path(__file__).resolve().parent / 'data' / 'process_pinned.json'
+DURATION_S = 3.0
+#: (estimator, pairing) cases pinned.
+CASES = (('hybrid', 'all'), ('gls', 'all'), ('hybrid', 'paper'))
+
+
+def compute(workdir: Path) -> dict[str, Any]:
+    """The JSON result (without the bag's path) of every case, keyed ``<estimator>/<pairing>``."""
+    bag = workdir / 'pinned.bag'
+    write_scenario_bag(load_scenario('paper'), DURATION_S, bag)
+    base = AlignmentConfig.from_yaml(REPO_ROOT / 'config' / 'alignment.yaml')
+    out: dict[str, Any] = {}
+    for estimator, pairing in CASES:
+        cfg = dataclasses.replace(base, estimator=estimator, pairing=pairing)
+        doc = result_json(process_bag(bag, cfg))
+        doc.pop('bag')
+        out[f'{estimator}/{pairing}'] = doc
+    # repr of every float: equality of the JSON text is equality bit for bit
+    return json.loads(json.dumps(out, sort_keys=True))
+
+
+def test_process_json_is_bit_identical_to_the_pinned_result(tmp_path: Path) -> None:
+    pinned = json.loads(PINNED.read_text(encoding='utf-8'))
+    got = compute(tmp_path)
+    assert sorted(got) == sorted(pinned)
+    for case in pinned:
+        assert json.dumps(got[case], sort_keys=True) == json.dumps(pinned[case], sort_keys=True), case
+
+
+if __name__ == '__main__' and '--regenerate' in sys.argv:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        PINNED.write_text(json.dumps(compute(Path(d)), indent=1, sort_keys=True) + '\n',
+                          encoding='utf-8')
+    print(f'wrote {PINNED}')

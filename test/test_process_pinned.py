@@ -51,7 +51,8 @@ def test_process_json_is_bit_identical_to_the_pinned_result(tmp_path: Path) -> N
     got = compute(tmp_path)
     assert sorted(got) == sorted(pinned)
     for case in pinned:
-        assert json.dumps(got[case], sort_keys=True) == json.dumps(pinned[case], sort_keys=True), case
+        assert (json.dumps(got[case], sort_keys=True)
+                == json.dumps(pinned[case], sort_keys=True)), case
 
 
 if __name__ == '__main__' and '--regenerate' in sys.argv:

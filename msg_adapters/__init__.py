@@ -1,7 +1,12 @@
 """ROS message <-> numpy conversions, validating what they read (and what they write).
 
 One module per message type, one ``x_to_numpy`` / ``numpy_to_x`` pair each; every problem is
-an :class:`AdapterError` (a ``ValueError``) naming the field and what was wrong.
+an :class:`AdapterError` (a ``ValueError``) naming the field, what was wrong and the rule broken
+(:class:`AdapterReason`, set where it is raised).
+
+This package imports numpy and the ROS message packages only, never ``startracker_align``: its
+readers return plain numpy arrays or its own records (:class:`StarArrays`), which the shell
+turns into its core types.
 """
 
 from msg_adapters._common import stamp_ns_to_time, time_to_stamp_ns
@@ -14,12 +19,13 @@ from msg_adapters.diagnostics import (
     numpy_to_diagnostic_status,
 )
 from msg_adapters.ellipsoid import ellipsoid_to_numpy, numpy_to_ellipsoid
-from msg_adapters.errors import AdapterError
+from msg_adapters.errors import AdapterError, AdapterReason
 from msg_adapters.quaternion_stamped import (
     numpy_to_quaternion_stamped,
     quaternion_stamped_to_numpy,
 )
 from msg_adapters.star_cloud import (
+    StarArrays,
     pointcloud2_to_stars,
     star_cloud_stamp_ns,
     stars_to_pointcloud2,
@@ -27,6 +33,8 @@ from msg_adapters.star_cloud import (
 
 __all__ = [
     'AdapterError',
+    'AdapterReason',
+    'StarArrays',
     'diagnostic_array_stamp_ns',
     'diagnostic_array_to_dicts',
     'diagnostic_status_to_dict',

@@ -9,7 +9,17 @@ from typing import Any
 from builtin_interfaces.msg import Time
 from std_msgs.msg import Header
 
-from msg_adapters.errors import AdapterError
+import numpy as np
+from numpy.typing import NDArray
+
+from msg_adapters.errors import AdapterError, AdapterReason
+
+#: ``float64`` numpy array (this package's own alias: it imports nothing of the shell).
+FloatArray = NDArray[np.float64]
+
+#: The contract's tolerance on ``| ||v|| - 1 |`` of star vectors and quaternions in messages
+#: (docs/interfaces.md: "unit to within 1e-6"); the adapters' one tolerance.
+CONTRACT_UNIT_TOLERANCE: float = 1e-6
 
 NS_PER_S = 1_000_000_000
 INT32_MAX = 2**31 - 1
@@ -50,7 +60,8 @@ def as_finite_float(value: Any, path: str) -> float:
         raise AdapterError(path, f'expected a float, got {type(value).__name__} {value!r}')
     v = float(value)
     if not math.isfinite(v):
-        raise AdapterError(path, f'expected a finite value, got {v!r}')
+        raise AdapterError(path, f'expected a finite value, got {v!r}',
+                           AdapterReason.NON_FINITE_VALUE)
     return v
 
 
@@ -80,14 +91,41 @@ def stamp_ns_to_time(stamp_ns: int, path: str = 'stamp_ns') -> Time:
 
 def read_header(msg: Any, expected_frame_id: str | None) -> tuple[int, str]:
     """Return ``(stamp_ns, frame_id)`` of ``msg.header``, checking the frame if one is expected."""
-    header = get_field(msg, 'header', 'header')
-    stamp_ns = time_to_stamp_ns(get_field(header, 'stamp', 'header.stamp'))
-    frame_id = as_str(get_field(header, 'frame_id', 'header.frame_id'), 'header.frame_id')
+    try:
+        header = get_field(msg, 'header', 'header')
+        stamp_ns = time_to_stamp_ns(get_field(header, 'stamp', 'header.stamp'))
+    except AdapterError as exc:
+        raise AdapterError(exc.field, exc.problem, AdapterReason.BAD_STAMP) from None
+    try:
+        frame_id = as_str(get_field(header, 'frame_id', 'header.frame_id'), 'header.frame_id')
+    except AdapterError as exc:
+        raise AdapterError(exc.field, exc.problem, AdapterReason.WRONG_FRAME_ID) from None
     if expected_frame_id is not None and frame_id != expected_frame_id:
         raise AdapterError(
-            'header.frame_id', f'expected frame {expected_frame_id!r}, got {frame_id!r}'
+            'header.frame_id', f'expected frame {expected_frame_id!r}, got {frame_id!r}',
+            AdapterReason.WRONG_FRAME_ID,
         )
     return stamp_ns, frame_id
+
+
+def check_unit_quat(q: Any, path: str, unit_tolerance: float) -> FloatArray:
+    """Return ``q`` as a float64 array ``(4,)``, or raise :class:`AdapterError` (shape: malformed;
+    a NaN or Inf: ``NON_FINITE_VALUE``; ``| ||q|| - 1 | > unit_tolerance``:
+    ``NON_UNIT_QUATERNION``)."""
+    try:
+        a = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AdapterError(path, f'expected 4 numbers, got {type(q).__name__}') from None
+    if a.shape != (4,):
+        raise AdapterError(path, f'expected shape (4,), got {a.shape}')
+    if not np.all(np.isfinite(a)):
+        raise AdapterError(path, f'non-finite component: {a.tolist()}',
+                           AdapterReason.NON_FINITE_VALUE)
+    n = float(np.linalg.norm(a))
+    if abs(n - 1.0) > unit_tolerance:
+        raise AdapterError(path, f'not unit: norm {n:.9g} (tolerance {unit_tolerance:g})',
+                           AdapterReason.NON_UNIT_QUATERNION)
+    return a
 
 
 def make_header(stamp_ns: int, frame_id: str, allow_empty_frame: bool = False) -> Header:

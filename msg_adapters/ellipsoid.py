@@ -15,8 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
-from startracker_align.core.types import FloatArray
-from msg_adapters._common import as_int, as_str, get_field
+from msg_adapters._common import FloatArray, as_int, as_str, get_field
 from msg_adapters.errors import AdapterError
 
 #: Largest accepted ``max|P - Pᵀ| / max|P|``.

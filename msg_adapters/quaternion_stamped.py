@@ -1,6 +1,7 @@
 """``geometry_msgs/msg/QuaternionStamped`` <-> ``(stamp_ns, q_xyzw)``.
 
-Quaternions are in ROS order ``(x, y, z, w)`` (see :mod:`startracker_align.core.rotations`).
+Quaternions are in ROS order ``(x, y, z, w)`` (Hamilton; the project's conventions are in
+``docs/conventions.md``).
 Used for ``/<name>/attitude`` (frame ``icrf``) and the alignment node's
 ``relative_attitude`` / ``misalignment`` outputs (frame ``<ref>``).
 """
@@ -14,31 +15,24 @@ from geometry_msgs.msg import Quaternion, QuaternionStamped
 import numpy as np
 from numpy.typing import ArrayLike
 
-from startracker_align.core.rotations import UNIT_QUAT_TOLERANCE, validate_unit_quat
-from startracker_align.core.types import FloatArray
 from msg_adapters._common import (
+    CONTRACT_UNIT_TOLERANCE,
+    FloatArray,
     as_finite_float,
+    check_unit_quat,
     get_field,
     make_header,
     read_header,
 )
-from msg_adapters.errors import AdapterError
 
 _COMPONENTS = ('x', 'y', 'z', 'w')
 _COMPONENT_PATHS = tuple(f'quaternion.{c}' for c in _COMPONENTS)
 
 
-def _unit_quat(q: ArrayLike, path: str, unit_tolerance: float) -> FloatArray:
-    try:
-        return validate_unit_quat(q, name=path, tol=unit_tolerance)
-    except ValueError as exc:
-        raise AdapterError(path, str(exc)) from None
-
-
 def quaternion_stamped_to_numpy(
     msg: Any,
     expected_frame_id: str | None = None,
-    unit_tolerance: float = UNIT_QUAT_TOLERANCE,
+    unit_tolerance: float = CONTRACT_UNIT_TOLERANCE,
 ) -> tuple[int, FloatArray]:
     """Read a ``QuaternionStamped``.
 
@@ -62,20 +56,20 @@ def quaternion_stamped_to_numpy(
                   for c, path in zip(_COMPONENTS, _COMPONENT_PATHS)]
     q = np.array(components, dtype=np.float64)
     # Fast path of the unit check: the components are finite, and bounded so the dot product
-    # cannot overflow (no warning); the norm is computed as validate_unit_quat computes it
+    # cannot overflow (no warning); the norm is computed as check_unit_quat computes it
     # (np.linalg.norm of a 1-D array: sqrt of the same dot product, correctly rounded both
-    # ways), so the same quaternions pass. Anything else goes through validate_unit_quat.
+    # ways), so the same quaternions pass. Anything else goes through check_unit_quat.
     if type(unit_tolerance) is float and max(map(abs, components)) <= 2.0:
         if not abs(math.sqrt(q.dot(q)) - 1.0) > unit_tolerance:
             return stamp_ns, q
-    return stamp_ns, _unit_quat(q, 'quaternion', unit_tolerance)
+    return stamp_ns, check_unit_quat(q, 'quaternion', unit_tolerance)
 
 
 def numpy_to_quaternion_stamped(
     stamp_ns: int,
     q_xyzw: ArrayLike,
     frame_id: str,
-    unit_tolerance: float = UNIT_QUAT_TOLERANCE,
+    unit_tolerance: float = CONTRACT_UNIT_TOLERANCE,
 ) -> QuaternionStamped:
     """Build a ``QuaternionStamped``.
 
@@ -89,6 +83,6 @@ def numpy_to_quaternion_stamped(
         AdapterError: bad stamp, empty frame, wrong shape, non-finite or non-unit quaternion.
     """
     header = make_header(stamp_ns, frame_id)
-    q = _unit_quat(q_xyzw, 'q_xyzw', unit_tolerance)
+    q = check_unit_quat(q_xyzw, 'q_xyzw', unit_tolerance)
     x, y, z, w = (float(c) for c in q)
     return QuaternionStamped(header=header, quaternion=Quaternion(x=x, y=y, z=z, w=w))

@@ -1,4 +1,4 @@
-"""``sensor_msgs/msg/PointCloud2`` (the ``/<name>/stars`` contract) <-> :class:`StarFrame`.
+"""``sensor_msgs/msg/PointCloud2`` (the ``/<name>/stars`` contract) <-> :class:`StarArrays`.
 
 Contract layout (``docs/interfaces.md``), little-endian, ``point_step = 56``:
 
@@ -14,40 +14,78 @@ magnitude   52      FLOAT32 (7)   visual magnitude, NaN = unknown (optional)
 The reader finds fields by name (any order, any offsets, extra fields ignored) and decodes
 the whole cloud with one numpy structured dtype: no per-point Python loop.
 
-Speed (the offline tools decode millions of clouds): a field list of plain values (``str``
-names, ``int`` offsets / datatypes / counts, as rclpy and the bag reader give) is checked with
-exact-type tests and its decoding layout is cached, keyed by ``point_step`` and the
-``(name, offset)`` of the fields read, so that the full field validation, the layout check and
-the dtype are done once per layout; x/y/z and cat_x/cat_y/cat_z at consecutive offsets (the
-contract) are read as two ``(3,)`` sub-arrays; the value checks try one vectorised test of the
-whole cloud first. Every such fast path only ever *accepts* what the general path accepts, with
-identical results; anything it does not accept goes through the general path, which gives the
-error.
+Speed (the offline tools decode millions of clouds): the decoding layout of a field list of
+plain values (``str`` names, ``int`` offsets / datatypes / counts, as rclpy and the bag reader
+give) is cached, keyed by ``point_step`` and every field's ``(name, offset, datatype, count)``,
+so that the field validation, the layout check and the dtype are done once per layout; x/y/z
+and cat_x/cat_y/cat_z at consecutive offsets (the contract) are read as two ``(3,)``
+sub-arrays; the value checks are one vectorised pass per array, the detail of an error being
+computed only when there is one.
 """
 
 from __future__ import annotations
 
 import array
 from dataclasses import dataclass
-import math
-from typing import Any
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 from sensor_msgs.msg import PointCloud2, PointField
 
-from startracker_align.core.types import StarFrame
 from msg_adapters._common import (
+    CONTRACT_UNIT_TOLERANCE,
     UINT32_MAX,
+    FloatArray,
     as_int,
     get_field,
     make_header,
     read_header,
 )
-from msg_adapters.errors import AdapterError
+from msg_adapters.errors import AdapterError, AdapterReason
 
 #: Contract tolerance on ``| ||v|| - 1 |`` of the star unit vectors.
-STAR_UNIT_TOLERANCE: float = 1e-6
+STAR_UNIT_TOLERANCE: float = CONTRACT_UNIT_TOLERANCE
+
+
+class StarArrays(NamedTuple):
+    """The stars of one cloud as plain arrays (this package's own record; the shell turns it
+    into its core type).
+
+    Attributes:
+        measured_unit: ``(m, 3)`` float64 measured unit vectors, tracker frame.
+        catalog_unit: ``(m, 3)`` float64 catalogue unit vectors, ``icrf``.
+        star_id: ``(m,)`` uint32 catalogue ids (0 = unknown).
+        magnitude: ``(m,)`` float32 visual magnitudes (NaN = unknown).
+    """
+
+    measured_unit: FloatArray
+    catalog_unit: FloatArray
+    star_id: NDArray[np.uint32]
+    magnitude: NDArray[np.float32]
+
+    @property
+    def count(self) -> int:
+        """Number of stars ``m``."""
+        return int(self.measured_unit.shape[0])
+
+
+class StarArraysLike(Protocol):
+    """What :func:`stars_to_pointcloud2` writes: any object with the four arrays of
+    :class:`StarArrays` (a :class:`StarArrays`, or the shell's own star record)."""
+
+    @property
+    def measured_unit(self) -> Any: ...
+
+    @property
+    def catalog_unit(self) -> Any: ...
+
+    @property
+    def star_id(self) -> Any: ...
+
+    @property
+    def magnitude(self) -> Any: ...
+
 
 VECTOR_FIELDS = ('x', 'y', 'z', 'cat_x', 'cat_y', 'cat_z')
 OPTIONAL_FIELDS = ('star_id', 'magnitude')
@@ -165,37 +203,20 @@ _LAYOUT_CACHE_MAX = 64
 
 
 def _layout_key(fields: list[Any], point_step: int) -> tuple[Any, ...] | None:
-    """``(point_step, (name, offset), ...)`` of the fields we read, in message order, if every
-    field passes the per-field checks of :func:`_read_fields` with plain values (exact ``str``
-    name, exact ``int`` offset / datatype / count, the expected datatype, count 1, no repeat);
-    ``None`` otherwise, and the caller takes the general path.
+    """Cache key of a field list: ``point_step`` and ``(name, offset, datatype, count)`` of every
+    field, if all are plain values (``str`` names, ``int`` numbers, as rclpy and the bag reader
+    give); ``None`` otherwise (no caching: the layout is validated every time).
 
-    Reads the same attributes in the same order as :func:`_read_fields` and stops no later
-    than it would raise. Given the key, datatype and count of each field are fixed by its
-    name, so equal keys mean identical validation results.
+    The key holds every value :func:`_read_fields` and :func:`_check_layout` read, so equal keys
+    mean identical validation results: a cached layout is one that passed them.
     """
     key: list[Any] = [point_step]
-    seen: set[str] = set()
     for f in fields:
-        name = getattr(f, 'name', None)
-        if type(name) is not str:
+        item = (getattr(f, 'name', None), getattr(f, 'offset', None),
+                getattr(f, 'datatype', None), getattr(f, 'count', None))
+        if type(item[0]) is not str or any(type(v) is not int for v in item[1:]):
             return None
-        expected = _EXPECTED_DATATYPE.get(name)
-        if expected is None:
-            continue  # extra field: only its name is read
-        if name in seen:
-            return None
-        seen.add(name)
-        offset = getattr(f, 'offset', None)
-        if type(offset) is not int or not 0 <= offset <= UINT32_MAX:
-            return None
-        datatype = getattr(f, 'datatype', None)
-        if type(datatype) is not int or datatype != expected:
-            return None
-        count = getattr(f, 'count', None)
-        if type(count) is not int or count != 1:
-            return None
-        key.append((name, offset))
+        key.append(item)
     return tuple(key)
 
 
@@ -263,89 +284,6 @@ def _data_bytes(data: Any) -> NDArray[np.uint8]:
     )
 
 
-#: Up to this many values, the fast value checks compare Python floats (cheaper than a few
-#: more numpy calls on small arrays); beyond it, numpy reductions.
-_SMALL = 64
-
-
-def _is_vector_array(vectors: Any) -> bool:
-    return (type(vectors) is np.ndarray and vectors.dtype == np.float64 and vectors.ndim == 2
-            and vectors.shape[1] == 3 and vectors.flags.c_contiguous)
-
-
-def _unit_vectors_pass(measured: Any, catalog: Any, unit_tolerance: float) -> bool:
-    """True only if both ``(m, 3)`` arrays pass the finiteness and unit-norm checks of
-    :func:`_check_stars`; False for anything else (C-contiguous float64 arrays only).
-
-    The row norms are computed as ``np.linalg.norm(v, axis=1)`` computes them,
-    ``sqrt(add.reduce(v * v, axis=1))`` on a C-contiguous float64 array (here the rows of both
-    arrays stacked: the reduction of a row does not depend on the other rows), so they are the
-    same bits, and each ``| ||v|| - 1 |`` is compared with the tolerance in float64 as there.
-    A NaN or Inf component makes its norm NaN or Inf, which fails a finite tolerance, so
-    finiteness needs no test of its own.
-    """
-    if not (_is_vector_array(measured) and _is_vector_array(catalog)):
-        return False
-    rows = np.concatenate((measured, catalog))
-    if rows.shape[0] == 0:
-        return True
-    # overflow (a huge component) and invalid (a signalling NaN in the data) fail the test and
-    # must not warn: the general path rejects those values without multiplying them
-    with np.errstate(over='ignore', invalid='ignore'):
-        norm = np.sqrt(np.add.reduce(rows * rows, axis=1))
-        if norm.shape[0] > _SMALL:
-            return bool(np.maximum.reduce(np.abs(norm - 1.0)) <= unit_tolerance)
-    for n in norm.tolist():
-        if not abs(n - 1.0) <= unit_tolerance:
-            return False
-    return True
-
-
-def _stars_pass(
-    measured: Any,
-    catalog: Any,
-    star_id: Any,
-    magnitude: Any,
-    unit_tolerance: Any,
-) -> bool:
-    """True only if :func:`_check_stars` would accept the stars (a cheaper test of the common
-    valid case); False means "not known", and the caller runs :func:`_check_stars`."""
-    if type(unit_tolerance) is not float or not math.isfinite(unit_tolerance):
-        return False
-    if not _unit_vectors_pass(measured, catalog, unit_tolerance):
-        return False
-    if type(magnitude) is not np.ndarray or magnitude.dtype != np.float32:
-        return False
-    if magnitude.ndim == 1 and magnitude.size <= _SMALL:
-        if any(map(math.isinf, magnitude.tolist())):
-            return False
-    elif magnitude.size and np.logical_or.reduce(np.isinf(magnitude), axis=None):
-        return False
-    if type(star_id) is not np.ndarray or star_id.dtype != np.uint32 or star_id.ndim != 1:
-        return False
-    ids = star_id.tolist()
-    n_known = len(ids) - ids.count(0)
-    if n_known:
-        distinct = set(ids)
-        distinct.discard(0)
-        if len(distinct) != n_known:
-            return False
-    return True
-
-
-def _validate_stars(
-    measured: np.ndarray,
-    catalog: np.ndarray,
-    star_id: np.ndarray,
-    magnitude: np.ndarray,
-    unit_tolerance: float,
-    prefix: str,
-) -> None:
-    """Contract value checks shared by the reader and the writer."""
-    if not _stars_pass(measured, catalog, star_id, magnitude, unit_tolerance):
-        _check_stars(measured, catalog, star_id, magnitude, unit_tolerance, prefix)
-
-
 def _check_stars(
     measured: np.ndarray,
     catalog: np.ndarray,
@@ -354,33 +292,44 @@ def _check_stars(
     unit_tolerance: float,
     prefix: str,
 ) -> None:
-    """The contract value checks, each with its own error (the general path)."""
+    """The contract's value checks of the stars (reader and writer), each with its own error.
+
+    One vectorised pass per array; the per-point detail is computed only for the error. A NaN
+    or Inf component makes its row norm NaN or Inf, which fails the tolerance test, so the
+    non-finite test runs only on failure (and decides which of the two errors it is).
+    """
     for name, vectors in (('x/y/z', measured), ('cat_x/cat_y/cat_z', catalog)):
-        bad = ~np.all(np.isfinite(vectors), axis=1)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
+        # a huge component overflows to norm inf, a signalling NaN is invalid: both are
+        # rejected below and must not warn
+        with np.errstate(over='ignore', invalid='ignore'):
+            norm = np.sqrt(np.einsum('ij,ij->i', vectors, vectors))
+            bad = ~(np.abs(norm - 1.0) <= unit_tolerance)
+        if not bad.any():
+            continue
+        non_finite = ~np.all(np.isfinite(vectors), axis=1)
+        if non_finite.any():
+            i = int(np.flatnonzero(non_finite)[0])
             raise AdapterError(
                 f'{prefix}{name}',
-                f'non-finite value in {int(bad.sum())} point(s), first at point {i}: '
+                f'non-finite value in {int(non_finite.sum())} point(s), first at point {i}: '
                 f'{vectors[i].tolist()}',
+                AdapterReason.NON_FINITE_VALUE,
             )
-        with np.errstate(over='ignore'):  # a huge component gives norm inf: rejected below
-            norm = np.linalg.norm(vectors, axis=1)
-        bad = ~(np.abs(norm - 1.0) <= unit_tolerance)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise AdapterError(
-                f'{prefix}{name}',
-                f'not a unit vector in {int(bad.sum())} point(s), first at point {i}: norm '
-                f'{float(norm[i]):.12g} (tolerance {unit_tolerance:g})',
-            )
+        i = int(np.flatnonzero(bad)[0])
+        raise AdapterError(
+            f'{prefix}{name}',
+            f'not a unit vector in {int(bad.sum())} point(s), first at point {i}: norm '
+            f'{float(norm[i]):.12g} (tolerance {unit_tolerance:g})',
+            AdapterReason.NON_UNIT_VECTOR,
+        )
     inf = np.isinf(magnitude)
     if inf.any():
         i = int(np.flatnonzero(inf)[0])
         raise AdapterError(f'{prefix}magnitude',
-                           f'infinite value at point {i} (NaN means unknown, Inf is invalid)')
+                           f'infinite value at point {i} (NaN means unknown, Inf is invalid)',
+                           AdapterReason.NON_FINITE_VALUE)
     known = star_id[star_id != 0]
-    if known.size:
+    if known.size > 1:
         ids, counts = np.unique(known, return_counts=True)
         dup = ids[counts > 1]
         if dup.size:
@@ -388,6 +337,7 @@ def _check_stars(
                 f'{prefix}star_id',
                 f'non-zero id(s) {dup[:10].tolist()} appear more than once '
                 '(only 0 = unknown may repeat)',
+                AdapterReason.DUPLICATE_STAR_ID,
             )
 
 
@@ -396,8 +346,8 @@ def pointcloud2_to_stars(
     expected_frame_id: str | None = None,
     max_points: int | None = None,
     unit_tolerance: float = STAR_UNIT_TOLERANCE,
-) -> StarFrame:
-    """Decode a stars ``PointCloud2`` into a :class:`StarFrame`.
+) -> StarArrays:
+    """Decode a stars ``PointCloud2`` into :class:`StarArrays`.
 
     Args:
         msg: a ``sensor_msgs/msg/PointCloud2`` (rclpy, or an object with the same attributes
@@ -411,7 +361,7 @@ def pointcloud2_to_stars(
         The ``height * width`` stars, in row-major point order: ``measured_unit`` and
         ``catalog_unit`` ``(m, 3)`` float64, ``star_id`` ``(m,)`` uint32 (zeros if the field is
         absent), ``magnitude`` ``(m,)`` float32 (NaN if absent). The header stamp is not part
-        of a StarFrame: read it with :func:`star_cloud_stamp_ns` or from the header.
+        of the stars: read it with :func:`star_cloud_stamp_ns` or from the header.
 
     Raises:
         AdapterError: missing or mistyped fields, big-endian data, inconsistent
@@ -435,7 +385,7 @@ def pointcloud2_to_stars(
     n_points = height * width
     if max_points is not None and n_points > max_points:
         raise AdapterError('width', f'cloud of {height} x {width} = {n_points} points exceeds '
-                           f'max_points = {max_points}')
+                           f'max_points = {max_points}', AdapterReason.TOO_MANY_POINTS)
     layout = _layout(msg, point_step)
     packed_row = width * point_step
     if row_step < packed_row:
@@ -468,9 +418,9 @@ def pointcloud2_to_stars(
                else np.zeros(n_points, np.uint32))
     magnitude = (points['magnitude'].astype(np.float32) if layout.has_magnitude
                  else np.full(n_points, np.nan, np.float32))
-    _validate_stars(measured, catalog, star_id, magnitude, unit_tolerance, prefix='')
-    return StarFrame(measured_unit=measured, catalog_unit=catalog, star_id=star_id,
-                     magnitude=magnitude)
+    _check_stars(measured, catalog, star_id, magnitude, unit_tolerance, prefix='')
+    return StarArrays(measured_unit=measured, catalog_unit=catalog, star_id=star_id,
+                      magnitude=magnitude)
 
 
 def star_cloud_stamp_ns(msg: Any, expected_frame_id: str | None = None) -> int:
@@ -479,10 +429,34 @@ def star_cloud_stamp_ns(msg: Any, expected_frame_id: str | None = None) -> int:
     return stamp_ns
 
 
+def _star_arrays(stars: Any) -> StarArrays:
+    """The four arrays of ``stars`` (any :class:`StarArraysLike`), checked for dtype and shape."""
+    try:
+        values = (stars.measured_unit, stars.catalog_unit, stars.star_id, stars.magnitude)
+    except AttributeError:
+        raise AdapterError('stars', 'expected star arrays (measured_unit, catalog_unit, '
+                           f'star_id, magnitude), got {type(stars).__name__}') from None
+    measured = np.ascontiguousarray(values[0], dtype=np.float64)
+    catalog = np.ascontiguousarray(values[1], dtype=np.float64)
+    if measured.ndim != 2 or measured.shape[1:] != (3,) or catalog.shape != measured.shape:
+        raise AdapterError('stars', f'expected measured_unit and catalog_unit of shape (m, 3), '
+                           f'got {measured.shape} and {catalog.shape}')
+    m = measured.shape[0]
+    star_id = np.asarray(values[2])
+    magnitude = np.asarray(values[3])
+    if star_id.shape != (m,) or star_id.dtype != np.uint32:
+        raise AdapterError('stars.star_id', f'expected ({m},) uint32, got {star_id.shape} '
+                           f'{star_id.dtype}')
+    if magnitude.shape != (m,) or magnitude.dtype != np.float32:
+        raise AdapterError('stars.magnitude', f'expected ({m},) float32, got '
+                           f'{magnitude.shape} {magnitude.dtype}')
+    return StarArrays(measured, catalog, star_id, magnitude)
+
+
 def stars_to_pointcloud2(
     stamp_ns: int,
     frame_id: str,
-    stars: StarFrame,
+    stars: StarArraysLike,
     unit_tolerance: float = STAR_UNIT_TOLERANCE,
 ) -> PointCloud2:
     """Encode ``stars`` as the contract's stars cloud.
@@ -502,17 +476,15 @@ def stars_to_pointcloud2(
         AdapterError: bad stamp or frame, or stars that break the contract.
     """
     header = make_header(stamp_ns, frame_id)
-    if not isinstance(stars, StarFrame):
-        raise AdapterError('stars', f'expected a StarFrame, got {type(stars).__name__}')
-    _validate_stars(stars.measured_unit, stars.catalog_unit, stars.star_id, stars.magnitude,
-                    unit_tolerance, prefix='stars.')
-    m = stars.count
+    arrays = _star_arrays(stars)
+    _check_stars(*arrays, unit_tolerance, prefix='stars.')
+    m = arrays.count
     points = np.zeros(m, dtype=CONTRACT_DTYPE)
     for i, name in enumerate(('x', 'y', 'z')):
-        points[name] = stars.measured_unit[:, i]
-        points['cat_' + name] = stars.catalog_unit[:, i]
-    points['star_id'] = stars.star_id
-    points['magnitude'] = stars.magnitude
+        points[name] = arrays.measured_unit[:, i]
+        points['cat_' + name] = arrays.catalog_unit[:, i]
+    points['star_id'] = arrays.star_id
+    points['magnitude'] = arrays.magnitude
     fields = [
         PointField(name=name, offset=CONTRACT_DTYPE.fields[name][1],
                    datatype=_EXPECTED_DATATYPE[name], count=1)

@@ -8,12 +8,11 @@ The live node calls it from its subscription callbacks with the receive time;
 in log-time order, with the log time (= the recorder's receive time) as receive time. The same
 message sequence therefore gives bit-identical estimates live and offline.
 
-A message the adapters refuse is counted with :meth:`AlignmentEngine.reject` under the short
-reason :func:`rejection_reason` gives (``wrong_frame_id``, ``bad_stamp``, ``too_many_stars``,
-``non_finite_value``, ``non_unit_vector`` / ``non_unit_quaternion``, ``duplicate_star_id``,
-``bad_cloud_layout`` / ``bad_attitude``) and reported to the optional ``on_refused`` callback
-(the node logs it, throttled); it leaves the estimate unchanged. Clouds of more than
-``max_stars_per_frame`` points are refused by the adapter before decoding.
+A message the adapters refuse is counted with :meth:`AlignmentEngine.reject` under the
+:class:`~startracker_align.core.reasons.DropReason` that :func:`rejection_reason` maps the
+adapter's :class:`~msg_adapters.AdapterReason` to (one table), and reported to the optional
+``on_refused`` callback (the node logs it, throttled); it leaves the estimate unchanged.
+Clouds of more than ``max_stars_per_frame`` points are refused by the adapter before decoding.
 """
 
 from __future__ import annotations
@@ -23,46 +22,46 @@ from typing import Any
 
 from msg_adapters import (
     AdapterError,
+    AdapterReason,
     pointcloud2_to_stars,
     quaternion_stamped_to_numpy,
     star_cloud_stamp_ns,
 )
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
+from startracker_align.core.reasons import DropReason
+from startracker_align.core.types import StarFrame
 
 #: ``header.frame_id`` of ``/<name>/attitude`` (contract).
 ATTITUDE_FRAME_ID = 'icrf'
 
 
-def rejection_reason(error: AdapterError, kind: str) -> str:
-    """Short counter reason for a message refused by the adapters.
+#: The drop reason of an adapter refusal, by the adapter's reason and the message kind; a
+#: malformed message is ``bad_attitude`` / ``bad_cloud_layout``.
+_DROP_REASONS: dict[tuple[AdapterReason, str], DropReason] = {
+    **{(r, kind): DropReason(r.value) for kind in ('attitude', 'stars') for r in (
+        AdapterReason.WRONG_FRAME_ID, AdapterReason.BAD_STAMP, AdapterReason.NON_FINITE_VALUE,
+        AdapterReason.NON_UNIT_VECTOR, AdapterReason.NON_UNIT_QUATERNION,
+        AdapterReason.DUPLICATE_STAR_ID)},
+    (AdapterReason.TOO_MANY_POINTS, 'stars'): DropReason.TOO_MANY_STARS,
+    (AdapterReason.MALFORMED, 'attitude'): DropReason.BAD_ATTITUDE,
+    (AdapterReason.MALFORMED, 'stars'): DropReason.BAD_CLOUD_LAYOUT,
+}
+
+
+def rejection_reason(error: AdapterError, kind: str) -> DropReason:
+    """The drop reason of a message the adapters refused.
 
     Args:
-        error: what the adapter raised (its ``field`` and ``problem``).
+        error: what the adapter raised; its :attr:`~AdapterError.reason` says which rule broke.
         kind: ``'attitude'`` or ``'stars'``.
-
-    Returns:
-        ``wrong_frame_id``, ``bad_stamp``, ``too_many_stars``, ``non_finite_value``,
-        ``non_unit_vector`` (stars) / ``non_unit_quaternion`` (attitude),
-        ``duplicate_star_id``, else ``bad_cloud_layout`` (stars) / ``bad_attitude``.
     """
-    fld, problem = error.field, error.problem
-    if fld == 'header.frame_id':
-        return 'wrong_frame_id'
-    if fld.startswith('header'):
-        return 'bad_stamp'
-    if 'max_points' in problem:
-        return 'too_many_stars'
-    if 'finite' in problem:
-        return 'non_finite_value'
-    if 'not a unit' in problem or 'not unit' in problem:
-        return 'non_unit_vector' if kind == 'stars' else 'non_unit_quaternion'
-    if fld == 'star_id' and 'more than once' in problem:
-        return 'duplicate_star_id'
-    return 'bad_cloud_layout' if kind == 'stars' else 'bad_attitude'
+    return _DROP_REASONS.get((error.reason, kind),
+                             DropReason.BAD_ATTITUDE if kind == 'attitude'
+                             else DropReason.BAD_CLOUD_LAYOUT)
 
 
 #: ``on_refused(tracker, kind, reason, error)``; kind is ``'attitude'`` or ``'stars'``.
-RefusedCallback = Callable[[str, str, str, AdapterError], None]
+RefusedCallback = Callable[[str, str, DropReason, AdapterError], None]
 
 
 class EngineFeed:
@@ -106,13 +105,13 @@ class EngineFeed:
         Args and returns as :meth:`attitude`.
         """
         try:
-            stars = pointcloud2_to_stars(msg, expected_frame_id=tracker,
-                                         max_points=self.engine.cfg.max_stars_per_frame)
+            arrays = pointcloud2_to_stars(msg, expected_frame_id=tracker,
+                                          max_points=self.engine.cfg.max_stars_per_frame)
             stamp_ns = star_cloud_stamp_ns(msg)
         except AdapterError as exc:
             self._refuse(tracker, 'stars', exc)
             return []
-        return self.engine.add_stars(tracker, stamp_ns, stars, receive_ns)
+        return self.engine.add_stars(tracker, stamp_ns, StarFrame(*arrays), receive_ns)
 
     def _refuse(self, tracker: str, kind: str, error: AdapterError) -> None:
         reason = rejection_reason(error, kind)

@@ -36,6 +36,7 @@ from msg_adapters import (
     time_to_stamp_ns,
 )
 from msg_adapters import star_cloud
+from msg_adapters.errors import AdapterReason
 
 NS = 1_000_000_000
 F64, U32, F32 = PointField.FLOAT64, PointField.UINT32, PointField.FLOAT32
@@ -481,7 +482,7 @@ def test_star_cloud_writer_rejects_invalid_stars():
     ids = np.array([4, 4, 0], np.uint32)
     with pytest.raises(AdapterError, match=r'stars.star_id: non-zero id\(s\) \[4\]'):
         stars_to_pointcloud2(1, 'st1', StarFrame(stars.measured_unit, stars.catalog_unit, ids))
-    with pytest.raises(AdapterError, match=r'stars: expected a StarFrame, got ndarray'):
+    with pytest.raises(AdapterError, match=r'stars: expected star arrays .*got ndarray'):
         stars_to_pointcloud2(1, 'st1', stars.measured_unit)
     with pytest.raises(AdapterError, match=r'frame_id: expected a non-empty frame name'):
         stars_to_pointcloud2(1, '', stars)
@@ -568,10 +569,11 @@ def test_star_cloud_signalling_nan_rejected_without_warning():
             pointcloud2_to_stars(as_namespace(msg, data=bytes(raw)))
 
 
-def test_star_value_fast_check_agrees_with_the_general_checks():
-    """``_stars_pass`` (the vectorised accept test) accepts exactly what ``_check_stars``
-    accepts on valid-looking data near the tolerance, duplicate ids and infinite magnitudes
-    included; the general check decides (and words the error) whenever it refuses."""
+def test_star_value_check_agrees_with_the_contract_definition():
+    """``_check_stars`` (one vectorised pass per array) accepts exactly what the contract's
+    definition accepts — every vector finite with ``| np.linalg.norm(v) - 1 | <= tol``, no
+    infinite magnitude, no repeated non-zero id — on data near the tolerance, duplicate ids and
+    infinite magnitudes included, and names the reason when it refuses."""
     rng = np.random.default_rng(19)
     tol = star_cloud.STAR_UNIT_TOLERANCE
     outcomes = set()
@@ -583,14 +585,19 @@ def test_star_value_fast_check_agrees_with_the_general_checks():
         mag = rng.uniform(0.0, 6.0, size=m).astype(np.float32)
         if m and k % 7 == 0:
             mag[0] = np.inf
-        args = (np.ascontiguousarray(v[0]), np.ascontiguousarray(v[1]), ids, mag, tol)
+        known = ids[ids != 0].tolist()
+        expected = (bool(np.all(np.abs(np.linalg.norm(v, axis=2) - 1.0) <= tol))
+                    and not np.isinf(mag).any() and len(set(known)) == len(known))
         try:
-            star_cloud._check_stars(*args, prefix='')
-            general = True
-        except AdapterError:
-            general = False
-        assert star_cloud._stars_pass(*args) == general
-        outcomes.add(general)
+            star_cloud._check_stars(np.ascontiguousarray(v[0]), np.ascontiguousarray(v[1]),
+                                    ids, mag, tol, prefix='')
+            accepted = True
+        except AdapterError as exc:
+            accepted = False
+            assert exc.reason in (AdapterReason.NON_UNIT_VECTOR, AdapterReason.NON_FINITE_VALUE,
+                                  AdapterReason.DUPLICATE_STAR_ID)
+        assert accepted == expected
+        outcomes.add(accepted)
     assert outcomes == {True, False}
 
 

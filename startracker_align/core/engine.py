@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,13 +34,13 @@ import numpy as np
 from .config import AlignmentConfig
 from .ellipsoid import is_spd, semi_axes_rad
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
+from .reasons import DropReason, InfoCount
 from .rotations import (ARCSEC_PER_RAD, arcsec_to_rad, quat_canonical, quat_conjugate,
-                        quat_multiply, rotvec_to_quat)
-from .types import FloatArray, StarFrame, TrackerExposure
+                        quat_multiply, rotvec_to_quat, validate_unit_quat)
+from .types import UNIT_VECTOR_TOLERANCE, FloatArray, StarFrame, TrackerExposure
 
 STATE_FORMAT = "startracker_align.state"
 STATE_VERSION = 1
-UNIT_TOLERANCE = 1e-6
 
 
 class StateError(ValueError):
@@ -165,10 +165,10 @@ class PairAligner:
         """Restore; raises :class:`StateError` on anything that does not fit."""
         try:
             q = d["q_nom_xyzw"]
-            q_nom = None if q is None else np.asarray(q, dtype=np.float64)
-            if q_nom is not None and (q_nom.shape != (4,) or not np.all(np.isfinite(q_nom))
-                                      or abs(np.linalg.norm(q_nom) - 1.0) > UNIT_TOLERANCE):
-                raise StateError("q_nom_xyzw is not a unit quaternion")
+            try:
+                q_nom = None if q is None else validate_unit_quat(q, "q_nom_xyzw")
+            except ValueError as exc:
+                raise StateError(f"q_nom_xyzw is not a unit quaternion: {exc}") from None
             if self.q_nom_param is not None and q_nom is not None and \
                     abs(abs(float(q_nom @ self.q_nom_param)) - 1.0) > 1e-12:
                 raise StateError("state was made with another nominal_relative_attitude")
@@ -200,7 +200,10 @@ class AlignmentEngine:
     def __init__(self, cfg: AlignmentConfig) -> None:
         self.cfg = cfg
         self.pairs: dict[str, PairAligner] = {n: PairAligner(cfg, n) for n in cfg.trackers}
-        self.counters: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+        #: drops by tracker and reason (every drop is counted exactly once)
+        self.counters: defaultdict[str, Counter[DropReason]] = defaultdict(Counter)
+        #: what the screening of used exposures counted, by tracker (not drops)
+        self.info_counts: defaultdict[str, Counter[InfoCount]] = defaultdict(Counter)
         self._pending: dict[str, dict[int, _Pending]] = {t: {} for t in cfg.all_trackers}
         self._newest_ns: int | None = None
         self._tol_ns = int(round(cfg.sync_tolerance_s * 1e9))
@@ -208,7 +211,7 @@ class AlignmentEngine:
         self.last_receive_ns: dict[str, int] = {}
 
     # -- counting ---------------------------------------------------------------------
-    def reject(self, tracker: str, reason: str) -> None:
+    def reject(self, tracker: str, reason: DropReason) -> None:
         """Count a dropped message/exposure of ``tracker`` for ``reason`` (shell-side checks
         too)."""
         self.counters[tracker][reason] += 1
@@ -225,13 +228,13 @@ class AlignmentEngine:
     def add_attitude(self, tracker: str, stamp_ns: int, q_xyzw: FloatArray,
                      receive_ns: int | None = None) -> list[PairUpdate]:
         """An attitude message (orientation of ``tracker`` in icrf) of exposure ``stamp_ns``."""
-        q = np.asarray(q_xyzw, dtype=np.float64)
-        if q.shape != (4,) or not np.all(np.isfinite(q)) or \
-                abs(float(np.linalg.norm(q)) - 1.0) > UNIT_TOLERANCE:
+        try:
+            q = validate_unit_quat(q_xyzw, "q_xyzw")
+        except ValueError:
             if tracker in self._pending:
-                self.reject(tracker, "bad_attitude")
+                self.reject(tracker, DropReason.BAD_ATTITUDE)
             else:
-                self.reject(tracker, "unknown_tracker")
+                self.reject(tracker, DropReason.UNKNOWN_TRACKER)
             return []
         slot = self._slot(tracker, stamp_ns, receive_ns, "attitude")
         if slot is None:
@@ -256,34 +259,35 @@ class AlignmentEngine:
     def _slot(self, tracker: str, stamp_ns: int, receive_ns: int | None,
               kind: str) -> _Pending | None:
         if tracker not in self._pending:
-            self.reject(tracker, "unknown_tracker")
+            self.reject(tracker, DropReason.UNKNOWN_TRACKER)
             return None
         if not isinstance(stamp_ns, (int, np.integer)) or stamp_ns < 0:
-            self.reject(tracker, "bad_stamp")
+            self.reject(tracker, DropReason.BAD_STAMP)
             return None
         stamp_ns = int(stamp_ns)
         if receive_ns is not None:
             self.last_receive_ns[tracker] = int(receive_ns)
             if stamp_ns - receive_ns > self.cfg.stamp_future_tolerance_s * 1e9:
-                self.reject(tracker, "stamp_in_future")
+                self.reject(tracker, DropReason.STAMP_IN_FUTURE)
                 return None
             if (self.cfg.stamp_max_age_s > 0
                     and receive_ns - stamp_ns > self.cfg.stamp_max_age_s * 1e9):
-                self.reject(tracker, "stamp_too_old")
+                self.reject(tracker, DropReason.STAMP_TOO_OLD)
                 return None
         last = self._last_stamp_for(tracker)
         if last is not None and stamp_ns <= last:
-            self.reject(tracker, "stamp_repeated" if stamp_ns == last else "stamp_out_of_order")
+            self.reject(tracker, DropReason.STAMP_REPEATED if stamp_ns == last
+                        else DropReason.STAMP_OUT_OF_ORDER)
             return None
         if self._newest_ns is not None and stamp_ns < self._newest_ns - self._timeout_ns:
-            self.reject(tracker, "stamp_stale")
+            self.reject(tracker, DropReason.STAMP_STALE)
             return None
         pend = self._pending[tracker]
         slot = pend.get(stamp_ns)
         if slot is None:
             slot = pend[stamp_ns] = _Pending()
         elif getattr(slot, kind) is not None:
-            self.reject(tracker, "duplicate_message")
+            self.reject(tracker, DropReason.DUPLICATE_MESSAGE)
             return None
         if self._newest_ns is None or stamp_ns > self._newest_ns:
             self._newest_ns = stamp_ns
@@ -335,29 +339,30 @@ class AlignmentEngine:
         if name in rs.used_by or "done" in os_.used_by:
             return []
         if aligner.last_stamp_ns is not None and other_stamp <= aligner.last_stamp_ns:
-            self.reject(name, "stamp_out_of_order")
+            self.reject(name, DropReason.STAMP_OUT_OF_ORDER)
             return []
         rs.used_by.add(name)
         os_.used_by.add("done")
         e1 = TrackerExposure(ref, ref_stamp, rs.attitude, rs.stars)  # type: ignore[arg-type]
         e2 = TrackerExposure(name, other_stamp, os_.attitude, os_.stars)  # type: ignore[arg-type]
         if e1.stars.count == 0 or e2.stars.count == 0:
-            self.reject(name, "too_few_stars")
+            self.reject(name, DropReason.TOO_FEW_STARS)
             aligner.last_stamp_ns = other_stamp
             return []
         try:
             upd = aligner.update(e1, e2)
         except (FloatingPointError, np.linalg.LinAlgError, ValueError):
-            self.reject(name, "numerical_failure")
+            self.reject(name, DropReason.NUMERICAL_FAILURE)
             return []
-        if aligner.last_report.pairs_rejected:
-            self.counters[name]["pairs_rejected"] += aligner.last_report.pairs_rejected
-        if aligner.last_report.stars_rejected:
-            self.counters[name]["stars_rejected"] += aligner.last_report.stars_rejected
-        if aligner.last_report.inflations:
-            self.counters[name]["ellipsoid_inflations"] += aligner.last_report.inflations
+        report, info = aligner.last_report, self.info_counts[name]
+        if report.pairs_rejected:
+            info[InfoCount.PAIRS_REJECTED] += report.pairs_rejected
+        if report.stars_rejected:
+            self.counters[name][DropReason.STARS_REJECTED] += report.stars_rejected
+        if report.inflations:
+            info[InfoCount.ELLIPSOID_INFLATIONS] += report.inflations
         if upd is None:
-            self.reject(name, "no_usable_pairs")
+            self.reject(name, DropReason.NO_USABLE_PAIRS)
             return []
         self._drop_older(ref, name, ref_stamp, other_stamp)
         return [upd]
@@ -369,16 +374,16 @@ class AlignmentEngine:
         for s in [s for s in pend if s <= other_stamp]:
             slot = pend.pop(s)
             if s != other_stamp:
-                self.reject(name, "unmatched_exposure" if slot.stars is not None and
-                            slot.attitude is not None else "incomplete_exposure")
+                self.reject(name, DropReason.UNMATCHED_EXPOSURE if slot.stars is not None and
+                            slot.attitude is not None else DropReason.INCOMPLETE_EXPOSURE)
         floor = self._last_stamp_for(ref)
         if floor is not None:
             rp = self._pending[ref]
             for s in [s for s in rp if s <= floor]:
                 slot = rp.pop(s)
                 if not slot.used_by:
-                    self.reject(ref, "unmatched_exposure" if slot.stars is not None and
-                                slot.attitude is not None else "incomplete_exposure")
+                    self.reject(ref, DropReason.UNMATCHED_EXPOSURE if slot.stars is not None and
+                                slot.attitude is not None else DropReason.INCOMPLETE_EXPOSURE)
 
     def _evict(self) -> None:
         assert self._newest_ns is not None
@@ -390,8 +395,8 @@ class AlignmentEngine:
                     # a reference exposure that some pair used is not lost: a silent aligned
                     # tracker is reported by its own silence, not by the healthy pairs' drops
                     continue
-                self.reject(tracker, "unmatched_exposure" if slot.stars is not None and
-                            slot.attitude is not None else "incomplete_exposure")
+                self.reject(tracker, DropReason.UNMATCHED_EXPOSURE if slot.stars is not None and
+                            slot.attitude is not None else DropReason.INCOMPLETE_EXPOSURE)
 
     # -- control ------------------------------------------------------------------------
     def reset(self) -> None:
@@ -447,24 +452,25 @@ class AlignmentEngine:
             raise
 
 
-def _star_problem(stars: StarFrame, max_stars: int) -> str | None:
-    """Reason string when a star frame is unusable, else ``None``.
+def _star_problem(stars: StarFrame, max_stars: int) -> DropReason | None:
+    """Drop reason when a star frame is unusable, else ``None``.
 
     Cheap re-checks of what the adapters already validate, so that any caller of the engine
     (not only the ROS shell) is held to the contract: one stacked array, one pass each.
     """
     if stars.count > max_stars:
-        return "too_many_stars"
+        return DropReason.TOO_MANY_STARS
     if stars.count == 0:
         return None
     v = np.concatenate([stars.measured_unit, stars.catalog_unit])
     if not np.isfinite(v).all():
-        return "non_finite_value"
-    if np.abs(np.einsum("ij,ij->i", v, v) - 1.0).max() > 2 * UNIT_TOLERANCE:
-        return "non_unit_vector"
+        return DropReason.NON_FINITE_VALUE
+    # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root
+    if np.abs(np.einsum("ij,ij->i", v, v) - 1.0).max() > 2 * UNIT_VECTOR_TOLERANCE:
+        return DropReason.NON_UNIT_VECTOR
     ids = stars.star_id[stars.star_id != 0].tolist()
     if len(set(ids)) != len(ids):
-        return "duplicate_star_id"
+        return DropReason.DUPLICATE_STAR_ID
     return None
 
 

@@ -8,6 +8,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+"""The one alias of a float64 array in the core (the shell imports it from here)."""
+
+#: Largest accepted ``| ||v|| - 1 |`` of a star unit vector (the contract's 1e-6).
+UNIT_VECTOR_TOLERANCE: float = 1e-6
 
 
 @dataclass(frozen=True)

@@ -100,6 +100,7 @@ from startracker_align.core.config import (GLOBAL_PARAMETERS, TRACKER_PARAMETERS
                                            AlignmentConfig, ParameterSpec)
 from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateError,
                                            load_state_file, save_state_file)
+from startracker_align.core.reasons import DropReason
 from startracker_align.core.rotations import ARCSEC_PER_RAD
 from msg_adapters import (AdapterError, make_diagnostic_array,
                           numpy_to_diagnostic_status, numpy_to_ellipsoid,
@@ -145,9 +146,6 @@ NODE_PARAMETERS: tuple[ParameterSpec, ...] = (
 READ_ONLY_GLOBAL = frozenset({'reference_tracker', 'trackers', 'state_file'})
 READ_ONLY_TRACKER = frozenset({'nominal_relative_attitude'})
 READ_ONLY_NODE = frozenset({'diagnostics_period_s'})
-
-#: Engine counter keys that are information, not dropped data (they do not raise a WARN).
-NOT_DROPS = frozenset({'pairs_rejected', 'ellipsoid_inflations'})
 
 #: Minimum time between two repeated WARN/ERROR lines of one kind from a callback, s.
 LOG_THROTTLE_S = 5.0
@@ -314,8 +312,9 @@ class AlignmentNode(Node):
         else:
             self.get_logger().info(f'parameters changed ({changed}): estimate carried over')
         for tracker, per in old.counters.items():
-            for reason, count in per.items():
-                engine.counters[tracker][reason] = count
+            engine.counters[tracker].update(per)
+        for tracker, info in old.info_counts.items():
+            engine.info_counts[tracker].update(info)
         self.cfg, self.engine = cfg, engine
         self._feed.engine = engine
         self._state.dirty = True
@@ -324,7 +323,8 @@ class AlignmentNode(Node):
     def _now_ns(self) -> int:
         return self.get_clock().now().nanoseconds
 
-    def _on_refused(self, tracker: str, kind: str, reason: str, error: AdapterError) -> None:
+    def _on_refused(self, tracker: str, kind: str, reason: DropReason,
+                    error: AdapterError) -> None:
         """``EngineFeed`` callback: the message was counted under ``reason``; log it."""
         self.get_logger().warning(f'/{tracker}/{kind} message dropped ({reason}): {error}',
                                   throttle_duration_sec=LOG_THROTTLE_S)
@@ -370,7 +370,7 @@ class AlignmentNode(Node):
         try:
             updates = feed(tracker, msg, receive_ns)
         except Exception as exc:  # noqa: BLE001 - one message must never stop the node
-            self.engine.reject(tracker, 'internal_error')
+            self.engine.reject(tracker, DropReason.INTERNAL_ERROR)
             self.get_logger().error(
                 f'/{tracker}/{kind} message dropped (internal_error): '
                 f'{type(exc).__name__}: {exc}\n{traceback.format_exc()}',
@@ -406,7 +406,7 @@ class AlignmentNode(Node):
         arrays = (update.relative_attitude_xyzw, update.misalignment_xyzw,
                   update.misalignment_rotvec_rad, update.ellipsoid_rad2)
         if not all(np.all(np.isfinite(a)) for a in arrays):
-            self.engine.reject(name, 'non_finite_output')
+            self.engine.reject(name, DropReason.NON_FINITE_OUTPUT)
             self.get_logger().error(f'{ref}-{name}: non-finite estimate at stamp '
                                     f'{update.stamp_ns} not published',
                                     throttle_duration_sec=LOG_THROTTLE_S)
@@ -417,7 +417,7 @@ class AlignmentNode(Node):
                     numpy_to_quaternion_stamped(update.stamp_ns, update.misalignment_xyzw, ref),
                     numpy_to_ellipsoid(update.ellipsoid_rad2))
         except AdapterError as exc:
-            self.engine.reject(name, 'invalid_output')
+            self.engine.reject(name, DropReason.INVALID_OUTPUT)
             self.get_logger().error(f'{ref}-{name}: estimate at stamp {update.stamp_ns} not '
                                     f'published: {exc}', throttle_duration_sec=LOG_THROTTLE_S)
             return False
@@ -434,7 +434,7 @@ class AlignmentNode(Node):
     # -- diagnostics -----------------------------------------------------------------------
     def _drops(self, tracker: str) -> dict[str, int]:
         per = self.engine.counters.get(tracker, {})
-        return {k: int(v) for k, v in sorted(per.items()) if k not in NOT_DROPS and v}
+        return {str(k): int(v) for k, v in sorted(per.items()) if v}
 
     def pair_status(self, name: str) -> DiagnosticStatus:
         """Diagnostic status of pair ``<ref>-<name>``; resets the since-last-report counts.

@@ -19,8 +19,9 @@ def test_every_adapter_reason_maps_to_a_drop_reason(reason, kind):
     if reason is AdapterReason.MALFORMED:
         assert got == (DropReason.BAD_ATTITUDE if kind == 'attitude'
                        else DropReason.BAD_CLOUD_LAYOUT)
-    elif reason is AdapterReason.TOO_MANY_POINTS:
-        assert got == DropReason.TOO_MANY_STARS
+    elif reason is AdapterReason.TOO_MANY_POINTS:  # only a cloud has points
+        assert got == (DropReason.BAD_ATTITUDE if kind == 'attitude'
+                       else DropReason.TOO_MANY_STARS)
     else:
         assert got.value == reason.value
 

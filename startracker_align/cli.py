@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -32,19 +33,14 @@ import sys
 import tempfile
 from typing import Any
 
+from startracker_align.core.errors import one_line
+
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 
 
 class CliError(Exception):
     """Bad input: reported as one line on stderr, exit code 2."""
-
-
-def _one_line(exc: BaseException) -> str:
-    text = ' '.join(str(exc).split())
-    if isinstance(exc, KeyError) and len(exc.args) == 1:
-        text = ' '.join(str(exc.args[0]).split())
-    return text or type(exc).__name__
 
 
 def _positive_float(text: str) -> float:
@@ -113,7 +109,7 @@ def _load_config(path: Path) -> Any:
     try:
         return AlignmentConfig.from_yaml(path)
     except (ValueError, KeyError, TypeError, OSError) as exc:
-        raise CliError(f'parameter file {path}: {_one_line(exc)}') from None
+        raise CliError(f'parameter file {path}: {one_line(exc)}') from None
 
 
 def _load_scenario(args: argparse.Namespace) -> Any:
@@ -131,7 +127,7 @@ def _load_scenario(args: argparse.Namespace) -> Any:
     except CliError:
         raise
     except (ValueError, KeyError, TypeError, OSError) as exc:
-        raise CliError(f'scenario: {_one_line(exc)}') from None
+        raise CliError(f'scenario: {one_line(exc)}') from None
 
 
 def _progress_bar(total: int, unit: str) -> Any:
@@ -192,7 +188,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     except BagError as exc:
         raise CliError(str(exc)) from None
     except OSError as exc:
-        raise CliError(f'cannot write {out}: {_one_line(exc)}') from None
+        raise CliError(f'cannot write {out}: {one_line(exc)}') from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     total = sum(counts.values())
@@ -214,9 +210,9 @@ def cmd_process(args: argparse.Namespace) -> int:
         plot_convergence,
         process_bag,
         result_json,
-        tmp_path_for,
         write_history_csv,
     )
+    from startracker_align.core.atomic import atomic_path
 
     cfg = _load_config(args.params)
     outputs: list[Path] = [args.output] + [p for p in (args.history, args.plot) if p is not None]
@@ -233,24 +229,20 @@ def cmd_process(args: argparse.Namespace) -> int:
     except (BagError, ProcessError) as exc:
         raise CliError(str(exc)) from None
 
-    temps: dict[Path, Path] = {path: tmp_path_for(path) for path in outputs}
     try:
-        with open(temps[args.output], 'w', encoding='utf-8') as f:
-            json.dump(result_json(result), f, indent=2, allow_nan=False)
-            f.write('\n')
-        if args.history is not None:
-            with open(temps[args.history], 'w', encoding='utf-8', newline='') as f:
-                write_history_csv(result.history, f)
-        if args.plot is not None:
-            plot_convergence(result, temps[args.plot])
-        for final, tmp in temps.items():
-            os.replace(tmp, final)
+        # every output renamed into place only once all are written (ExitStack exits in order)
+        with contextlib.ExitStack() as stack:
+            temps = {path: stack.enter_context(atomic_path(path)) for path in outputs}
+            with open(temps[args.output], 'w', encoding='utf-8') as f:
+                json.dump(result_json(result), f, indent=2, allow_nan=False)
+                f.write('\n')
+            if args.history is not None:
+                with open(temps[args.history], 'w', encoding='utf-8', newline='') as f:
+                    write_history_csv(result.history, f)
+            if args.plot is not None:
+                plot_convergence(result, temps[args.plot])
     except OSError as exc:
-        raise CliError(f'cannot write output: {_one_line(exc)}') from None
-    finally:
-        for tmp in temps.values():
-            if tmp.exists():
-                tmp.unlink()
+        raise CliError(f'cannot write output: {one_line(exc)}') from None
     from startracker_align.core.rotations import ARCSEC_PER_RAD
 
     for name, entry in result_json(result)['trackers'].items():
@@ -278,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return command(args)
     except CliError as exc:
-        print(f'startracker-align {args.command}: error: {_one_line(exc)}', file=sys.stderr)
+        print(f'startracker-align {args.command}: error: {one_line(exc)}', file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

@@ -1,12 +1,6 @@
-"""The one error of bag I/O, and the one-line rendering of an exception."""
+"""The one error of bag I/O."""
 
 from __future__ import annotations
-
-
-def one_line(exc: BaseException) -> str:
-    """``str(exc)`` on one line (white space folded), or the exception's type name if empty."""
-    text = ' '.join(str(exc).split())
-    return text or type(exc).__name__
 
 
 class BagError(Exception):

@@ -13,7 +13,8 @@ from typing import Any, Literal, NamedTuple
 import yaml
 
 from startracker_align.bags.enums import STORAGES, Storage
-from startracker_align.bags.errors import BagError, one_line
+from startracker_align.bags.errors import BagError
+from startracker_align.core.errors import one_line
 
 
 class BagMessage(NamedTuple):

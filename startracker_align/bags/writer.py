@@ -16,6 +16,7 @@ import yaml
 from startracker_align.bags.enums import JAZZY_METADATA_VERSION, STORAGES, Storage
 from startracker_align.bags.errors import BagError
 from startracker_align.bags.serialization import jazzy_typestore, type_description_hash
+from startracker_align.core.atomic import write_text_atomic
 from startracker_align.bags.qos import qos_metadata_v9, qos_to_rosbags
 
 _NS_PER_S: int = 1_000_000_000
@@ -377,6 +378,4 @@ class BagWriter:
         text = yaml.safe_dump(
             {'rosbag2_bagfile_information': info}, sort_keys=False, default_flow_style=False
         )
-        tmp = self.path / 'metadata.yaml.tmp'
-        tmp.write_text(text, encoding='utf-8')
-        tmp.replace(self.path / 'metadata.yaml')
+        write_text_atomic(self.path / 'metadata.yaml', text)

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-FloatArray = NDArray[np.float64]
+from .types import FloatArray
 
 #: Package-relative location of the bundled catalogue.
 CATALOG_RESOURCE: tuple[str, str, str] = ("startracker_align.core", "data", "bsc5_compact.csv")

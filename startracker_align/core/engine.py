@@ -22,8 +22,6 @@ Every dropped message or exposure is counted in :attr:`AlignmentEngine.counters`
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from .atomic import write_text_atomic
 from .config import AlignmentConfig
 from .ellipsoid import is_spd, semi_axes_rad
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
@@ -475,22 +474,10 @@ def _star_problem(stars: StarFrame, max_stars: int) -> DropReason | None:
 
 
 def save_state_file(path: str | Path, state: dict[str, Any]) -> None:
-    """Write ``state`` as JSON atomically: temp file in the same directory, fsync, rename."""
+    """Write ``state`` as JSON atomically (:func:`startracker_align.core.atomic.atomic_path`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(state, f, allow_nan=False)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    write_text_atomic(path, json.dumps(state, allow_nan=False))
 
 
 def load_state_file(path: str | Path) -> dict[str, Any]:

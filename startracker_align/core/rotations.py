@@ -22,9 +22,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
-FloatArray = NDArray[np.float64]
+from .types import FloatArray
 
 ARCSEC_PER_RAD: float = 180.0 * 3600.0 / np.pi
 """Arcseconds in one radian (≈ 206264.806)."""

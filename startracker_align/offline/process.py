@@ -12,7 +12,6 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 import io
 import os
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -233,8 +232,3 @@ def plot_convergence(result: OfflineResult, path: str | os.PathLike[str]) -> Non
     fig.tight_layout()
     fig.savefig(os.fspath(path), format='png', dpi=100)
     plt.close(fig)
-
-
-def tmp_path_for(path: Path) -> Path:
-    """A temporary sibling of ``path`` (same directory, so a rename is atomic)."""
-    return path.with_name(f'.{path.name}.{os.getpid()}.tmp')

@@ -32,6 +32,8 @@ Parameters (unit, default, range or values):
   dropped; 0 = off (bag replay).
 - ``state_file`` (path, ``""``): where the estimate persists; empty = no persistence.
 - ``publish_rate_limit_hz`` (Hz, 0.0, [0, 1000]): 0 = publish every update.
+- ``fused_attitude`` (–, true): compute the fused attitude of ``<ref>`` from the stars of all
+  trackers once every pair has taken an exposure (``/alignment/attitude``; ``core/attitude.py``).
 
 Declared by the ``alignment_node`` only (not read by the offline tools):
 
@@ -105,6 +107,8 @@ GLOBAL_PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("state_file", str, "", "estimate persistence file (empty = off)"),
     ParameterSpec("publish_rate_limit_hz", float, 0.0,
                   "maximum output rate per tracker, Hz (0 = every update)", 0.0, 1000.0),
+    ParameterSpec("fused_attitude", bool, True,
+                  "compute the fused attitude of the reference from the stars of all trackers"),
 )
 
 TRACKER_PARAMETERS: tuple[ParameterSpec, ...] = (
@@ -152,6 +156,7 @@ class AlignmentConfig:
     stamp_max_age_s: float = 0.0
     state_file: str = ""
     publish_rate_limit_hz: float = 0.0
+    fused_attitude: bool = True
 
     @property
     def all_trackers(self) -> tuple[str, ...]:
@@ -273,6 +278,10 @@ def _check(spec: ParameterSpec, value: Any, key: str) -> Any:
             return v
         if not math.isfinite(v):
             raise ValueError(f"{key}: expected a finite number, got {value!r}")
+    elif spec.kind is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{key}: expected true or false, got {value!r}")
+        v = value
     elif spec.kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f"{key}: expected an integer, got {value!r}")

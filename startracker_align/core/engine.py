@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from .attitude import AlignmentEstimate, FusedAttitude, estimate_covariance_rad2, fuse_exposure
 from .config import AlignmentConfig
 from .ellipsoid import is_spd, semi_axes_rad
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
@@ -186,12 +187,14 @@ class PairAligner:
 
 
 class _Pending:
-    __slots__ = ("attitude", "stars", "used_by")
+    __slots__ = ("attitude", "stars", "used_by", "matched")
 
     def __init__(self) -> None:
         self.attitude: FloatArray | None = None
         self.stars: StarFrame | None = None
         self.used_by: set[str] = set()
+        #: reference slots: the exposures matched to it, by tracker (None once fused)
+        self.matched: dict[str, TrackerExposure] | None = {}
 
 
 class AlignmentEngine:
@@ -206,6 +209,7 @@ class AlignmentEngine:
         self._tol_ns = int(round(cfg.sync_tolerance_s * 1e9))
         self._timeout_ns = int(round(cfg.sync_timeout_s * 1e9))
         self.last_receive_ns: dict[str, int] = {}
+        self._fused: list[FusedAttitude] = []
 
     # -- counting ---------------------------------------------------------------------
     def reject(self, tracker: str, reason: str) -> None:
@@ -306,14 +310,49 @@ class AlignmentEngine:
         out: list[PairUpdate] = []
         ref = self.cfg.reference_tracker
         if tracker == ref:
+            ref_slot, ref_stamp = slot, stamp_ns
             for name in self.cfg.trackers:
                 s2 = self._find(name, stamp_ns)
                 if s2 is not None:
                     out += self._update_pair(name, stamp_ns, s2)
         else:
             s1 = self._find(ref, stamp_ns)
-            if s1 is not None:
-                out += self._update_pair(tracker, s1, stamp_ns)
+            if s1 is None:
+                return out
+            ref_slot, ref_stamp = self._pending[ref][s1], s1
+            out += self._update_pair(tracker, s1, stamp_ns)
+        self._fuse_if_complete(ref_slot, ref_stamp)
+        return out
+
+    def _fuse_if_complete(self, slot: _Pending, ref_stamp: int) -> None:
+        """Once every pair has taken this reference exposure: its fused attitude (issue 12)."""
+        if (not self.cfg.fused_attitude or slot.matched is None
+                or not slot.used_by.issuperset(self.cfg.trackers)):
+            return
+        matched, slot.matched = slot.matched, None
+        ref = self.cfg.reference_tracker
+        names = [n for n in self.cfg.trackers if n in matched and self.pairs[n].q_nom is not None]
+        noise = {ref: self.pairs[self.cfg.trackers[0]].noise_ref}
+        estimates = {}
+        for n in names:
+            p = self.pairs[n]
+            o = p.output(ref_stamp)
+            noise[n] = p.noise_other
+            estimates[n] = AlignmentEstimate(o.relative_attitude_xyzw, o.misalignment_rotvec_rad,
+                                             estimate_covariance_rad2(p.estimator))
+        try:
+            self._fused.append(fuse_exposure(
+                ref, {ref: matched[ref], **{n: matched[n] for n in names}}, noise, estimates))
+        except (ValueError, np.linalg.LinAlgError):
+            self.reject(ref, "attitude_not_fused")
+
+    def take_fused_attitudes(self) -> list[FusedAttitude]:
+        """The fused attitudes completed since the last call (oldest first), then forgotten.
+
+        One per reference exposure that every pair has taken (``fused_attitude`` on); the
+        shell publishes them with the pair updates of the same call.
+        """
+        out, self._fused = self._fused, []
         return out
 
     def _find(self, tracker: str, stamp_ns: int) -> int | None:
@@ -341,6 +380,9 @@ class AlignmentEngine:
         os_.used_by.add("done")
         e1 = TrackerExposure(ref, ref_stamp, rs.attitude, rs.stars)  # type: ignore[arg-type]
         e2 = TrackerExposure(name, other_stamp, os_.attitude, os_.stars)  # type: ignore[arg-type]
+        if rs.matched is not None:
+            rs.matched[ref] = e1
+            rs.matched[name] = e2
         if e1.stars.count == 0 or e2.stars.count == 0:
             self.reject(name, "too_few_stars")
             aligner.last_stamp_ns = other_stamp
@@ -401,6 +443,7 @@ class AlignmentEngine:
         for pend in self._pending.values():
             pend.clear()
         self._newest_ns = None
+        self._fused = []
 
     def outputs(self) -> list[PairUpdate]:
         """Current estimate of every pair that has one (e.g. after loading a state)."""

@@ -1,0 +1,458 @@
+"""Fused attitude: the orientation of ``<ref>`` in ``icrf`` from the stars of every tracker.
+
+What the alignment is for (issue 12): one tracker's attitude is weak about the axes its narrow
+field cannot span; the stars of several trackers together are not, provided their mutual
+alignment is known. This module computes, per matched exposure, the attitude ``A`` of the
+reference tracker (``v_icrf = A v_ref``, the contract's "orientation of ``<ref>`` in ``icrf``")
+from the identified stars of all trackers, and its 3×3 error covariance with the alignment
+uncertainty included. Frames and signs follow ``docs/conventions.md``.
+
+Notation. Tracker ``t`` has stars ``i`` with measured unit vectors ``b̃_i`` (frame ``t``) and
+catalogue vectors ``r_i`` (``icrf``); ``R_t = R(q̂_rel,t)`` the current estimate of its
+orientation in ``<ref>`` (``R_ref = I``), so ``b_i = R_t b̃_i`` is the star in ``<ref>`` axes.
+
+Point estimate.
+
+* Weights: ``w_i = 2 / tr Σ_i``, the inverse of the mean tangent variance of star ``i`` (``Σ_i``
+  from :func:`~startracker_align.core.measurement.tangent_covariances` with the tracker's σ and
+  noise model): ``1/σ²`` for ``isotropic``, ``2 / (σ² (1 + sin²β))`` for ``polar_angles``.
+  Scalar weights keep the problem a Wahba problem; the anisotropy of ``Σ_i`` is not lost, it
+  enters the covariance exactly (sandwich form below).
+* Wahba (SVD): ``A₀ = argmin Σ w_i |r_i − A b_i|²``, ``B = Σ w_i r_i b_iᵀ = U S Vᵀ``,
+  ``A₀ = U diag(1, 1, det U det V) Vᵀ``. With the alignment taken as exact (every alignment
+  covariance zero) — in particular with a single tracker — this *is* the result, bit for bit.
+* Alignment-aware refinement (``weight_alignment=True``, the default, whenever some alignment
+  covariance is non-zero). The misalignment error ``δθ_t`` (rotation vector of
+  ``R̂_t R_tᵀ``, ``<ref>`` frame, covariance ``C_t``) rotates all stars of tracker ``t``
+  coherently: ``b_i ≈ b⁰_i − [b_i]× δθ_t + R_t δb̃_i``. With ``A = A₀ Exp(φ)`` and the residual
+  ``d_i = b_i − A₀ᵀ r_i`` the linear model is ``d_i = [b_i]× (φ − δθ_t) + n_i``. Minimising
+  ``Σ_i w_i |d_i − [b_i]× (φ − δθ_t)|² + Σ_t δθ_tᵀ C_t⁻¹ δθ_t`` over ``δθ_t`` (a nuisance) and
+  ``φ`` gives, per tracker,
+
+      M_t = Σ_{i∈t} w_i (I − b_i b_iᵀ)             (its star information, = Σ w [b]×ᵀ[b]×)
+      g_t = Σ_{i∈t} w_i [b_i]×ᵀ d_i
+      K_t = (I + M_t C_t)⁻¹                         (its discount for the alignment error)
+      Λ_t = K_t M_t = M_t (I + C_t M_t)⁻¹           (= (M_t⁻¹ + C_t)⁻¹ when M_t is regular)
+      φ̂ = Λ⁻¹ Σ_t K_t g_t,   Λ = Σ_t Λ_t
+
+  (the forms with ``K_t`` need neither ``C_t⁻¹`` nor ``M_t⁻¹``: exact for ``C_t = 0`` and for a
+  tracker with one star). ``A ← A Exp(φ̂)`` is iterated (Gauss–Newton, from a Wahba start whose
+  weights are ``w_i / (1 + w_i tr C_t)``) until ``|φ̂| < 1e-13 rad``. A tracker whose alignment
+  is still poorly known thus contributes only where its stars add information the others lack
+  (e.g. about the reference boresight), and early in a run the fused attitude is the reference's
+  own. ``weight_alignment=False`` keeps the plain Wahba point (alignment in the covariance only).
+
+Covariance (``covariance_rad2``): of the error ``e`` with ``Â = A_true Exp(e)`` — a rotation
+vector in the ``<ref>`` frame, rad², the contract's ``/alignment/attitude_covariance``. The
+estimator is linear in the errors, ``e = Λ⁻¹ Σ_t K_t (Σ_{i∈t} w_i [b_i]×ᵀ R_t δb̃_i − M_t δθ_t)``,
+so to first order
+
+    C_e = Λ⁻¹ [Σ_t K_t (S_t + M_t C_t M_t) K_tᵀ] Λ⁻¹
+    S_t = Σ_{i∈t} w_i² [b_i]×ᵀ R_t Σ_i R_tᵀ [b_i]×
+
+(for the plain Wahba point ``K_t = I``, ``Λ = Σ_t M_t``). ``S_t`` is the star noise with its
+true (e.g. polar-angle) shape; ``M_t C_t M_t`` the alignment error, which is *correlated* over
+all stars of tracker ``t`` (it is not added per star). Included: the Gaussian star noise of
+this exposure and the alignment covariances. Neglected, and why: (1) correlation between the
+alignment errors of different trackers (they share the reference's stars of past exposures) and
+between ``δθ_t`` and this exposure's star noise (this exposure is one of the ``k`` the estimate
+used: O(1/k)); (2) constant biases (star-angle biases, an alignment bias) — a covariance cannot
+hold them; (3) second-order terms (|e|², ~1e-10 rad at arcsec errors). ``covariance_stars_rad2``
+and ``covariance_alignment_rad2`` are the two parts.
+
+Outliers. Stars flagged ``False`` in a tracker's ``keep`` mask are left out. :func:`fuse_exposure`
+(the engine's entry point) also screens stars itself: the worst star whose residual angle
+exceeds ``bound_t + OUTLIER_GATE_SIGMA · sqrt(λmax(C_t) + λmax(C_e))`` is dropped and the
+solution repeated, until none does (a misidentified star is degrees off).
+
+From an estimator to ``C_t`` (:func:`estimate_covariance_rad2`): the hybrid estimator publishes
+the GLS centre, so its GLS covariance is used; every other estimator's ``shape_rad2`` is read as
+a 3-σ region, ``C = P / χ²₃(0.9973)`` (exact for ``gls``, ``rls``, ``naive``, ``wahba``, whose
+``P`` is that scaled covariance; for the set estimators it treats the guaranteed ellipsoid as a
+3-σ region: conservative when the set is tight, it is an outer bound). ``C_t`` of the left error
+of ``q_rel`` is ``J_l(θ̂) C J_l(θ̂)ᵀ`` (``Exp(θ̂ + δ) ≈ Exp(J_l δ) Exp(θ̂)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Protocol, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .measurement import tangent_covariances
+from .rotations import (UNIT_QUAT_TOLERANCE, left_jacobian, matrix_to_quat, quat_conjugate,
+                        quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_matrix, skew)
+from .types import FloatArray, TrackerExposure
+
+COVARIANCE_ELLIPSOID_SCALE: float = 14.156
+"""χ²₃ quantile at 0.9973: a 3-σ ellipsoid ``P`` holds the covariance ``P / this`` (the same value
+as ``estimators.COVARIANCE_ELLIPSOID_SCALE``)."""
+MIN_SPREAD: float = 1e-12
+"""Smallest eigenvalue of ``Σ_i (I − b_i b_iᵀ)`` (the used stars, unweighted) below which the
+stars count as parallel (two stars ~1.4e-6 rad apart): the attitude is then not determined."""
+UNIT_TOLERANCE: float = 1e-6
+"""Star vectors whose norm differs from 1 by more than this are refused (the contract's)."""
+OUTLIER_GATE_SIGMA: float = 6.0
+"""Standard deviations beyond the star bound at which :func:`fuse_exposure` rejects a star."""
+MAX_ITERATIONS: int = 20
+"""Gauss–Newton iterations of the alignment-aware refinement (2 to 4 are typical)."""
+CONVERGED_RAD: float = 1e-13
+"""Refinement step below which the iteration stops (rad)."""
+NOISE_MODELS: tuple[str, ...] = ("isotropic", "polar_angles")
+
+
+@dataclass(frozen=True)
+class TrackerStars:
+    """The stars one tracker contributes to a fused exposure.
+
+    Attributes:
+        name: tracker (frame) name.
+        measured_unit: ``(m, 3)`` measured unit vectors, tracker frame.
+        catalog_unit: ``(m, 3)`` catalogue unit vectors of the same stars, ``icrf``.
+        sigma_rad: 1-σ of one star's direction error per tangent axis / per angle (rad, > 0).
+        noise_model: ``isotropic`` or ``polar_angles``.
+        q_rel_xyzw: ``(4,)`` current estimate of the tracker's orientation in ``<ref>``
+            (identity for the reference itself).
+        alignment_covariance_rad2: ``(3, 3)`` covariance of the rotation-vector error of
+            ``q_rel_xyzw`` (left, ``<ref>`` frame; zero = exactly known, as for the reference).
+        keep: ``(m,)`` bool, the stars to use (``None``: all).
+    """
+
+    name: str
+    measured_unit: FloatArray
+    catalog_unit: FloatArray
+    sigma_rad: float
+    noise_model: str = "isotropic"
+    q_rel_xyzw: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
+    alignment_covariance_rad2: FloatArray = field(default_factory=lambda: np.zeros((3, 3)))
+    keep: NDArray[np.bool_] | None = None
+
+
+@dataclass(frozen=True)
+class AttitudeSolution:
+    """A fused attitude and its error covariance.
+
+    Attributes:
+        q_ref_in_icrf_xyzw: ``(4,)`` orientation of ``<ref>`` in ``icrf`` (canonical, w >= 0).
+        covariance_rad2: ``(3, 3)`` covariance of the rotation-vector error ``e`` with
+            ``Â = A_true Exp(e)``, ``<ref>`` frame (rad²); the sum of the two parts below.
+        covariance_stars_rad2: ``(3, 3)`` the part due to this exposure's star noise.
+        covariance_alignment_rad2: ``(3, 3)`` the part due to the alignment uncertainty.
+        stars_used: stars used, per tracker name (in input order).
+        iterations: Gauss–Newton iterations of the refinement (0: the Wahba point as it is).
+    """
+
+    q_ref_in_icrf_xyzw: FloatArray
+    covariance_rad2: FloatArray
+    covariance_stars_rad2: FloatArray
+    covariance_alignment_rad2: FloatArray
+    stars_used: dict[str, int]
+    iterations: int
+
+
+@dataclass(frozen=True)
+class FusedAttitude:
+    """The fused attitude of one exposure, as published (``/alignment/attitude`` and
+    ``/alignment/attitude_covariance``; a row of ``process --attitude``).
+
+    Attributes:
+        stamp_ns: stamp of the reference tracker's exposure.
+        reference: ``<ref>``, the frame whose orientation in ``icrf`` this is.
+        q_ref_in_icrf_xyzw: ``(4,)`` orientation of ``<ref>`` in ``icrf``.
+        covariance_rad2: ``(3, 3)`` error covariance (rad², rotation vector, ``<ref>`` frame).
+        stars_used: stars used per tracker.
+        stars_rejected: stars rejected by the outlier screen, per tracker.
+    """
+
+    stamp_ns: int
+    reference: str
+    q_ref_in_icrf_xyzw: FloatArray
+    covariance_rad2: FloatArray
+    stars_used: dict[str, int]
+    stars_rejected: dict[str, int]
+
+
+class NoiseLike(Protocol):
+    """What the fusion needs of a tracker's noise model (``estimators.NoiseModel`` fits)."""
+
+    @property
+    def bound_rad(self) -> float: ...  # noqa: E704
+
+    @property
+    def sigma_rad(self) -> float: ...  # noqa: E704
+
+    @property
+    def model(self) -> str: ...  # noqa: E704
+
+
+@dataclass(frozen=True)
+class AlignmentEstimate:
+    """The current estimate of one aligned tracker, as the fusion takes it.
+
+    Attributes:
+        relative_attitude_xyzw: ``(4,)`` q̂_rel, orientation of the tracker in ``<ref>``.
+        misalignment_rotvec_rad: ``(3,)`` θ̂ with ``q̂_rel = Exp(θ̂) ∘ q_nom`` (rad, ``<ref>``).
+        covariance_rad2: ``(3, 3)`` covariance of θ̂ − θ (rad²), e.g. from
+            :func:`estimate_covariance_rad2`.
+    """
+
+    relative_attitude_xyzw: FloatArray
+    misalignment_rotvec_rad: FloatArray
+    covariance_rad2: FloatArray
+
+
+# ----------------------------------------------------------------------------------------------
+# validation
+
+
+def _check_tracker(t: TrackerStars) -> tuple[FloatArray, FloatArray, NDArray[np.bool_],
+                                             FloatArray, FloatArray]:
+    """Validated ``(measured, catalog, keep, R_t, C_t)`` of one tracker; ``ValueError`` else."""
+    where = f"tracker {t.name!r}"
+    b = np.asarray(t.measured_unit, dtype=np.float64)
+    r = np.asarray(t.catalog_unit, dtype=np.float64)
+    if b.ndim != 2 or b.shape[1] != 3 or r.shape != b.shape:
+        raise ValueError(f"{where}: expected measured_unit and catalog_unit of one shape (m, 3), "
+                         f"got {b.shape} and {r.shape}")
+    v = np.concatenate([b, r])
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}: a star vector has a non-finite component")
+    if v.size and float(np.max(np.abs(np.einsum("ij,ij->i", v, v) - 1.0))) > 2 * UNIT_TOLERANCE:
+        raise ValueError(f"{where}: star vectors must be unit to within {UNIT_TOLERANCE:g}")
+    m = b.shape[0]
+    if t.keep is None:
+        keep = np.ones(m, dtype=bool)
+    else:
+        keep = np.asarray(t.keep)
+        if keep.dtype != np.bool_ or keep.shape != (m,):
+            raise ValueError(f"{where}: expected keep to be a bool array of shape ({m},), got "
+                             f"{keep.dtype} {keep.shape}")
+    sigma = float(t.sigma_rad)
+    if not (np.isfinite(sigma) and sigma > 0.0):
+        raise ValueError(f"{where}: expected sigma_rad > 0, got {t.sigma_rad!r}")
+    if t.noise_model not in NOISE_MODELS:
+        raise ValueError(f"{where}: expected noise_model in {NOISE_MODELS}, got "
+                         f"{t.noise_model!r}")
+    q = np.asarray(t.q_rel_xyzw, dtype=np.float64)
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or \
+            abs(float(np.linalg.norm(q)) - 1.0) > UNIT_QUAT_TOLERANCE:
+        raise ValueError(f"{where}: q_rel_xyzw must be a finite unit quaternion (4,), got "
+                         f"{q.tolist()}")
+    c = np.asarray(t.alignment_covariance_rad2, dtype=np.float64)
+    if c.shape != (3, 3) or not np.all(np.isfinite(c)):
+        raise ValueError(f"{where}: alignment_covariance_rad2 must be a finite (3, 3) matrix, "
+                         f"got shape {c.shape}")
+    if not np.allclose(c, c.T, rtol=1e-9, atol=1e-30):
+        raise ValueError(f"{where}: alignment_covariance_rad2 is not symmetric")
+    if float(np.linalg.eigvalsh(c)[0]) < -1e-9 * max(float(np.trace(c)), 1e-300):
+        raise ValueError(f"{where}: alignment_covariance_rad2 is not positive semi-definite")
+    return b, r, keep, quat_to_matrix(q), 0.5 * (c + c.T)
+
+
+# ----------------------------------------------------------------------------------------------
+# the solution
+
+
+def wahba_svd(body_unit: FloatArray, icrf_unit: FloatArray, weights: FloatArray) -> FloatArray:
+    """``A = argmin Σ w_i |r_i − A b_i|²`` over rotations (SVD; Markley 1988), ``(3, 3)``.
+
+    Args:
+        body_unit: ``(n, 3)`` ``b_i`` (the frame whose orientation is sought).
+        icrf_unit: ``(n, 3)`` ``r_i``.
+        weights: ``(n,)`` ``w_i >= 0``.
+    """
+    b_mat = (icrf_unit * weights[:, None]).T @ body_unit   # attitude profile B = Σ w r bᵀ
+    u, _, vt = np.linalg.svd(b_mat)
+    d = float(np.sign(np.linalg.det(u) * np.linalg.det(vt)))  # proper rotation: det A = +1
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def fuse_attitude(trackers: Sequence[TrackerStars],
+                  weight_alignment: bool = True) -> AttitudeSolution:
+    """The attitude of ``<ref>`` in ``icrf`` from the stars of all trackers (module doc).
+
+    Args:
+        trackers: one entry per tracker (the reference with ``q_rel`` identity and zero
+            alignment covariance); a tracker with no (kept) star is allowed.
+        weight_alignment: refine the Wahba point with the alignment covariances as Gaussian
+            nuisances (default); ``False`` keeps the Wahba point.
+    Returns:
+        The solution; ``stars_used`` keyed by tracker name.
+    Raises:
+        ValueError: no tracker, duplicate names, bad shapes, non-finite or non-unit vectors,
+            a bad ``q_rel`` / covariance / σ / model / mask, or fewer than two non-parallel
+            stars in total.
+    """
+    if len(trackers) == 0:
+        raise ValueError("expected at least one tracker")
+    names = [t.name for t in trackers]
+    if len(set(names)) != len(names):
+        raise ValueError(f"tracker names must be unique, got {names}")
+    body: list[FloatArray] = []      # b_i = R_t b̃_i, <ref> frame, per tracker
+    icrf: list[FloatArray] = []
+    wts: list[FloatArray] = []
+    cov_ref: list[FloatArray] = []   # R_t Σ_i R_tᵀ, (m_t, 3, 3)
+    c_align: list[FloatArray] = []
+    used: dict[str, int] = {}
+    for t in trackers:
+        b, r, keep, rot, c = _check_tracker(t)
+        b, r = b[keep], r[keep]
+        sig = tangent_covariances(b, t.sigma_rad, t.noise_model)     # tracker frame, (m, 3, 3)
+        wts.append(2.0 / np.trace(sig, axis1=1, axis2=2))             # w_i = 2 / tr Σ_i
+        body.append(b @ rot.T)
+        icrf.append(r)
+        cov_ref.append(rot @ sig @ rot.T)
+        c_align.append(c)
+        used[t.name] = int(b.shape[0])
+    b_all = np.concatenate(body)
+    if b_all.shape[0] < 2 or float(np.linalg.eigvalsh(
+            b_all.shape[0] * np.eye(3) - b_all.T @ b_all)[0]) < MIN_SPREAD:
+        raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, got "
+                         f"{b_all.shape[0]} ({used})")
+    aligned = weight_alignment and any(bool(np.any(c != 0.0)) for c in c_align)
+    if aligned:
+        # start: star variances inflated by the alignment variance (only a starting point)
+        w0 = np.concatenate([w / (1.0 + w * float(np.trace(c))) for w, c in zip(wts, c_align)])
+    else:
+        w0 = np.concatenate(wts)
+    a = wahba_svd(b_all, np.concatenate(icrf), w0)
+    eye = np.eye(3)
+    iterations = 0
+    while True:
+        m_t, k_t, g_t = [], [], []
+        for b, r, w, c in zip(body, icrf, wts, c_align):
+            m = np.einsum("i,ij,ik->jk", w, b, b)
+            m = float(np.sum(w)) * eye - m                             # M_t = Σ w (I − b bᵀ)
+            k = np.linalg.inv(eye + m @ c) if aligned else eye         # K_t = (I + M_t C_t)⁻¹
+            d = b - r @ a                                              # d_i = b_i − Aᵀ r_i
+            g = -np.einsum("i,ij->j", w, np.cross(b, d))               # g_t = Σ w [b]×ᵀ d
+            m_t.append(m)
+            k_t.append(k)
+            g_t.append(g)
+        lam = sum((k @ m for k, m in zip(k_t, m_t)), np.zeros((3, 3)))  # Λ = Σ K_t M_t
+        lam = 0.5 * (lam + lam.T)
+        if not aligned:
+            break
+        phi = np.linalg.solve(lam, sum((k @ g for k, g in zip(k_t, g_t)), np.zeros(3)))
+        a = a @ rotvec_to_matrix(phi)                                  # A ← A Exp(φ̂)
+        iterations += 1
+        if float(np.linalg.norm(phi)) < CONVERGED_RAD or iterations >= MAX_ITERATIONS:
+            break
+    lam_inv = np.linalg.inv(lam)
+    s_sum = np.zeros((3, 3))
+    a_sum = np.zeros((3, 3))
+    for b, w, sg, m, k, c in zip(body, wts, cov_ref, m_t, k_t, c_align):
+        bx = skew(b)                                                   # (m, 3, 3)
+        s = np.einsum("i,ikj,ikl,ilm->jm", w**2, bx, sg, bx) if len(b) else np.zeros((3, 3))
+        s_sum += k @ s @ k.T                                           # K_t S_t K_tᵀ
+        a_sum += k @ m @ c @ m @ k.T                                   # K_t M_t C_t M_t K_tᵀ
+    c_stars = _sym(lam_inv @ s_sum @ lam_inv)
+    c_align_part = _sym(lam_inv @ a_sum @ lam_inv)
+    return AttitudeSolution(matrix_to_quat(a), _sym(c_stars + c_align_part), c_stars,
+                            c_align_part, used, iterations)
+
+
+def _sym(x: FloatArray) -> FloatArray:
+    return 0.5 * (x + x.T)
+
+
+# ----------------------------------------------------------------------------------------------
+# the engine's entry point
+
+
+def estimate_covariance_rad2(estimator: Any) -> FloatArray:
+    """``(3, 3)`` covariance of an estimator's θ̂ (rad²), by the rule of the module doc.
+
+    ``estimator`` is one of ``core.estimators``: read through public attributes only —
+    ``point_estimator.covariance_rad2`` (hybrid: its published centre is the GLS one), else
+    ``shape_rad2 / COVARIANCE_ELLIPSOID_SCALE``.
+    """
+    point = getattr(estimator, "point_estimator", None)
+    cov = getattr(point, "covariance_rad2", None) if point is not None else None
+    if cov is None:
+        cov = np.asarray(estimator.shape_rad2, dtype=np.float64) / COVARIANCE_ELLIPSOID_SCALE
+    return _sym(np.asarray(cov, dtype=np.float64))
+
+
+def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
+                  noise: Mapping[str, NoiseLike], estimates: Mapping[str, AlignmentEstimate],
+                  stamp_ns: int | None = None, weight_alignment: bool = True,
+                  reject_outliers: bool = True) -> FusedAttitude:
+    """Fused attitude of one matched exposure (what ``AlignmentEngine`` publishes).
+
+    Args:
+        reference: ``<ref>``; must be a key of ``exposures``.
+        exposures: the matched exposure of each tracker (reference included), by name.
+        noise: each tracker's noise model (``bound_rad``, ``sigma_rad``, ``model``), by name.
+        estimates: the current estimate of each aligned tracker in ``exposures``, by name.
+        stamp_ns: stamp of the record (default: the reference exposure's).
+        weight_alignment: see :func:`fuse_attitude`.
+        reject_outliers: screen stars by residual (module doc, "Outliers").
+    Raises:
+        ValueError: as :func:`fuse_attitude`; a tracker without noise model or estimate.
+    """
+    if reference not in exposures:
+        raise ValueError(f"no exposure of the reference tracker {reference!r}")
+    inputs: list[TrackerStars] = []
+    bounds: list[float] = []
+    for name, exp in exposures.items():
+        if name not in noise:
+            raise ValueError(f"no noise model for tracker {name!r}")
+        if name == reference:
+            q_rel, c = np.array([0.0, 0.0, 0.0, 1.0]), np.zeros((3, 3))
+        else:
+            if name not in estimates:
+                raise ValueError(f"no alignment estimate for tracker {name!r}")
+            est = estimates[name]
+            jl = left_jacobian(np.asarray(est.misalignment_rotvec_rad, dtype=np.float64))
+            q_rel = np.asarray(est.relative_attitude_xyzw, dtype=np.float64)
+            c = jl @ np.asarray(est.covariance_rad2, dtype=np.float64) @ jl.T
+        nm = noise[name]
+        inputs.append(TrackerStars(name, exp.stars.measured_unit, exp.stars.catalog_unit,
+                                   nm.sigma_rad, nm.model, q_rel, _sym(c)))
+        bounds.append(float(nm.bound_rad))
+    initial = [t.count for t in (e.stars for e in exposures.values())]
+    sol = fuse_attitude(inputs, weight_alignment)
+    while reject_outliers:
+        worst, worst_star, worst_excess = -1, -1, 0.0
+        a = quat_to_matrix(sol.q_ref_in_icrf_xyzw)
+        lam_fused = float(np.linalg.eigvalsh(sol.covariance_rad2)[-1])
+        for j, (t, bound) in enumerate(zip(inputs, bounds)):
+            keep = np.ones(len(t.measured_unit), bool) if t.keep is None else t.keep
+            if np.count_nonzero(keep) == 0:
+                continue
+            b = t.measured_unit @ quat_to_matrix(t.q_rel_xyzw).T
+            cosang = np.clip(np.einsum("ij,ij->i", b, t.catalog_unit @ a), -1.0, 1.0)
+            resid = np.arccos(cosang)
+            gate = bound + OUTLIER_GATE_SIGMA * np.sqrt(
+                float(np.linalg.eigvalsh(t.alignment_covariance_rad2)[-1]) + lam_fused)
+            excess = np.where(keep, resid - gate, -np.inf)
+            i = int(np.argmax(excess))
+            if excess[i] > worst_excess:
+                worst, worst_excess, worst_star = j, float(excess[i]), i
+        if worst < 0:
+            break
+        t = inputs[worst]
+        keep = np.ones(len(t.measured_unit), bool) if t.keep is None else t.keep.copy()
+        keep[worst_star] = False
+        inputs[worst] = TrackerStars(t.name, t.measured_unit, t.catalog_unit, t.sigma_rad,
+                                     t.noise_model, t.q_rel_xyzw, t.alignment_covariance_rad2,
+                                     keep)
+        sol = fuse_attitude(inputs, weight_alignment)
+    rejected = {t.name: n - sol.stars_used[t.name] for t, n in zip(inputs, initial)}
+    stamp = exposures[reference].stamp_ns if stamp_ns is None else int(stamp_ns)
+    return FusedAttitude(int(stamp), reference, sol.q_ref_in_icrf_xyzw, sol.covariance_rad2,
+                         sol.stars_used, rejected)
+
+
+def rotvec_error_rad(q_est_xyzw: FloatArray, q_true_xyzw: FloatArray) -> FloatArray:
+    """``e`` with ``R(q_est) = R(q_true) Exp(e)`` (rad, frame of the attitude), ``(..., 3)``:
+    the error whose covariance :class:`AttitudeSolution` states."""
+    return quat_to_rotvec(quat_multiply(quat_conjugate(q_true_xyzw), q_est_xyzw))
+
+
+__all__ = ["AlignmentEstimate", "AttitudeSolution", "FusedAttitude", "TrackerStars",
+           "estimate_covariance_rad2", "fuse_attitude", "fuse_exposure", "rotvec_error_rad",
+           "wahba_svd"]

@@ -8,6 +8,7 @@ floor.
     --exposures N      exposures per run (default 150)
     --json FILE        the per-run rows (default bench_out/bench.json)
     --out DIR          figures and JSON (default bench_out)
+    --attitude         also the fused-attitude table (``bench_attitude``; ``--quick`` applies)
 
 Per (scenario, seed) the exposures are simulated once (``core.simulator``) and fed to every
 estimator (``core.estimators``) through the same :class:`ExposureContext` the engine builds.
@@ -354,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", nargs="+", default=None, choices=SCENARIOS)
     ap.add_argument("--estimators", nargs="+", default=None, choices=ESTIMATORS)
     ap.add_argument("--bags", action="store_true", help="also the bag throughput benchmark")
+    ap.add_argument("--attitude", action="store_true",
+                    help="also the fused-attitude table (bench_attitude)")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.exposures < 2:
         ap.error("--seeds >= 1 and --exposures >= 2")
@@ -383,6 +386,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.bags:
         from . import bench_bags  # noqa: PLC0415  (optional part, needs rclpy)
         bench_bags.main([])
+    if args.attitude:
+        from startracker_align import bench_attitude  # noqa: PLC0415
+        print()
+        bench_attitude.main((["--quick"] if args.quick else
+                             ["--seeds", str(args.seeds), "--exposures", str(args.exposures)])
+                            + ["--out", str(args.out)])
     print(f"\n{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {json_path}, "
           f"{args.out / 'convergence.png'}", file=sys.stderr)
     return 0

@@ -1,5 +1,6 @@
 """Fused attitude (core/attitude.py): reference values, invariants, consistency, bad input."""
 
+import json
 import math
 
 import numpy as np
@@ -387,3 +388,26 @@ def test_fuse_exposure_refuses_a_tracker_without_estimate_or_noise():
         fuse_exposure("st1", ex, {"st1": noise}, {})
     with pytest.raises(ValueError, match="no exposure of the reference tracker 'st0'"):
         fuse_exposure("st0", ex, {"st1": noise, "st2": noise}, {})
+
+
+# -- the benchmark ------------------------------------------------------------------------------
+
+def test_bench_attitude_writes_its_table_and_figure_and_the_fusion_pays(tmp_path):
+    from startracker_align import bench_attitude
+
+    rc = bench_attitude.main(["--scenarios", "paper_nobias", "--seeds", "1", "--exposures", "40",
+                              "--after", "10", "--out", str(tmp_path)])
+    assert rc == 0
+    doc = json.loads((tmp_path / "attitude.json").read_text())
+    rows = {r["row"]: r for r in doc["rows"]}
+    assert set(rows) == {"own st1", "own st2", *bench_attitude.FUSED_ROWS}
+    assert rows["fused, live"]["rms_about"] < 0.5 * rows["ref stars"]["rms_about"]
+    assert rows["fused, q_nom"]["rms_total"] > 10.0 * rows["fused, live"]["rms_total"]
+    assert (tmp_path / "attitude.png").stat().st_size > 10_000
+
+
+def test_plot_attitude_errors_refuses_an_unknown_component():
+    from startracker_align.bench_attitude import plot_attitude_errors
+
+    with pytest.raises(ValueError, match="Expected component in"):
+        plot_attitude_errors(None, np.zeros(2), {"x": np.zeros((2, 3))}, component="roll")

@@ -321,7 +321,9 @@ def fuse_attitude(trackers: Sequence[TrackerStars],
     eye = np.eye(3)
     iterations = 0
     while True:
-        m_t, k_t, g_t = [], [], []
+        m_t: list[FloatArray] = []
+        k_t: list[FloatArray] = []
+        g_t: list[FloatArray] = []
         for b, r, w, c in zip(body, icrf, wts, c_align):
             m = np.einsum("i,ij,ik->jk", w, b, b)
             m = float(np.sum(w)) * eye - m                             # M_t = Σ w (I − b bᵀ)

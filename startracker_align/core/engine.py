@@ -333,7 +333,7 @@ class AlignmentEngine:
         ref = self.cfg.reference_tracker
         names = [n for n in self.cfg.trackers if n in matched and self.pairs[n].q_nom is not None]
         noise = {ref: self.pairs[self.cfg.trackers[0]].noise_ref}
-        estimates = {}
+        estimates: dict[str, AlignmentEstimate] = {}
         for n in names:
             p = self.pairs[n]
             o = p.output(ref_stamp)

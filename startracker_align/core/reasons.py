@@ -66,6 +66,9 @@ class DropReason(StrEnum):
     STARS_REJECTED = "stars_rejected"
     """Stars screened out as a whole (misidentified) in an exposure that was used; counted per
     star."""
+    ATTITUDE_NOT_FUSED = "attitude_not_fused"
+    """A reference exposure whose fused attitude could not be computed (counted on the
+    reference; the alignment updates are unaffected)."""
     # -- the shell --
     INTERNAL_ERROR = "internal_error"
     """An unexpected exception while handling one message (a bug; the node goes on)."""

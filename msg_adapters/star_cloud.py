@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import array
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,7 +48,8 @@ from msg_adapters.errors import AdapterError, AdapterReason
 STAR_UNIT_TOLERANCE: float = CONTRACT_UNIT_TOLERANCE
 
 
-class StarArrays(NamedTuple):
+@dataclass(frozen=True)
+class StarArrays:
     """The stars of one cloud as plain arrays (this package's own record; the shell turns it
     into its core type).
 
@@ -115,6 +116,8 @@ CONTRACT_DTYPE = np.dtype({
     'itemsize': 56,
 })
 CONTRACT_POINT_STEP = 56
+_CONTRACT_OFFSETS: dict[str, int] = dict(zip(VECTOR_FIELDS + OPTIONAL_FIELDS,
+                                             (0, 8, 16, 24, 32, 40, 48, 52)))
 
 
 def _datatype_name(code: int) -> str:
@@ -243,8 +246,8 @@ def _build_layout(fields: dict[str, tuple[int, int]], point_step: int) -> _Layou
         names = list(fields)
         formats = [_DATATYPES[datatype][1] for _, datatype in fields.values()]
         offsets = [offset for offset, _ in fields.values()]
-    dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
-                      'itemsize': point_step})
+    spec: Any = {'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': point_step}
+    dtype = np.dtype(spec)
     return _Layout(dtype=dtype, vectors_as_subarrays=subarrays,
                    has_star_id='star_id' in fields, has_magnitude='magnitude' in fields)
 
@@ -477,7 +480,8 @@ def stars_to_pointcloud2(
     """
     header = make_header(stamp_ns, frame_id)
     arrays = _star_arrays(stars)
-    _check_stars(*arrays, unit_tolerance, prefix='stars.')
+    _check_stars(arrays.measured_unit, arrays.catalog_unit, arrays.star_id, arrays.magnitude,
+                 unit_tolerance, prefix='stars.')
     m = arrays.count
     points = np.zeros(m, dtype=CONTRACT_DTYPE)
     for i, name in enumerate(('x', 'y', 'z')):
@@ -486,9 +490,8 @@ def stars_to_pointcloud2(
     points['star_id'] = arrays.star_id
     points['magnitude'] = arrays.magnitude
     fields = [
-        PointField(name=name, offset=CONTRACT_DTYPE.fields[name][1],
-                   datatype=_EXPECTED_DATATYPE[name], count=1)
-        for name in CONTRACT_DTYPE.names
+        PointField(name=name, offset=offset, datatype=_EXPECTED_DATATYPE[name], count=1)
+        for name, offset in _CONTRACT_OFFSETS.items()
     ]
     return PointCloud2(
         header=header,

@@ -23,6 +23,7 @@ from typing import Any
 from msg_adapters import (
     AdapterError,
     AdapterReason,
+    StarArrays,
     pointcloud2_to_stars,
     quaternion_stamped_to_numpy,
     star_cloud_stamp_ns,
@@ -58,6 +59,11 @@ def rejection_reason(error: AdapterError, kind: str) -> DropReason:
     return _DROP_REASONS.get((error.reason, kind),
                              DropReason.BAD_ATTITUDE if kind == 'attitude'
                              else DropReason.BAD_CLOUD_LAYOUT)
+
+
+def star_frame(arrays: StarArrays) -> StarFrame:
+    """The core's :class:`StarFrame` of the adapter's :class:`~msg_adapters.StarArrays`."""
+    return StarFrame(arrays.measured_unit, arrays.catalog_unit, arrays.star_id, arrays.magnitude)
 
 
 #: ``on_refused(tracker, kind, reason, error)``; kind is ``'attitude'`` or ``'stars'``.
@@ -111,7 +117,7 @@ class EngineFeed:
         except AdapterError as exc:
             self._refuse(tracker, 'stars', exc)
             return []
-        return self.engine.add_stars(tracker, stamp_ns, StarFrame(*arrays), receive_ns)
+        return self.engine.add_stars(tracker, stamp_ns, star_frame(arrays), receive_ns)
 
     def _refuse(self, tracker: str, kind: str, error: AdapterError) -> None:
         reason = rejection_reason(error, kind)

@@ -63,7 +63,7 @@ from msg_adapters import (
     star_cloud_stamp_ns,
 )
 from startracker_align.benchmarks.update_cost import scalar_update_cost_us
-from startracker_align.feed import ATTITUDE_FRAME_ID
+from startracker_align.feed import ATTITUDE_FRAME_ID, star_frame
 from startracker_align.offline.process import OfflineResult, process_bag
 from startracker_align.offline.simulate import write_scenario_bag
 
@@ -249,7 +249,8 @@ def time_adapters(msgs: list[BagMessage], decoded: list[Any], cfg: AlignmentConf
                 stamp_ns, q = quaternion_stamped_to_numpy(msg, expected_frame_id=ATTITUDE_FRAME_ID)
                 out.append(('attitude', tracker, stamp_ns, q, m.log_time_ns))
             else:
-                stars = pointcloud2_to_stars(msg, expected_frame_id=tracker, max_points=max_points)
+                stars = star_frame(pointcloud2_to_stars(msg, expected_frame_id=tracker,
+                                                        max_points=max_points))
                 out.append(('stars', tracker, star_cloud_stamp_ns(msg), stars, m.log_time_ns))
         return out
 

@@ -22,7 +22,7 @@ Every dropped message or exposure is counted in :attr:`AlignmentEngine.counters`
 from __future__ import annotations
 
 import json
-from collections import Counter, defaultdict
+from collections import Counter, defaultdict, deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,10 @@ from .types import UNIT_VECTOR_TOLERANCE, FloatArray, StarFrame, TrackerExposure
 
 STATE_FORMAT = "startracker_align.state"
 STATE_VERSION = 1
+#: Fused attitudes kept until taken (:meth:`AlignmentEngine.take_fused_attitudes`); older ones
+#: are dropped. One exposure completes at most one, so any caller that takes them after each
+#: message loses none.
+FUSED_BUFFER = 64
 
 
 class StateError(ValueError):
@@ -211,7 +215,9 @@ class AlignmentEngine:
         self._tol_ns = int(round(cfg.sync_tolerance_s * 1e9))
         self._timeout_ns = int(round(cfg.sync_timeout_s * 1e9))
         self.last_receive_ns: dict[str, int] = {}
-        self._fused: list[FusedAttitude] = []
+        #: fused attitudes not yet taken, the newest FUSED_BUFFER (a caller that never takes
+        #: them must not grow the engine's memory)
+        self._fused: deque[FusedAttitude] = deque(maxlen=FUSED_BUFFER)
 
     # -- counting ---------------------------------------------------------------------
     def reject(self, tracker: str, reason: DropReason) -> None:
@@ -355,7 +361,8 @@ class AlignmentEngine:
         One per reference exposure that every pair has taken (``fused_attitude`` on); the
         shell publishes them with the pair updates of the same call.
         """
-        out, self._fused = self._fused, []
+        out = list(self._fused)
+        self._fused.clear()
         return out
 
     def _find(self, tracker: str, stamp_ns: int) -> int | None:
@@ -447,7 +454,7 @@ class AlignmentEngine:
         for pend in self._pending.values():
             pend.clear()
         self._newest_ns = None
-        self._fused = []
+        self._fused.clear()
 
     def outputs(self) -> list[PairUpdate]:
         """Current estimate of every pair that has one (e.g. after loading a state)."""

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from startracker_align.benchmarks.accuracy import assumed_noise
+from startracker_align.benchmarks.common import assumed_noise
 from startracker_align.core.ellipsoid import is_spd, mahalanobis
 from startracker_align.core.estimators import (ESTIMATORS, ExposureContext, crlb_information,
                                                make_estimator, wahba_attitude)

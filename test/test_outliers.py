@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from startracker_align.benchmarks.accuracy import assumed_noise
+from startracker_align.benchmarks.common import assumed_noise
 from startracker_align.core.ellipsoid import mahalanobis
 from startracker_align.core.estimators import ExposureContext, make_estimator
 from startracker_align.core.rotations import ARCSEC_PER_RAD

@@ -39,8 +39,9 @@ from startracker_align.core.ellipsoid import mahalanobis, semi_axes_rad
 from startracker_align.core.estimators import (ESTIMATORS, ExposureContext, NoiseModel,
                                                crlb_information, make_estimator)
 from startracker_align.core.measurement import tangent_covariances
-from startracker_align.core.rotations import ARCSEC_PER_RAD, arcsec_to_rad, quat_to_matrix
-from startracker_align.core.simulator import Scenario, TrackerSpec, load_scenario
+from startracker_align.core.rotations import ARCSEC_PER_RAD, quat_to_matrix
+from startracker_align.core.simulator import Scenario, load_scenario
+from startracker_align.benchmarks.common import assumed_noise
 from startracker_align.benchmarks.update_cost import scalar_update_cost_us
 
 SCENARIOS = ("paper", "paper_nobias", "bounded", "catalog")
@@ -49,26 +50,6 @@ POINT_ESTIMATORS = ("gls", "rls", "naive", "wahba")
 PAIRING_FREE = ("naive", "wahba")
 REF, OTHER = "st1", "st2"
 INITIAL_BOUND_ARCMIN = 30.0
-
-
-def assumed_noise(spec: TrackerSpec) -> NoiseModel:
-    """The noise model an estimator is configured with for a simulated tracker.
-
-    * ``polar_angles``: bound = 4σ + max |bias| (the contract's default 3″ for the paper's
-      σ = 0.5″ and 1″ biases); σ and model as simulated.
-    * ``isotropic``: bound = 5σ (the angular error is Rayleigh: P(> 5σ) = e^{−12.5} ≈ 4e-6 per
-      star; 4σ would be exceeded about once per 150 exposures of 20 stars).
-    * ``bounded_uniform``: bound = the simulated bound; σ = bound/2 (per-axis std of a uniform
-      disk), isotropic.
-    """
-    s = spec.noise_sigma_arcsec
-    if spec.noise_model == "polar_angles":
-        bound = 4.0 * s + max(abs(spec.bias_azimuth_arcsec), abs(spec.bias_off_axis_arcsec))
-        return NoiseModel(float(arcsec_to_rad(bound)), float(arcsec_to_rad(s)), "polar_angles")
-    if spec.noise_model == "isotropic":
-        return NoiseModel(float(arcsec_to_rad(5.0 * s)), float(arcsec_to_rad(s)), "isotropic")
-    b = spec.noise_bound_arcsec
-    return NoiseModel(float(arcsec_to_rad(b)), float(arcsec_to_rad(b / 2.0)), "isotropic")
 
 
 @dataclass

@@ -49,7 +49,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from startracker_align.benchmarks.accuracy import assumed_noise
+from startracker_align.benchmarks.common import assumed_noise
 from startracker_align.core.attitude import (AttitudeSolution, FusedAttitude, TrackerStars,
                                              estimate_covariance_rad2, fuse_attitude,
                                              rotvec_error_rad)
@@ -95,7 +95,7 @@ class RunResult:
 
 def engine_config(scn: Scenario, estimator: str = "hybrid") -> AlignmentConfig:
     """The alignment configuration the node would run for ``scn``: reference ``st1``, every other
-    tracker aligned, noise from :func:`startracker_align.benchmarks.accuracy.assumed_noise`,
+    tracker aligned, noise from :func:`startracker_align.benchmarks.common.assumed_noise`,
     q_nom from the design mountings."""
     par: dict[str, Any] = {"reference_tracker": REF,
                            "trackers": [n for n in scn.tracker_names if n != REF],

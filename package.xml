@@ -11,18 +11,29 @@
   <maintainer email="startracker-align@example.org">startracker_align maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- every runtime dependency by its rosdep key -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <!-- rosbags (bag_record, bag_replay, startracker-align simulate/process) has no rosdep key
+       in the Jazzy rosdistro: install it from PyPI, `pip install rosbags` (pinned version in
+       constraints.txt). The estimation core and the two nodes do not need it. -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-mypy</test_depend>
+  <test_depend>python3-flake8</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

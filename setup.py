@@ -24,6 +24,8 @@ setup(
     packages=find_packages(include=[package_name, package_name + '.*',
                                     'msg_adapters', 'msg_adapters.*']),
     package_data={
+        package_name: ['py.typed'],
+        'msg_adapters': ['py.typed'],
         f'{package_name}.core': ['data/*.csv', 'data/*.yaml', 'data/*/*.csv', 'data/*/*.yaml'],
     },
     data_files=[

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 from pathlib import Path
 import py_compile
@@ -69,6 +70,56 @@ def test_demo_finds_its_files_and_commands() -> None:
 
 
 def test_launch_file_compiles(tmp_path: Path) -> None:
-    """The Jazzy launch file cannot run here (no `launch` package); it must at least compile."""
     py_compile.compile(str(REPO / 'launch' / 'demo.launch.py'),
                        cfile=str(tmp_path / 'demo.launch.pyc'), doraise=True)
+
+
+def _launch_nodes_from_source() -> list[dict[str, object]]:
+    """The ``Node(...)`` actions of the launch file, read with ast: package, executable, name
+    (constants, or the f-string's format for the simulators)."""
+    tree = ast.parse((REPO / 'launch' / 'demo.launch.py').read_text(encoding='utf-8'))
+    nodes = []
+    for call in ast.walk(tree):
+        if isinstance(call, ast.Call) and getattr(call.func, 'id', None) == 'Node':
+            kw = {k.arg: k.value for k in call.keywords}
+            nodes.append({key: ast.unparse(kw[key]) for key in ('package', 'executable', 'name')})
+    return nodes
+
+
+def test_launch_file_starts_the_demo_executables_from_the_package() -> None:
+    """Read without `launch` (not installable here): the launch file starts the three demo
+    processes, by executables that setup.py declares, with config files the package ships."""
+    nodes = _launch_nodes_from_source()
+    assert [n['executable'] for n in nodes] == ["'star_tracker_sim'", "'alignment_node'"]
+    assert all(n['package'] == "'startracker_align'" for n in nodes)
+    setup_text = (REPO / 'setup.py').read_text(encoding='utf-8')
+    for exe in ('star_tracker_sim', 'alignment_node'):
+        assert f"'{exe} = startracker_align.nodes.{exe}:main'" in setup_text
+    source = (REPO / 'launch' / 'demo.launch.py').read_text(encoding='utf-8')
+    assert "for t in ('st1', 'st2')" in source
+    for name in ('st1.yaml', 'st2.yaml', 'alignment.yaml'):
+        assert (REPO / 'config' / name).is_file()
+
+
+def test_launch_description_loads_where_launch_is_installed() -> None:
+    """On a ROS 2 Jazzy system (``launch`` and ``launch_ros`` importable, the package in the
+    ament index): the description has the two arguments and three nodes. Skipped here: the
+    ``launch`` packages are not on PyPI, so this environment cannot import them."""
+    pytest.importorskip('launch', reason='the ROS 2 `launch` package is not installable here '
+                                         '(not on PyPI); checked on a Jazzy system')
+    pytest.importorskip('launch_ros', reason='launch_ros is not installable here (not on PyPI)')
+    import importlib.util
+
+    from launch.actions import DeclareLaunchArgument
+    from launch_ros.actions import Node
+
+    spec = importlib.util.spec_from_file_location('demo_launch',
+                                                  REPO / 'launch' / 'demo.launch.py')
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    description = mod.generate_launch_description()
+    entities = description.entities
+    args = [e for e in entities if isinstance(e, DeclareLaunchArgument)]
+    nodes = [e for e in entities if isinstance(e, Node)]
+    assert sorted(a.name for a in args) == ['params_file', 'state_file']
+    assert len(nodes) == 3

@@ -156,7 +156,8 @@ class Catalog:
         # limit is kept whatever the decimal-to-binary rounding
         keep = (self.unit_icrf[cand] @ b >= np.cos(a)) & (self.vmag[cand] <= lim)
         cand = cand[keep]
-        return cand[np.argsort(self._brightness_rank[cand], kind="stable")]
+        ordered: NDArray[np.int64] = cand[np.argsort(self._brightness_rank[cand], kind="stable")]
+        return ordered
 
 
 def _parse_catalog_csv(text: str) -> Catalog:

@@ -125,9 +125,9 @@ def _pair_indices(m_ref: int, m_other: int,
         i = np.arange(n, dtype=np.intp)
         j = i.copy()
     else:
-        i, j = np.meshgrid(np.arange(m_ref, dtype=np.intp), np.arange(m_other, dtype=np.intp),
-                           indexing="ij")
-        i, j = i.reshape(-1), j.reshape(-1)
+        grid_i, grid_j = np.meshgrid(np.arange(m_ref, dtype=np.intp),
+                                     np.arange(m_other, dtype=np.intp), indexing="ij")
+        i, j = grid_i.reshape(-1), grid_j.reshape(-1)
     i.flags.writeable = False
     j.flags.writeable = False
     return i, j
@@ -146,7 +146,8 @@ def angular_distance_bound(cos_psi: FloatArray, d_rad: FloatArray | float) -> Fl
     c = np.cos(psi)
     lower = np.cos(np.maximum(psi - d_rad, 0.0)) - c
     upper = c - np.cos(np.minimum(psi + d_rad, np.pi))
-    return np.maximum(lower, upper)
+    bound: FloatArray = np.maximum(lower, upper)
+    return bound
 
 
 def build_pair_measurements(
@@ -199,7 +200,9 @@ def measured_dot(ref: StarFrame, other: StarFrame, q_nom_xyzw: FloatArray,
     """
     i, j = pair_indices(ref.count, other.count, pairing)
     rot = rotvec_to_matrix(np.asarray(theta_rad, dtype=np.float64)) @ quat_to_matrix(q_nom_xyzw)
-    return np.einsum("ij,ij->i", ref.measured_unit[i], (other.measured_unit @ rot.T)[j])
+    dots: FloatArray = np.einsum("ij,ij->i", ref.measured_unit[i],
+                                 (other.measured_unit @ rot.T)[j])
+    return dots
 
 
 def tangent_factors(unit: FloatArray, sigma_rad: float, model: str) -> FloatArray:

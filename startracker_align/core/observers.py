@@ -156,7 +156,8 @@ def _min_volume_lambda(g: float, e2: float, n: int) -> float:
     disc = b * b - 4.0 * a * c
     # c < 0 and a > 0: disc > b², the root is positive; use the cancellation-free form.
     sq = disc ** 0.5
-    return (-2.0 * c) / (b + sq) if b > 0 else (-b + sq) / (2.0 * a)
+    root: float = (-2.0 * c) / (b + sq) if b > 0 else (-b + sq) / (2.0 * a)
+    return root
 
 
 def _min_trace_lambda(p: FloatArray, ph: FloatArray, sigma2: float, e: float, d: float) -> float:

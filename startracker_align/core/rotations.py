@@ -77,7 +77,8 @@ def quat_identity() -> FloatArray:
 
 def quat_norm(q: ArrayLike) -> FloatArray:
     """Euclidean norm of ``q``, shape ``(..., 4)`` -> ``(...)``."""
-    return np.linalg.norm(_as_array(q, 4, "q"), axis=-1)
+    norm: FloatArray = np.linalg.norm(_as_array(q, 4, "q"), axis=-1)
+    return norm
 
 
 def quat_normalize(q: ArrayLike) -> FloatArray:
@@ -86,7 +87,8 @@ def quat_normalize(q: ArrayLike) -> FloatArray:
     n = np.linalg.norm(a, axis=-1, keepdims=True)
     if not np.all(np.isfinite(a)) or np.any(n < 1e-12):
         raise ValueError("Expected a finite quaternion of non-zero norm.")
-    return a / n
+    unit: FloatArray = a / n
+    return unit
 
 
 def quat_canonical(q: ArrayLike) -> FloatArray:
@@ -194,8 +196,8 @@ def rotvec_to_quat(theta_rad: ArrayLike) -> FloatArray:
     angle = np.linalg.norm(t, axis=-1, keepdims=True)
     small = angle < 1e-6
     safe = np.where(small, 1.0, angle)
-    k = np.where(small, 0.5 - angle**2 / 48.0, np.sin(0.5 * safe) / safe)
-    return np.concatenate([k * t, np.cos(0.5 * angle)], axis=-1)
+    factor = np.where(small, 0.5 - angle**2 / 48.0, np.sin(0.5 * safe) / safe)
+    return np.concatenate([factor * t, np.cos(0.5 * angle)], axis=-1)
 
 
 def quat_to_rotvec(q: ArrayLike) -> FloatArray:
@@ -239,7 +241,8 @@ def left_jacobian(theta_rad: ArrayLike) -> FloatArray:
 def angle_between_quats_rad(p: ArrayLike, q: ArrayLike) -> FloatArray:
     """Angle (rad) of the rotation ``p̄ ∘ q``, in ``[0, π]``."""
     d = quat_multiply(quat_conjugate(p), q)
-    return np.linalg.norm(quat_to_rotvec(d), axis=-1)
+    angle: FloatArray = np.linalg.norm(quat_to_rotvec(d), axis=-1)
+    return angle
 
 
 def unit_vectors_from_polar(azimuth_rad: ArrayLike, off_axis_rad: ArrayLike) -> FloatArray:

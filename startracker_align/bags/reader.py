@@ -43,58 +43,14 @@ class BagReader:
     """
 
     def __init__(self, path: Path, allow_empty: bool) -> None:
-        from rosbags.rosbag2 import Reader
-
         self.path = path
         self._readers: list[Any] = []
         self.metadata_version: int | None = None
         self.files: list[str] = []
+        self.topics: dict[str, str] = {}
+        self.message_counts: dict[str, int] = {}
         try:
-            self._meta = self._read_metadata_file(path) if path.is_dir() else None
-            if self._meta is not None:
-                self.metadata_version = int(self._meta.get('version', 0)) or None
-                storage = self._meta.get('storage_identifier')
-                if storage not in STORAGES:
-                    raise BagError(
-                        f'unknown storage {storage!r} in {str(path)!r}: expected one of '
-                        f"{', '.join(STORAGES)}"
-                    )
-                self.storage = Storage(storage)
-            else:
-                by_suffix = {s.suffix: s for s in Storage}
-                if path.suffix not in by_suffix:
-                    raise BagError(
-                        f'not a rosbag2 bag: {str(path)!r} is neither a bag directory nor a '
-                        '.mcap/.db3 file'
-                    )
-                self.storage = by_suffix[path.suffix]
-            main = Reader(path)
-            main.open()
-            self._readers.append(main)
-            self._main = main
-            self.topics: dict[str, str] = {}
-            self.message_counts: dict[str, int] = {}
-            for conn in main.connections:
-                if conn.topic in self.topics and self.topics[conn.topic] != conn.msgtype:
-                    raise BagError(
-                        f'topic {conn.topic} has two types in the bag: '
-                        f'{self.topics[conn.topic]} and {conn.msgtype}'
-                    )
-                self.topics[conn.topic] = conn.msgtype
-                self.message_counts[conn.topic] = (
-                    self.message_counts.get(conn.topic, 0) + conn.msgcount
-                )
-            self.message_count: int = int(main.message_count)
-            self.start_time_ns: int = int(main.start_time) if self.message_count else 0
-            self.duration_ns: int = max(0, int(main.duration) - 1) if self.message_count else 0
-            self.ros_distro: str | None = main.ros_distro
-            if self._meta is not None:
-                self.files = [Path(p).name for p in self._meta.get('relative_file_paths', [])]
-            else:
-                self.files = [path.name]
-            if not allow_empty and self.message_count == 0:
-                raise BagError(f'bag {str(path)!r} is empty (no messages)')
-            self._file_readers = self._open_file_readers()
+            self._open(allow_empty)
         except BagError:
             self.close()
             raise
@@ -109,6 +65,64 @@ class BagReader:
             raise BagError(
                 f'cannot read bag {str(path)!r}, truncated or corrupt: {one_line(exc)}'
             ) from None
+
+    def _open(self, allow_empty: bool) -> None:
+        """Read the metadata, open the storage, collect topics and counts (raises anything;
+        :meth:`__init__` turns it into one :class:`BagError`)."""
+        from rosbags.rosbag2 import Reader
+
+        path = self.path
+        self._meta = self._read_metadata_file(path) if path.is_dir() else None
+        self.storage = self._storage_of(path, self._meta)
+        if self._meta is not None:
+            self.metadata_version = int(self._meta.get('version', 0)) or None
+        main = Reader(path)
+        main.open()
+        self._readers.append(main)
+        self._main = main
+        self._collect_topics(main.connections)
+        self.message_count: int = int(main.message_count)
+        self.start_time_ns: int = int(main.start_time) if self.message_count else 0
+        self.duration_ns: int = max(0, int(main.duration) - 1) if self.message_count else 0
+        self.ros_distro: str | None = main.ros_distro
+        if self._meta is not None:
+            self.files = [Path(p).name for p in self._meta.get('relative_file_paths', [])]
+        else:
+            self.files = [path.name]
+        if not allow_empty and self.message_count == 0:
+            raise BagError(f'bag {str(path)!r} is empty (no messages)')
+        self._file_readers = self._open_file_readers()
+
+    @staticmethod
+    def _storage_of(path: Path, meta: dict[str, Any] | None) -> Storage:
+        """The storage plugin: the metadata's ``storage_identifier``, else the file suffix."""
+        if meta is not None:
+            storage = meta.get('storage_identifier')
+            if storage not in STORAGES:
+                raise BagError(
+                    f'unknown storage {storage!r} in {str(path)!r}: expected one of '
+                    f"{', '.join(STORAGES)}"
+                )
+            return Storage(storage)
+        by_suffix = {s.suffix: s for s in Storage}
+        if path.suffix not in by_suffix:
+            raise BagError(
+                f'not a rosbag2 bag: {str(path)!r} is neither a bag directory nor a .mcap/.db3 '
+                'file'
+            )
+        return by_suffix[path.suffix]
+
+    def _collect_topics(self, connections: Iterable[Any]) -> None:
+        """``topics`` and ``message_counts`` from the storage's connections (one type a topic)."""
+        for conn in connections:
+            if conn.topic in self.topics and self.topics[conn.topic] != conn.msgtype:
+                raise BagError(
+                    f'topic {conn.topic} has two types in the bag: '
+                    f'{self.topics[conn.topic]} and {conn.msgtype}'
+                )
+            self.topics[conn.topic] = conn.msgtype
+            counts = self.message_counts
+            counts[conn.topic] = counts.get(conn.topic, 0) + conn.msgcount
 
     @staticmethod
     def _read_metadata_file(path: Path) -> dict[str, Any]:

@@ -59,6 +59,8 @@ from typing import Any, Literal, NamedTuple
 
 import yaml
 
+from startracker_align.core.names import TRACKER_NAME_PATTERN
+
 __all__ = [
     'ATTITUDE_MSGTYPE',
     'BagError',
@@ -1126,7 +1128,8 @@ def open_bag(path: str | os.PathLike[str], *, allow_empty: bool = False) -> BagR
 # Tracker topic discovery (contract: /<name>/attitude, /<name>/stars)
 # --------------------------------------------------------------------------------------------
 
-_TRACKER_TOPIC = re.compile(r'^/(?P<name>[A-Za-z][A-Za-z0-9_]*)/(?P<kind>attitude|stars)$')
+#: ``/<name>/attitude`` or ``/<name>/stars``, ``<name>`` by the one tracker-name rule.
+_TRACKER_TOPIC = re.compile(rf'^/(?P<name>{TRACKER_NAME_PATTERN})/(?P<kind>attitude|stars)$')
 
 
 @dataclass(frozen=True)

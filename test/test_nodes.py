@@ -30,7 +30,8 @@ from std_srvs.srv import Trigger
 
 from startracker_align.core.config import GLOBAL_PARAMETERS, TRACKER_PARAMETERS, AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine, load_state_file
-from startracker_align.core.simulator import (TrackerSimulator, TrackerSpec, load_scenario,
+from startracker_align.core.simulator import (SIMULATOR_NODE_PARAMETERS, TrackerSimulator,
+                                              TrackerSpec, load_scenario,
                                               tracker_params_from_ros_yaml)
 from startracker_align.core.types import StarFrame
 from msg_adapters import (AdapterError, numpy_to_quaternion_stamped,
@@ -38,8 +39,7 @@ from msg_adapters import (AdapterError, numpy_to_quaternion_stamped,
                           star_cloud_stamp_ns, stars_to_pointcloud2)
 from startracker_align.nodes.alignment_node import (NODE_PARAMETERS, AlignmentNode,
                                                     rejection_reason)
-from startracker_align.nodes.star_tracker_sim import (PARAMETER_DESCRIPTIONS, TRACKER_QOS,
-                                                      StarTrackerSim)
+from startracker_align.nodes.star_tracker_sim import TRACKER_QOS, StarTrackerSim
 
 pytestmark = pytest.mark.ros
 
@@ -194,19 +194,35 @@ def test_rejection_reasons_from_real_adapter_errors() -> None:
         'wrong_frame_id'
 
 
-def test_sim_parameter_descriptions_cover_exactly_the_tracker_spec_keys() -> None:
-    assert set(PARAMETER_DESCRIPTIONS) == set(TrackerSpec.param_names())
+def test_sim_parameters_declared_from_the_simulator_table(
+        make_harness: Callable[..., Harness]) -> None:
+    assert [s.name for s in SIMULATOR_NODE_PARAMETERS] == [*TrackerSpec.param_names(),
+                                                           'max_exposures']
     assert TRACKER_QOS.reliability == ReliabilityPolicy.RELIABLE and TRACKER_QOS.depth == 10
+    node = make_harness(StarTrackerSim, _sim_overrides('st1')).node
+    for spec in SIMULATOR_NODE_PARAMETERS:
+        d = node.describe_parameter(spec.name)
+        assert d.description == spec.full_description and d.read_only
+        if spec.kind is float:
+            assert (d.floating_point_range[0].from_value,
+                    d.floating_point_range[0].to_value) == (spec.low, spec.high), spec.name
+        if spec.kind is int:
+            assert (d.integer_range[0].from_value,
+                    d.integer_range[0].to_value) == (spec.low, spec.high), spec.name
+    assert node.describe_parameter('rate_hz').description == 'exposure rate; stamps on the ' \
+        'grid k * round(1e9 / rate_hz) ns [Hz]'
 
 
 # -- alignment_node parameters --------------------------------------------------------------
 
 def test_parameters_declared_from_the_core_tables(make_harness: Callable[..., Harness]) -> None:
     node = make_harness(AlignmentNode, paper_overrides()).node
+    assert {s.name for s in GLOBAL_PARAMETERS if s.read_only} == {
+        'reference_tracker', 'trackers', 'state_file', 'diagnostics_period_s', 'summary_period_s'}
     for spec in GLOBAL_PARAMETERS:
         d = node.describe_parameter(spec.name)
-        assert d.description == spec.description
-        assert d.read_only == (spec.name in ('reference_tracker', 'trackers', 'state_file'))
+        assert d.description == spec.full_description
+        assert d.read_only == spec.read_only
         if spec.kind is float and spec.low is not None:
             assert (d.floating_point_range[0].from_value,
                     d.floating_point_range[0].to_value) == (spec.low, spec.high)
@@ -216,10 +232,10 @@ def test_parameters_declared_from_the_core_tables(make_harness: Callable[..., Ha
             if name == 'st1' and spec.name == 'nominal_relative_attitude':
                 assert not node.has_parameter(key)
                 continue
-            assert node.describe_parameter(key).description == spec.description
+            assert node.describe_parameter(key).description == spec.full_description
     assert node.describe_parameter('st2.nominal_relative_attitude').read_only
     for spec in NODE_PARAMETERS:
-        assert node.describe_parameter(spec.name).description == spec.description
+        assert node.describe_parameter(spec.name).description == spec.full_description
     # the file's values made it into the engine's configuration
     assert node.cfg == AlignmentConfig.from_yaml(CONFIG / 'alignment.yaml')
     # the QoS of the inputs is overridable
@@ -237,7 +253,7 @@ def test_parameters_declared_from_the_core_tables(make_harness: Callable[..., Ha
     ('max_stars_per_frame', 0, 'out of range'),
     ('st2.measurement_bound_arcsec', True, 'expected a number'),
     ('state_save_period_s', -1.0, 'out of range'),
-    ('state_save_period_s', 'often', 'state_save_period_s: expected a finite number'),
+    ('state_save_period_s', 'often', 'state_save_period_s: expected a number'),
     ('trackers', ['st3'], 'read-only'),
     ('reference_tracker', 'st2', 'read-only'),
     ('st2.nominal_relative_attitude', [0.0, 0.0, 0.0, 1.0], 'read-only'),

@@ -170,9 +170,14 @@ def test_simulated_attitudes_realise_the_true_relative_attitude():
 
 
 def test_every_parameter_is_documented():
-    doc = sim_mod.__doc__
-    for key in TrackerSpec.param_names():
-        assert f"``{key}``" in doc, f"{key} missing from the simulator module docstring"
+    # the TrackerSpec fields are the table; docs/parameters.md is generated from it
+    # (test_parameter_docs.py keeps it current)
+    specs = {s.name: s for s in sim_mod.TRACKER_SPEC_PARAMETERS}
+    assert tuple(specs) == TrackerSpec.param_names()
+    for key, spec in specs.items():
+        assert spec.description, f"{key} has no description"
+        if spec.kind is float:
+            assert spec.low is not None and spec.high is not None, key
 
 
 # ---------------------------------------------------------------------------------------------

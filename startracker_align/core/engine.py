@@ -34,13 +34,15 @@ import numpy as np
 from .config import AlignmentConfig
 from .ellipsoid import is_spd, semi_axes_rad
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
-from .rotations import (ARCSEC_PER_RAD, arcsec_to_rad, quat_canonical, quat_conjugate,
-                        quat_multiply, rotvec_to_quat)
+from .rotations import (ARCSEC_PER_RAD, UNIT_QUAT_TOLERANCE, arcsec_to_rad, quat_canonical,
+                        quat_conjugate, quat_multiply, rotvec_to_quat, validate_unit_quat)
 from .types import FloatArray, StarFrame, TrackerExposure
 
 STATE_FORMAT = "startracker_align.state"
 STATE_VERSION = 1
-UNIT_TOLERANCE = 1e-6
+#: Unit-norm tolerance of star direction vectors (their norm squared: twice this); the same
+#: number as the quaternions' (rotations.UNIT_QUAT_TOLERANCE).
+UNIT_TOLERANCE = UNIT_QUAT_TOLERANCE
 
 
 class StateError(ValueError):
@@ -165,10 +167,10 @@ class PairAligner:
         """Restore; raises :class:`StateError` on anything that does not fit."""
         try:
             q = d["q_nom_xyzw"]
-            q_nom = None if q is None else np.asarray(q, dtype=np.float64)
-            if q_nom is not None and (q_nom.shape != (4,) or not np.all(np.isfinite(q_nom))
-                                      or abs(np.linalg.norm(q_nom) - 1.0) > UNIT_TOLERANCE):
-                raise StateError("q_nom_xyzw is not a unit quaternion")
+            try:
+                q_nom = None if q is None else validate_unit_quat(q, "q_nom_xyzw")
+            except ValueError:
+                raise StateError("q_nom_xyzw is not a unit quaternion") from None
             if self.q_nom_param is not None and q_nom is not None and \
                     abs(abs(float(q_nom @ self.q_nom_param)) - 1.0) > 1e-12:
                 raise StateError("state was made with another nominal_relative_attitude")
@@ -225,9 +227,9 @@ class AlignmentEngine:
     def add_attitude(self, tracker: str, stamp_ns: int, q_xyzw: FloatArray,
                      receive_ns: int | None = None) -> list[PairUpdate]:
         """An attitude message (orientation of ``tracker`` in icrf) of exposure ``stamp_ns``."""
-        q = np.asarray(q_xyzw, dtype=np.float64)
-        if q.shape != (4,) or not np.all(np.isfinite(q)) or \
-                abs(float(np.linalg.norm(q)) - 1.0) > UNIT_TOLERANCE:
+        try:
+            q = validate_unit_quat(q_xyzw, "attitude")
+        except ValueError:
             if tracker in self._pending:
                 self.reject(tracker, "bad_attitude")
             else:

@@ -6,71 +6,11 @@ and the entries of the multi-tracker scenario files ``config/scenarios/<name>.ya
 scenario keys, then ``trackers:``, a list of per-tracker dictionaries; a scenario-level key may be
 given per tracker too and the tracker's value wins).
 
-Tracker parameters (every key optional except ``tracker_name``; keys marked "only" are read by
-one mode and ignored otherwise; an out-of-range or mistyped value, an unknown key or a missing
-``tracker_name`` raises ``ValueError`` naming the key):
-
-===================================  ============  ======  ========================================
-key                                  default       unit    meaning, valid range
-===================================  ============  ======  ========================================
-``tracker_name``                     required      --      tracker and frame name,
-                                                           ``[A-Za-z][A-Za-z0-9_]*``
-``rate_hz``                          10.0          Hz      exposure rate, (0, 1000]; stamps lie on
-                                                           the grid ``k * round(1e9 / rate_hz)`` ns
-``start_index``                      0             --      first exposure index ``k`` a node
-                                                           publishes, >= 0
-``seed``                             1             --      random seed, integer in [0, 2**63)
-``source``                           paper         --      ``paper``: the paper's synthetic stars;
-                                                           ``catalog``: real stars of the bundled
-                                                           BSC5
-``mounting_xyzw``                    [0, 0, 0, 1]  --      DESIGN orientation of the tracker in the
-                                                           body frame, unit quaternion x y z w
-                                                           (|norm - 1| <= 1e-6; normalised on load)
-``true_misalignment_rotvec_arcsec``  [0, 0, 0]     arcsec  rotation vector φ in the BODY frame:
-                                                           ``R_actual = Exp(φ) R_design``;
-                                                           |φ| <= 36000 (10°)
-``fov_half_angle_deg``               8.5           deg     half-angle of the circular field,
-                                                           (0, 45]
-``stars_per_frame``                  10            --      paper: exactly this many; catalog: at
-                                                           most this many (brightest first);
-                                                           1 ... 1000
-``magnitude_limit``                  6.0           mag     faintest V kept (inclusive), [-2, 10];
-                                                           catalog source only
-``noise_model``                      polar_angles  --      ``polar_angles`` | ``isotropic`` |
-                                                           ``bounded_uniform`` (see below)
-``noise_sigma_arcsec``               0.5           arcsec  polar_angles: σ of each of the two angle
-                                                           errors; isotropic: σ per tangent axis;
-                                                           [0, 3600]; unused by bounded_uniform
-``bias_azimuth_arcsec``              1.0           arcsec  polar_angles only: constant δα0,
-                                                           |.| <= 3600
-``bias_off_axis_arcsec``             1.0           arcsec  polar_angles only: constant δβ0,
-                                                           |.| <= 3600
-``noise_bound_arcsec``               3.0           arcsec  bounded_uniform only: error uniform in
-                                                           the tangent disk of radius 0.999 x this,
-                                                           [0, 3600]
-``attitude_error_bias_arcsec``       [-5, 5, -5]   arcsec  e0 of the reported attitude error
-                                                           (tracker frame), each |.| <= 3600
-``attitude_error_sigma_arcsec``      [45, 45, 6]   arcsec  ke: σ of the attitude error per tracker
-                                                           axis, each in [0, 3600]
-``misid_rate_per_exposure``          0.0           --      probability that one star of an exposure
-                                                           carries a wrong catalogue vector, [0, 1]
-``profile``                          inertial      --      spacecraft attitude profile:
-                                                           ``inertial`` | ``slew`` | ``orbit``
-``profile_initial_xyzw``             [0, 0, 0, 1]  --      orientation of the body in ``icrf`` at
-                                                           t = 0, unit quaternion (normalised on
-                                                           load)
-``profile_axis_body``                [0, 0, 1]     --      body-fixed rotation axis of slew /
-                                                           orbit, non-zero (normalised on load)
-``profile_rate_deg_s``               0.0           deg/s   slew rate about the axis, |.| <= 30;
-                                                           slew profile only
-``orbit_period_s``                   5400.0        s       orbit profile: rate 360 / orbit_period_s
-                                                           deg/s; [60, 1e7]
-``sun_direction_icrf``               [1, 0, 0]     --      direction of the Sun in ``icrf``,
-                                                           non-zero (normalised on load)
-``sun_exclusion_deg``                0.0           deg     0 = off; a boresight within this angle
-                                                           of the Sun blinds the tracker (0 stars),
-                                                           [0, 180)
-===================================  ============  ======  ========================================
+Tracker parameters: the fields of :class:`TrackerSpec` are the table (default, unit, range,
+meaning of every key; rendered in ``docs/parameters.md``). Every key is optional except
+``tracker_name``; keys marked "only" are read by one mode and ignored otherwise; an
+out-of-range or mistyped value, an unknown key (with the nearest known one suggested) or a
+missing ``tracker_name`` raises ``ValueError`` naming the key.
 
 Scenario-wide keys (one spacecraft, one clock): ``rate_hz``, ``seed``, ``profile``,
 ``profile_initial_xyzw``, ``profile_axis_body``, ``profile_rate_deg_s``, ``orbit_period_s``
@@ -144,6 +84,9 @@ from scipy.spatial import cKDTree
 
 from startracker_align.core import rotations as rot
 from startracker_align.core.catalog import load_catalog
+from startracker_align.core.names import validate_tracker_name
+from startracker_align.core.parameters import (ParameterSpec, VectorRule, check_known,
+                                               is_ros_parameter, parameter, specs_of)
 from startracker_align.core.types import StarFrame, TrackerExposure
 
 FloatArray = NDArray[np.float64]
@@ -170,252 +113,137 @@ SCENARIO_META_KEYS: tuple[str, ...] = ("name", "description", "trackers")
 #: Fraction of ``noise_bound_arcsec`` used as the radius of the bounded_uniform disk.
 BOUNDED_MARGIN: float = 0.999
 
-_NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _SCENARIO_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]*$")
 
 
 # ----------------------------------------------------------------------------------------------
-# parameter validation
+# tracker specification: its fields are the parameter table (core.parameters)
 
 
 def _where(tracker: str | None) -> str:
     return f" (tracker {tracker})" if tracker else ""
 
 
-def _is_number(value: Any) -> bool:
-    """An int or float (Python or numpy), not a bool."""
-    return (isinstance(value, (int, float, np.integer, np.floating))
-            and not isinstance(value, (bool, np.bool_)))
-
-
-def _real(key: str, value: Any, lo: float, hi: float, *, lo_open: bool = False,
-          hi_open: bool = False, tracker: str | None = None) -> float:
-    """``value`` as a float in the interval, else ``ValueError`` naming ``key``."""
-    rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-    if not _is_number(value):
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected a number in {rng}, "
-            f"got {value!r} ({type(value).__name__})"
-        )
-    x = float(value)
-    ok = math.isfinite(x) and (lo < x if lo_open else lo <= x) and (x < hi if hi_open else x <= hi)
-    if not ok:
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected a number in {rng}, got {x!r}"
-        )
-    return x
-
-
-def _integer(key: str, value: Any, lo: int, hi: int, *, tracker: str | None = None) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected an integer in [{lo}, {hi}], "
-            f"got {value!r} ({type(value).__name__})"
-        )
-    n = int(value)
-    if not lo <= n <= hi:
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected an integer in [{lo}, {hi}], "
-            f"got {n}"
-        )
-    return n
-
-
-def _choice(key: str, value: Any, choices: Sequence[str], *, tracker: str | None = None) -> str:
-    if not isinstance(value, str) or value not in choices:
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected one of {list(choices)}, "
-            f"got {value!r}"
-        )
-    return value
-
-
-def _vector(key: str, value: Any, n: int, *, tracker: str | None = None,
-            max_abs: float | None = None, nonneg: bool = False) -> tuple[float, ...]:
-    what = f"a list of {n} finite numbers"
-    if isinstance(value, (str, bytes, Mapping)) or np.ndim(value) != 1:
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected {what}, got {value!r}"
-        )
-    items = list(value)
-    if len(items) != n or not all(_is_number(v) for v in items):
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected {what}, got {value!r}"
-        )
-    a = np.asarray(items, dtype=np.float64)
-    if not np.all(np.isfinite(a)):
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected {what}, got {a.tolist()}"
-        )
-    if max_abs is not None and np.any(np.abs(a) > max_abs):
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: each component must satisfy "
-            f"|x| <= {max_abs:g}, got {a.tolist()}"
-        )
-    if nonneg and np.any(a < 0.0):
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: each component must be >= 0, "
-            f"got {a.tolist()}"
-        )
-    return tuple(float(v) for v in a)
-
-
-def _unit_quat(key: str, value: Any, *, tracker: str | None = None) -> tuple[float, ...]:
-    q = np.asarray(_vector(key, value, 4, tracker=tracker))
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > rot.UNIT_QUAT_TOLERANCE:
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected a unit quaternion x y z w "
-            f"(|norm - 1| <= {rot.UNIT_QUAT_TOLERANCE:g}), got norm {norm:.9g} for {q.tolist()}"
-        )
-    return tuple(float(v) for v in q / norm)
-
-
-def _direction(key: str, value: Any, *, tracker: str | None = None) -> tuple[float, ...]:
-    v = np.asarray(_vector(key, value, 3, tracker=tracker))
-    norm = float(np.linalg.norm(v))
-    if norm < 1e-9:
-        raise ValueError(
-            f"tracker parameter `{key}`{_where(tracker)}: expected a non-zero direction, "
-            f"got {v.tolist()}"
-        )
-    return tuple(float(x) for x in v / norm)
-
-
-# ----------------------------------------------------------------------------------------------
-# tracker specification
-
-
 @dataclass(frozen=True)
 class TrackerSpec:
-    """Validated parameters of one simulated tracker (keys and units: see the module table).
+    """Validated parameters of one simulated tracker; the fields are the parameter table
+    (:data:`TRACKER_SPEC_PARAMETERS`, ``docs/parameters.md``).
 
     Construction validates every field (``ValueError`` naming the key) and normalises the
     quaternions and directions; vectors are stored as tuples of floats.
     """
 
-    tracker_name: str
-    rate_hz: float = 10.0
-    start_index: int = 0
-    seed: int = 1
-    source: str = "paper"
-    mounting_xyzw: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)
-    true_misalignment_rotvec_arcsec: tuple[float, ...] = (0.0, 0.0, 0.0)
-    fov_half_angle_deg: float = 8.5
-    stars_per_frame: int = 10
-    magnitude_limit: float = 6.0
-    noise_model: str = "polar_angles"
-    noise_sigma_arcsec: float = 0.5
-    bias_azimuth_arcsec: float = 1.0
-    bias_off_axis_arcsec: float = 1.0
-    noise_bound_arcsec: float = 3.0
-    attitude_error_bias_arcsec: tuple[float, ...] = (-5.0, 5.0, -5.0)
-    attitude_error_sigma_arcsec: tuple[float, ...] = (45.0, 45.0, 6.0)
-    misid_rate_per_exposure: float = 0.0
-    profile: str = "inertial"
-    profile_initial_xyzw: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)
-    profile_axis_body: tuple[float, ...] = (0.0, 0.0, 1.0)
-    profile_rate_deg_s: float = 0.0
-    orbit_period_s: float = 5400.0
-    sun_direction_icrf: tuple[float, ...] = (1.0, 0.0, 0.0)
-    sun_exclusion_deg: float = 0.0
+    tracker_name: str = parameter(
+        kind=str, description="tracker and frame name; topics /<name>/attitude and "
+        "/<name>/stars", tracker_name=True, read_only=True)
+    rate_hz: float = parameter(
+        10.0, "exposure rate; stamps on the grid k * round(1e9 / rate_hz) ns", unit="Hz",
+        low=0.0, high=1000.0, low_open=True, read_only=True)
+    start_index: int = parameter(
+        0, "first exposure index k a node publishes", low=0, high=2**62, read_only=True)
+    seed: int = parameter(
+        1, "random seed, equal for all trackers of one scenario", low=0, high=2**63 - 1,
+        read_only=True)
+    source: str = parameter(
+        "paper", "paper: the paper's synthetic stars; catalog: real stars of the bundled BSC5",
+        choices=SOURCES, read_only=True)
+    mounting_xyzw: tuple[float, ...] = parameter(
+        (0.0, 0.0, 0.0, 1.0), "DESIGN orientation of the tracker in the body frame, x y z w "
+        "(normalised on load)", length=4, vector=VectorRule.UNIT_QUATERNION, normalise=True,
+        read_only=True)
+    true_misalignment_rotvec_arcsec: tuple[float, ...] = parameter(
+        (0.0, 0.0, 0.0), "true mounting error phi, rotation vector in the BODY frame: "
+        "R_actual = Exp(phi) R_design", unit="arcsec", length=3, max_norm=36000.0,
+        read_only=True)
+    fov_half_angle_deg: float = parameter(
+        8.5, "half-angle of the circular field of view", unit="deg", low=0.0, high=45.0,
+        low_open=True, read_only=True)
+    stars_per_frame: int = parameter(
+        10, "paper: exactly this many stars per exposure; catalog: at most this many "
+        "(brightest first)", low=1, high=1000, read_only=True)
+    magnitude_limit: float = parameter(
+        6.0, "faintest visual magnitude kept, inclusive (catalog source only)", unit="mag",
+        low=-2.0, high=10.0, read_only=True)
+    noise_model: str = parameter(
+        "polar_angles", "star direction error model (module docstring)", choices=NOISE_MODELS,
+        read_only=True)
+    noise_sigma_arcsec: float = parameter(
+        0.5, "polar_angles: sigma of each of the two angle errors; isotropic: sigma per "
+        "tangent axis; unused by bounded_uniform", unit="arcsec", low=0.0, high=3600.0,
+        read_only=True)
+    bias_azimuth_arcsec: float = parameter(
+        1.0, "polar_angles only: constant azimuth error", unit="arcsec", low=-3600.0,
+        high=3600.0, read_only=True)
+    bias_off_axis_arcsec: float = parameter(
+        1.0, "polar_angles only: constant off-boresight-angle error", unit="arcsec",
+        low=-3600.0, high=3600.0, read_only=True)
+    noise_bound_arcsec: float = parameter(
+        3.0, "bounded_uniform only: error uniform in the tangent disk of radius "
+        f"{BOUNDED_MARGIN:g} x this", unit="arcsec", low=0.0, high=3600.0, read_only=True)
+    attitude_error_bias_arcsec: tuple[float, ...] = parameter(
+        (-5.0, 5.0, -5.0), "e0, constant error of the reported attitude, tracker frame",
+        unit="arcsec", low=-3600.0, high=3600.0, length=3, read_only=True)
+    attitude_error_sigma_arcsec: tuple[float, ...] = parameter(
+        (45.0, 45.0, 6.0), "ke, 1-sigma of the reported attitude error per tracker axis",
+        unit="arcsec", low=0.0, high=3600.0, length=3, read_only=True)
+    misid_rate_per_exposure: float = parameter(
+        0.0, "probability that one star of an exposure carries a wrong catalogue vector",
+        low=0.0, high=1.0, read_only=True)
+    profile: str = parameter(
+        "inertial", "spacecraft attitude profile", choices=PROFILES, read_only=True)
+    profile_initial_xyzw: tuple[float, ...] = parameter(
+        (0.0, 0.0, 0.0, 1.0), "orientation of the body in icrf at t = 0, x y z w (normalised "
+        "on load)", length=4, vector=VectorRule.UNIT_QUATERNION, normalise=True,
+        read_only=True)
+    profile_axis_body: tuple[float, ...] = parameter(
+        (0.0, 0.0, 1.0), "body-fixed rotation axis of the slew / orbit profile (normalised "
+        "on load)", length=3, vector=VectorRule.DIRECTION, normalise=True, read_only=True)
+    profile_rate_deg_s: float = parameter(
+        0.0, "slew rate about the profile axis (slew profile only)", unit="deg/s",
+        low=-30.0, high=30.0, read_only=True)
+    orbit_period_s: float = parameter(
+        5400.0, "orbit profile: rate 360 / orbit_period_s deg/s", unit="s", low=60.0,
+        high=1e7, read_only=True)
+    sun_direction_icrf: tuple[float, ...] = parameter(
+        (1.0, 0.0, 0.0), "direction of the Sun in icrf (normalised on load)", length=3,
+        vector=VectorRule.DIRECTION, normalise=True, read_only=True)
+    sun_exclusion_deg: float = parameter(
+        0.0, "a boresight within this angle of the Sun blinds the tracker (0 stars); 0 = off",
+        unit="deg", low=0.0, high=180.0, high_open=True, read_only=True)
 
     def __post_init__(self) -> None:
         name = self.tracker_name
-        if not isinstance(name, str) or not _NAME_RE.match(name):
-            raise ValueError(
-                "tracker parameter `tracker_name`: expected a name matching "
-                f"[A-Za-z][A-Za-z0-9_]* (it is a ROS namespace and frame id), got {name!r}"
-            )
-        t = name
-        checked: dict[str, Any] = {
-            "rate_hz": _real("rate_hz", self.rate_hz, 0.0, 1000.0, lo_open=True, tracker=t),
-            "start_index": _integer("start_index", self.start_index, 0, 2**62, tracker=t),
-            "seed": _integer("seed", self.seed, 0, 2**63 - 1, tracker=t),
-            "source": _choice("source", self.source, SOURCES, tracker=t),
-            "mounting_xyzw": _unit_quat("mounting_xyzw", self.mounting_xyzw, tracker=t),
-            "true_misalignment_rotvec_arcsec": _vector(
-                "true_misalignment_rotvec_arcsec", self.true_misalignment_rotvec_arcsec, 3,
-                tracker=t),
-            "fov_half_angle_deg": _real("fov_half_angle_deg", self.fov_half_angle_deg, 0.0, 45.0,
-                                        lo_open=True, tracker=t),
-            "stars_per_frame": _integer("stars_per_frame", self.stars_per_frame, 1, 1000,
-                                        tracker=t),
-            "magnitude_limit": _real("magnitude_limit", self.magnitude_limit, -2.0, 10.0,
-                                     tracker=t),
-            "noise_model": _choice("noise_model", self.noise_model, NOISE_MODELS, tracker=t),
-            "noise_sigma_arcsec": _real("noise_sigma_arcsec", self.noise_sigma_arcsec, 0.0,
-                                        3600.0, tracker=t),
-            "bias_azimuth_arcsec": _real("bias_azimuth_arcsec", self.bias_azimuth_arcsec,
-                                         -3600.0, 3600.0, tracker=t),
-            "bias_off_axis_arcsec": _real("bias_off_axis_arcsec", self.bias_off_axis_arcsec,
-                                          -3600.0, 3600.0, tracker=t),
-            "noise_bound_arcsec": _real("noise_bound_arcsec", self.noise_bound_arcsec, 0.0,
-                                        3600.0, tracker=t),
-            "attitude_error_bias_arcsec": _vector(
-                "attitude_error_bias_arcsec", self.attitude_error_bias_arcsec, 3, tracker=t,
-                max_abs=3600.0),
-            "attitude_error_sigma_arcsec": _vector(
-                "attitude_error_sigma_arcsec", self.attitude_error_sigma_arcsec, 3, tracker=t,
-                max_abs=3600.0, nonneg=True),
-            "misid_rate_per_exposure": _real("misid_rate_per_exposure",
-                                             self.misid_rate_per_exposure, 0.0, 1.0, tracker=t),
-            "profile": _choice("profile", self.profile, PROFILES, tracker=t),
-            "profile_initial_xyzw": _unit_quat("profile_initial_xyzw", self.profile_initial_xyzw,
-                                               tracker=t),
-            "profile_axis_body": _direction("profile_axis_body", self.profile_axis_body,
-                                            tracker=t),
-            "profile_rate_deg_s": _real("profile_rate_deg_s", self.profile_rate_deg_s, -30.0,
-                                        30.0, tracker=t),
-            "orbit_period_s": _real("orbit_period_s", self.orbit_period_s, 60.0, 1e7, tracker=t),
-            "sun_direction_icrf": _direction("sun_direction_icrf", self.sun_direction_icrf,
-                                             tracker=t),
-            "sun_exclusion_deg": _real("sun_exclusion_deg", self.sun_exclusion_deg, 0.0, 180.0,
-                                       hi_open=True, tracker=t),
-        }
-        phi_arcsec = float(np.linalg.norm(checked["true_misalignment_rotvec_arcsec"]))
-        if phi_arcsec > 36000.0:
-            raise ValueError(
-                f"tracker parameter `true_misalignment_rotvec_arcsec`{_where(t)}: expected a "
-                f"rotation of at most 36000 arcsec (10 deg), got {phi_arcsec:.6g} arcsec"
-            )
-        for key, value in checked.items():
-            object.__setattr__(self, key, value)
+        validate_tracker_name(name, "tracker parameter `tracker_name`")
+        where = _where(name)
+        for spec in TRACKER_SPEC_PARAMETERS[1:]:
+            value = spec.check(getattr(self, spec.name), f"tracker parameter `{spec.name}`{where}")
+            object.__setattr__(self, spec.name, value)
 
     @classmethod
     def param_names(cls) -> tuple[str, ...]:
         """All parameter keys, in table order."""
-        return tuple(f.name for f in fields(cls))
+        return tuple(s.name for s in specs_of(cls))
 
     @classmethod
     def defaults(cls) -> dict[str, Any]:
         """``{key: default}`` for every key but ``tracker_name`` (vectors as lists)."""
-        out: dict[str, Any] = {}
-        for f in fields(cls):
-            if f.name != "tracker_name":
-                out[f.name] = list(f.default) if isinstance(f.default, tuple) else f.default
-        return out
+        return {s.name: s.ros_default() for s in specs_of(cls) if not s.required}
 
     @classmethod
     def from_params(cls, d: Mapping[str, Any]) -> "TrackerSpec":
         """Build from a flat parameter dictionary (ROS ``ros__parameters`` or a scenario entry).
 
-        Missing keys take their defaults; an unknown key or a missing ``tracker_name`` raises
-        ``ValueError`` naming it.
+        Missing keys take their defaults; the parameters ROS itself uses (``use_sim_time``,
+        ``qos_overrides.*``) are ignored. Raises ``UnknownParameterError`` (a ``ValueError``)
+        naming each unknown key with the nearest known one, ``ValueError`` for a missing
+        ``tracker_name`` or an invalid value, naming the key.
         """
         if not isinstance(d, Mapping):
             raise ValueError(f"expected a mapping of tracker parameters, got {type(d).__name__}")
-        known = set(cls.param_names())
-        unknown = sorted(str(k) for k in d if k not in known)
-        where = _where(d.get("tracker_name") if isinstance(d.get("tracker_name"), str) else None)
-        if unknown:
-            raise ValueError(
-                f"unknown tracker parameter(s) {unknown}{where}; expected keys among "
-                f"{sorted(known)}"
-            )
+        check_known((str(k) for k in d), cls.param_names(), what="tracker parameter")
         if "tracker_name" not in d:
             raise ValueError("tracker parameter `tracker_name` is required but missing")
-        return cls(**dict(d))
+        return cls(**{k: v for k, v in d.items() if not is_ros_parameter(k)})
 
     def to_params(self) -> dict[str, Any]:
         """The flat parameter dictionary (vectors as lists); ``from_params`` inverts it."""
@@ -450,6 +278,18 @@ class TrackerSpec:
         if self.profile == "orbit":
             return 2.0 * math.pi / self.orbit_period_s
         return 0.0
+
+
+#: The simulator's parameter table, read from the :class:`TrackerSpec` fields.
+TRACKER_SPEC_PARAMETERS: tuple[ParameterSpec, ...] = specs_of(TrackerSpec)
+
+#: The ``star_tracker_sim`` node's own row (not a TrackerSpec key).
+MAX_EXPOSURES = ParameterSpec(
+    "max_exposures", int, 0, "node only: stop publishing after this many exposures and idle "
+    "until shut down (0 = unlimited)", 0, 2**62, read_only=True)
+
+#: The ``star_tracker_sim`` node's parameter table: the TrackerSpec rows, then its own.
+SIMULATOR_NODE_PARAMETERS: tuple[ParameterSpec, ...] = (*TRACKER_SPEC_PARAMETERS, MAX_EXPOSURES)
 
 
 def spacecraft_attitude_xyzw(spec: "TrackerSpec | Scenario", t_s: float) -> FloatArray:

@@ -10,13 +10,17 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.logging import get_logger
 from rclpy.node import Node
 
+#: Exit code of a node whose parameters are refused at start-up (unknown name, invalid value).
+EXIT_INVALID_PARAMETERS = 2
+
 
 def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = None,
              before_destroy: Callable[[Node], tuple[bool, str]] | None = None) -> int:
     """Init, build the node, spin until SIGINT, (``before_destroy``), destroy, shut down.
 
-    Returns 0 on a normal shutdown, 1 when the parameters are invalid or ``before_destroy``
-    reports a failure (reason logged).
+    Returns 0 on a normal shutdown, :data:`EXIT_INVALID_PARAMETERS` (2) when the parameters are
+    invalid (one FATAL line: unknown names with the nearest known one, or the value refused),
+    1 when ``before_destroy`` reports a failure (reason logged).
 
     SIGINT: rclpy's handler shuts the context down and raises ``KeyboardInterrupt``. When the
     signal lands while Python runs a ``__del__`` (the executor wraps every callback in a task,
@@ -32,7 +36,7 @@ def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = 
             node = make_node()
         except (ValueError, ParameterException) as exc:
             get_logger(name).fatal(f'invalid parameters: {exc}')
-            code = 1
+            code = EXIT_INVALID_PARAMETERS
         else:
             rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):

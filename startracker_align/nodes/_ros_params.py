@@ -1,9 +1,9 @@
 """Declaring and reading ROS 2 parameters from the core's parameter tables (internal).
 
-The core describes its parameters once (:class:`startracker_align.core.config.ParameterSpec`:
-name, Python kind, default, description, numeric range, choices); the nodes declare their ROS
-parameters from those tables and read them back as plain Python values for the core's
-validators (``AlignmentConfig.from_params``, ``TrackerSpec.from_params``).
+The core describes its parameters once (:class:`startracker_align.core.parameters.ParameterSpec`:
+name, Python kind, default, description, unit, range, choices, read-only); the nodes declare
+their ROS parameters from those tables and hand the overrides and later changes, as plain Python
+values, to the core's one check (``AlignmentConfig.from_params``, ``TrackerSpec.from_params``).
 
 Typing. Strings, integers and string lists are statically typed (``ros2 param set`` of another
 type is refused by rclpy). Floating-point parameters and float lists are declared with
@@ -20,6 +20,7 @@ from __future__ import annotations
 import array
 from collections.abc import Mapping, Sequence
 import math
+import sys
 from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -27,19 +28,10 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from startracker_align.core.config import ParameterSpec
+from startracker_align.core.parameters import ROS_PARAMETERS, ParameterSpec
 
 #: Integer ranges must fit rcl_interfaces' int64.
 _INT64_MAX = 2**63 - 1
-
-
-def is_float_kind(spec: ParameterSpec) -> bool:
-    """Float parameters and float lists (list specs whose default holds no string)."""
-    if spec.kind is float:
-        return True
-    if spec.kind is list:
-        return not any(isinstance(v, str) for v in (spec.default or []))
-    return False
 
 
 def _static_type(spec: ParameterSpec) -> Parameter.Type:
@@ -54,28 +46,23 @@ def _static_type(spec: ParameterSpec) -> Parameter.Type:
     raise TypeError(f'parameter {spec.name!r}: no static ROS type for kind {spec.kind!r}')
 
 
-def parameter_descriptor(spec: ParameterSpec, read_only: bool = False,
-                         extra_constraints: str = '') -> ParameterDescriptor:
-    """``ParameterDescriptor`` for ``spec``: description, range, choices, read-only flag."""
-    constraints = []
-    descriptor = ParameterDescriptor(description=spec.description, read_only=read_only)
-    if spec.choices is not None:
-        constraints.append('one of: ' + ', '.join(spec.choices))
-    if spec.low is not None or spec.high is not None:
-        low = -math.inf if spec.low is None else spec.low
-        high = math.inf if spec.high is None else spec.high
-        constraints.append(f'range [{low:g}, {high:g}]')
+def parameter_descriptor(spec: ParameterSpec, extra_constraints: str = '') -> ParameterDescriptor:
+    """``ParameterDescriptor`` for ``spec``: description with unit, range, constraints,
+    read-only flag (``spec.read_only``: a change needs a restart)."""
+    descriptor = ParameterDescriptor(description=spec.full_description,
+                                     read_only=spec.read_only)
+    if spec.low is not None and spec.high is not None:
         if spec.kind is float and not _is_nan(spec.default):
             descriptor.floating_point_range = [
-                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+                FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high),
+                                   step=0.0)]
         elif spec.kind is int:
             descriptor.integer_range = [IntegerRange(
-                from_value=int(max(low, -_INT64_MAX)), to_value=int(min(high, _INT64_MAX)),
-                step=1)]
-    if extra_constraints:
-        constraints.append(extra_constraints)
-    descriptor.additional_constraints = '; '.join(constraints)
-    if is_float_kind(spec):
+                from_value=int(max(spec.low, -_INT64_MAX)),
+                to_value=int(min(spec.high, _INT64_MAX)), step=1)]
+    descriptor.additional_constraints = '; '.join(
+        c for c in (spec.constraints_text(), extra_constraints) if c)
+    if spec.is_float:
         descriptor.dynamic_typing = True
     return descriptor
 
@@ -84,8 +71,7 @@ def _is_nan(value: Any) -> bool:
     return isinstance(value, float) and math.isnan(value)
 
 
-def declare_spec(node: Node, name: str, spec: ParameterSpec, read_only: bool = False,
-                 extra_constraints: str = '') -> None:
+def declare_spec(node: Node, name: str, spec: ParameterSpec, extra_constraints: str = '') -> None:
     """Declare parameter ``name`` (``spec.name`` or ``<tracker>.<spec.name>``) on ``node``.
 
     An empty-list default of a float list is declared unset (dynamic typing; ``None`` when
@@ -95,16 +81,44 @@ def declare_spec(node: Node, name: str, spec: ParameterSpec, read_only: bool = F
         rclpy.exceptions.InvalidParameterValueException: an override outside the range.
         rclpy.exceptions.InvalidParameterTypeException: an override of another static type.
     """
-    descriptor = parameter_descriptor(spec, read_only, extra_constraints)
+    descriptor = parameter_descriptor(spec, extra_constraints)
+    default = spec.ros_default()
     if descriptor.dynamic_typing:
-        default = spec.default
-        if isinstance(default, (list, tuple)):
+        if isinstance(default, list):
             default = [float(v) for v in default] if default else None
         node.declare_parameter(name, default, descriptor)
-    elif spec.kind is list and not spec.default:
+    elif spec.kind is list and not default:
         node.declare_parameter(name, _static_type(spec), descriptor)
     else:
-        node.declare_parameter(name, spec.default, descriptor)
+        node.declare_parameter(name, default, descriptor)
+
+
+def take_overrides(node: Node) -> dict[str, Any]:
+    """The parameter overrides of ``node`` as plain values, for the core's one check.
+
+    ``node`` must have been built with ``automatically_declare_parameters_from_overrides=True``
+    (rclpy's public way to see every override: params files, ``-p``, ``parameter_overrides=``,
+    also the names no table knows). Every override but rclpy's own (``use_sim_time``, ...) is
+    undeclared again, so that the node declares it from its table with a descriptor (the
+    override still applies) or refuses it; rclpy declares ``qos_overrides.*`` itself when the
+    topic is created.
+    """
+    names = node.list_parameters([], 0).names
+    values = {}
+    for name in names:
+        values[name] = python_value(node.get_parameter(name).value, False)
+        if name not in ROS_PARAMETERS:
+            node.undeclare_parameter(name)
+    return values
+
+
+def wants_help(args: Sequence[str] | None) -> bool:
+    """``-h`` / ``--help`` among the node's own arguments (before ``--ros-args``); ``None``:
+    ``sys.argv``."""
+    argv = list(sys.argv[1:] if args is None else args)
+    if '--ros-args' in argv:
+        argv = argv[:argv.index('--ros-args')]
+    return '-h' in argv or '--help' in argv
 
 
 def python_value(value: Any, float_kind: bool) -> Any:
@@ -154,9 +168,10 @@ def merged_values(current: Mapping[str, Any], changes: Sequence[Parameter],
 
 __all__ = [
     'declare_spec',
-    'is_float_kind',
     'merged_values',
     'parameter_descriptor',
     'python_value',
     'read_parameter',
+    'take_overrides',
+    'wants_help',
 ]

@@ -43,23 +43,27 @@ adapters refuse) is not published at all and is counted (``non_finite_output`` /
 ``invalid_output``). ``/diagnostics`` (``DiagnosticArray``, every ``diagnostics_period_s``): one
 status per pair, named ``<ref>-<name>``, see :meth:`AlignmentNode.pair_status`.
 
-Parameters: the core's tables (:data:`~startracker_align.core.config.GLOBAL_PARAMETERS`, and
+Parameters: the core's table (:data:`~startracker_align.core.config.GLOBAL_PARAMETERS`, and
 :data:`~startracker_align.core.config.TRACKER_PARAMETERS` as ``<name>.<param>`` for the reference
-and every aligned tracker, declared once ``trackers`` is read), plus the node's own
-:data:`NODE_PARAMETERS`:
+and every aligned tracker; units, ranges, read-only: ``alignment_node --help`` or
+``docs/parameters.md``), including the node's own scheduling rows (:data:`NODE_PARAMETERS`). At
+start-up every override (params file, ``-p``) goes through ``AlignmentConfig.from_params``, the
+same check as offline: an unknown name (other than ROS's own, ``use_sim_time``,
+``qos_overrides.*``, ...) or an invalid value stops the node with one FATAL line naming it (with
+the nearest known name) and exit code 2. The read-only rows need a restart. Every other
+parameter may be set at run time: the merged parameter set is validated by
+``AlignmentConfig.from_params`` before it is accepted (a refusal carries that reason), and an
+accepted change of an estimation parameter rebuilds the engine, carrying the estimate over when
+the state still fits the new configuration (``AlignmentEngine.load_state_dict``) and otherwise
+restarting from q_nom with a WARN saying why.
 
-| parameter | unit | default | range | meaning |
-|---|---|---|---|---|
-| ``state_save_period_s`` | s | 1.0 | [0, 3600] | min. time between saves; 0 = every update |
-| ``diagnostics_period_s`` | s | 1.0 | [0.05, 60] | period of ``/diagnostics`` (read-only) |
-| ``tracker_timeout_s`` | s | 2.0 | [0.1, 3600] | a tracker silent this long is reported (WARN) |
-
-``reference_tracker``, ``trackers``, ``state_file``, ``<name>.nominal_relative_attitude`` and
-``diagnostics_period_s`` are read-only. Every other parameter may be set at run time: the merged
-parameter set is validated by ``AlignmentConfig.from_params`` before it is accepted (a refusal
-carries that reason), and an accepted change rebuilds the engine, carrying the estimate over
-when the state still fits the new configuration (``AlignmentEngine.load_state_dict``) and
-otherwise restarting from q_nom with a WARN saying why.
+Operator feedback (console). At start-up INFO ``waiting for st1, st2``, then INFO when each
+tracker is first heard. WARN only when a tracker that was heard is silent for longer than
+``tracker_timeout_s``, or a tracker is not heard at all within ``startup_grace_s`` of start-up.
+Every ``summary_period_s`` (0 = off) one INFO line per pair: exposures, star pairs used and
+rejected, θ̂ in arcsec, the largest semi-axis of the ellipsoid in arcsec and whether the last
+update was consistent. Timers and logs belong to the node: nothing is logged after it is
+destroyed.
 
 Services (``std_srvs/srv/Trigger``): ``~/reset`` -- every pair back to q_nom and the initial
 ball (and the state file rewritten); ``~/save`` -- write the state file now (fails with a message
@@ -96,8 +100,9 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from startracker_align.core.config import (GLOBAL_PARAMETERS, TRACKER_PARAMETERS,
-                                           AlignmentConfig, ParameterSpec)
+from startracker_align.core.config import (GLOBAL_PARAMETERS, NODE_ONLY_PARAMETERS,
+                                           TRACKER_PARAMETERS, AlignmentConfig)
+from startracker_align.core.parameters import ParameterSpec, parameters_text
 from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateError,
                                            load_state_file, save_state_file)
 from startracker_align.core.rotations import ARCSEC_PER_RAD
@@ -106,8 +111,8 @@ from msg_adapters import (AdapterError, make_diagnostic_array,
                           numpy_to_quaternion_stamped)
 from msg_adapters.diagnostics import OK, WARN
 from startracker_align.nodes._main import run_node
-from startracker_align.nodes._ros_params import (declare_spec, is_float_kind, merged_values,
-                                                 python_value, read_parameter)
+from startracker_align.nodes._ros_params import (declare_spec, merged_values, read_parameter,
+                                                 take_overrides, wants_help)
 from startracker_align.feed import EngineFeed, rejection_reason
 
 __all__ = ['AlignmentNode', 'INPUT_QOS', 'NODE_PARAMETERS', 'OUTPUT_QOS', 'main',
@@ -132,19 +137,9 @@ OUTPUT_QOS = QoSProfile(
     depth=10,
 )
 
-#: The node's own parameters (not part of AlignmentConfig: the offline tools have no use).
-NODE_PARAMETERS: tuple[ParameterSpec, ...] = (
-    ParameterSpec('state_save_period_s', float, 1.0,
-                  'minimum time between two saves of state_file after updates, s '
-                  '(0 = after every update)', 0.0, 3600.0),
-    ParameterSpec('diagnostics_period_s', float, 1.0, 'period of /diagnostics, s', 0.05, 60.0),
-    ParameterSpec('tracker_timeout_s', float, 2.0,
-                  'a tracker without any message for longer than this is reported silent '
-                  '(WARN in /diagnostics), s of node clock', 0.1, 3600.0),
-)
-READ_ONLY_GLOBAL = frozenset({'reference_tracker', 'trackers', 'state_file'})
-READ_ONLY_TRACKER = frozenset({'nominal_relative_attitude'})
-READ_ONLY_NODE = frozenset({'diagnostics_period_s'})
+#: The rows of the core's table that schedule this node (the offline tools ignore them).
+NODE_PARAMETERS: tuple[ParameterSpec, ...] = tuple(
+    s for s in GLOBAL_PARAMETERS if s.name in NODE_ONLY_PARAMETERS)
 
 #: Engine counter keys that are information, not dropped data (they do not raise a WARN).
 NOT_DROPS = frozenset({'pairs_rejected', 'ellipsoid_inflations'})
@@ -153,16 +148,24 @@ NOT_DROPS = frozenset({'pairs_rejected', 'ellipsoid_inflations'})
 LOG_THROTTLE_S = 5.0
 
 
-def _check_node_parameter(spec: ParameterSpec, value: Any) -> float:
-    """A node parameter's value as float, else ``ValueError`` (they are all floats)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-            not np.isfinite(value):
-        raise ValueError(f'{spec.name}: expected a finite number, got {value!r}')
-    v = float(value)
-    if not spec.low <= v <= spec.high:
-        raise ValueError(f'{spec.name}: expected a value in [{spec.low:g}, {spec.high:g}], '
-                         f'got {v!r}')
-    return v
+def help_text() -> str:
+    """``alignment_node --help``: usage and the parameter table (units, ranges, read-only)."""
+    return '\n'.join([
+        'usage: ros2 run startracker_align alignment_node --ros-args '
+        '[--params-file FILE] [-p NAME:=VALUE ...]',
+        '',
+        'Live misalignment estimation of star trackers (docs/interfaces.md). Parameters',
+        '(unknown names and invalid values stop the node, exit code 2):',
+        '',
+        parameters_text(GLOBAL_PARAMETERS),
+        '',
+        'Per tracker <name> (the reference and every aligned tracker):',
+        '',
+        parameters_text(TRACKER_PARAMETERS, '<name>.'),
+        '',
+        "ROS's own parameters (use_sim_time, qos_overrides./<name>/<topic>.subscription.*, "
+        '...) are accepted.',
+    ])
 
 
 @dataclass
@@ -212,10 +215,12 @@ class AlignmentNode(Node):
     """Subscribes to the trackers, feeds the engine, publishes estimates and diagnostics."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True,
+                         **kwargs)
         self._float_kind: dict[str, bool] = {}
+        # the one check, as offline: unknown names (with the nearest known), types, ranges
+        self.cfg = AlignmentConfig.from_params(take_overrides(self))
         self._declare_parameters()
-        self.cfg = AlignmentConfig.from_params(self.core_parameters())
         self.engine = AlignmentEngine(self.cfg)
         self._feed = EngineFeed(self.engine, on_refused=self._on_refused)
         self._pairs = {name: _PairStatus() for name in self.cfg.trackers}
@@ -247,34 +252,32 @@ class AlignmentNode(Node):
                                      INPUT_QOS, qos_overriding_options=overrides)
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_service(Trigger, '~/save', self._on_save)
-        period_s = float(self.get_parameter('diagnostics_period_s').value)
-        self.create_timer(period_s, self._on_diagnostics_timer)
+        self.create_timer(self.cfg.diagnostics_period_s, self._on_diagnostics_timer)
+        if self.cfg.summary_period_s > 0.0:
+            self.create_timer(self.cfg.summary_period_s, self._on_summary_timer)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.get_logger().info(
             f'aligning {list(self.cfg.trackers)} to {ref} with estimator {self.cfg.estimator}, '
             f'pairing {self.cfg.pairing}; state: {self._state.summary}')
         self.get_logger().info(READY_MESSAGE)
+        self.get_logger().info(f'waiting for {", ".join(self.cfg.all_trackers)}')
 
     # -- parameters ------------------------------------------------------------------------
     def _declare_parameters(self) -> None:
+        """Declare the table's rows (per tracker for ``self.cfg``'s trackers), which already
+        passed the check; the overrides apply."""
         for spec in GLOBAL_PARAMETERS:
-            declare_spec(self, spec.name, spec, read_only=spec.name in READ_ONLY_GLOBAL)
-            self._float_kind[spec.name] = is_float_kind(spec)
-        for spec in NODE_PARAMETERS:
-            declare_spec(self, spec.name, spec, read_only=spec.name in READ_ONLY_NODE)
-            _check_node_parameter(spec, python_value(self.get_parameter(spec.name).value, True))
-        ref = self.get_parameter('reference_tracker').value
-        trackers = list(self.get_parameter('trackers').value)
-        # names first: they become parameter prefixes and topic namespaces
-        AlignmentConfig.from_params({'reference_tracker': ref, 'trackers': trackers})
-        for name in (ref, *trackers):
+            declare_spec(self, spec.name, spec)
+            self._float_kind[spec.name] = spec.is_float
+        ref = self.cfg.reference_tracker
+        for name in self.cfg.all_trackers:
             for spec in TRACKER_PARAMETERS:
                 if name == ref and spec.name == 'nominal_relative_attitude':
                     continue  # q_nom belongs to the aligned tracker, never to the reference
                 key = f'{name}.{spec.name}'
-                declare_spec(self, key, spec, read_only=spec.name in READ_ONLY_TRACKER)
-                self._float_kind[key] = is_float_kind(spec)
+                declare_spec(self, key, spec)
+                self._float_kind[key] = spec.is_float
 
     def core_parameters(self) -> dict[str, Any]:
         """The current values of the AlignmentConfig parameters (unset ones left out)."""
@@ -283,11 +286,7 @@ class AlignmentNode(Node):
 
     def _validate_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """On-set callback: refuse a change that makes the merged configuration invalid."""
-        node_specs = {s.name: s for s in NODE_PARAMETERS}
         try:
-            for p in params:
-                if p.name in node_specs:
-                    _check_node_parameter(node_specs[p.name], python_value(p.value, True))
             merged, unset = merged_values(self.core_parameters(), params, self._float_kind)
             if unset:
                 raise ValueError(f'{unset}: a parameter of {NODE_NAME} cannot be unset')
@@ -297,10 +296,14 @@ class AlignmentNode(Node):
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, params: list[Parameter]) -> None:
-        """Post-set callback: rebuild the engine for a changed AlignmentConfig parameter."""
+        """Post-set callback: a new configuration; the engine is rebuilt when an estimation
+        parameter changed (not for the node's scheduling rows)."""
         if not any(p.name in self._float_kind for p in params):
             return
         cfg = AlignmentConfig.from_params(self.core_parameters())
+        if all(p.name in NODE_ONLY_PARAMETERS for p in params if p.name in self._float_kind):
+            self.cfg = cfg
+            return
         old = self.engine
         engine = AlignmentEngine(cfg)
         changed = ', '.join(p.name for p in params if p.name in self._float_kind)
@@ -330,7 +333,7 @@ class AlignmentNode(Node):
                                   throttle_duration_sec=LOG_THROTTLE_S)
 
     def _tracker_timeout_ns(self) -> int:
-        return int(float(self.get_parameter('tracker_timeout_s').value) * 1e9)
+        return int(self.cfg.tracker_timeout_s * 1e9)
 
     def _heard(self, tracker: str, receive_ns: int) -> None:
         """Bookkeeping of a message of ``tracker`` (any, also one refused later): a silence
@@ -338,7 +341,13 @@ class AlignmentNode(Node):
         link = self._links.get(tracker)
         if link is None:
             return
-        if link.last_receive_ns is not None:
+        if link.last_receive_ns is None:
+            waiting = [t for t, lk in self._links.items()
+                       if lk.last_receive_ns is None and t != tracker]
+            self.get_logger().info(
+                f'{tracker} heard' + (f'; waiting for {", ".join(waiting)}' if waiting
+                                      else ': all trackers heard'))
+        else:
             silence_ns = receive_ns - link.last_receive_ns
             if silence_ns > self._tracker_timeout_ns():
                 link.gaps += 1
@@ -485,13 +494,11 @@ class AlignmentNode(Node):
         new_gaps = gaps - status.gaps_reported
         status.gaps_reported = gaps
         ages = {t: self._silence_s(t, now_ns) for t in (ref, name)}
+        silent = {t: self._is_silent(t, now_ns) for t in (ref, name)}
         problems = []
         for t in (name, ref):
-            if ages[t] > timeout_s:
-                what = 'no message yet' if self._links[t].last_receive_ns is None else \
-                    'no message'
-                problems.append(f'{t} silent: {what} for {ages[t]:.1f} s '
-                                f'(> tracker_timeout_s {timeout_s:g})')
+            if silent[t]:
+                problems.append(f'{t} silent: {self._silence_text(t, ages[t])}')
         if new_drops > 0:
             problems.append(f'{new_drops} dropped since the last report')
         if new_gaps > 0:
@@ -537,7 +544,7 @@ class AlignmentNode(Node):
             values.update({
                 f'{prefix}last_message_age_s': ages[t],
                 f'{prefix}messages_received': lk.messages,
-                f'{prefix}silent': ages[t] > timeout_s,
+                f'{prefix}silent': silent[t],
                 f'{prefix}silent_gaps': lk.gaps,
                 f'{prefix}last_silent_gap_s': lk.last_gap_s,
                 f'{prefix}longest_silent_gap_s': lk.longest_gap_s,
@@ -563,16 +570,26 @@ class AlignmentNode(Node):
         since = self._start_ns if link.last_receive_ns is None else link.last_receive_ns
         return max(now_ns - since, 0) * 1e-9
 
+    def _is_silent(self, tracker: str, now_ns: int) -> bool:
+        """Heard before: no message for longer than ``tracker_timeout_s``; never heard: not
+        heard within ``startup_grace_s`` of start-up (before, it is only waited for)."""
+        link = self._links[tracker]
+        limit_s = (self.cfg.startup_grace_s if link.last_receive_ns is None
+                   else self.cfg.tracker_timeout_s)
+        return self._silence_s(tracker, now_ns) > limit_s
+
+    def _silence_text(self, tracker: str, age_s: float) -> str:
+        if self._links[tracker].last_receive_ns is None:
+            return (f'no message yet, {age_s:.1f} s after start-up (startup_grace_s '
+                    f'{self.cfg.startup_grace_s:g})')
+        return f'no message for {age_s:.1f} s (> tracker_timeout_s {self.cfg.tracker_timeout_s:g})'
+
     def _log_silences(self, now_ns: int) -> None:
-        """One WARN line when a tracker becomes silent (again in :meth:`_heard` when it is
+        """One WARN line when a tracker becomes silent (INFO in :meth:`_heard` when it is
         back)."""
-        timeout_s = self._tracker_timeout_ns() * 1e-9
         for tracker, link in self._links.items():
-            age_s = self._silence_s(tracker, now_ns)
-            if age_s > timeout_s and not link.silent_logged:
+            if self._is_silent(tracker, now_ns) and not link.silent_logged:
                 link.silent_logged = True
-                what = ('no message yet' if link.last_receive_ns is None
-                        else 'no message')
                 ref = self.cfg.reference_tracker
                 if tracker == ref:
                     effect = 'no pair can update'
@@ -580,9 +597,29 @@ class AlignmentNode(Node):
                     effect = f'pair {ref}-{tracker} waits, the other pairs go on'
                 else:
                     effect = f'pair {ref}-{tracker} waits'
-                self.get_logger().warning(
-                    f'{tracker} silent: {what} for {age_s:.3f} s (tracker_timeout_s '
-                    f'{timeout_s:g}); {effect}')
+                what = self._silence_text(tracker, self._silence_s(tracker, now_ns))
+                self.get_logger().warning(f'{tracker} silent: {what}; {effect}')
+
+    def summary_line(self, name: str) -> str:
+        """The periodic INFO line of pair ``<ref>-<name>``: exposures, star pairs used and
+        rejected, θ̂ (arcsec), the largest semi-axis (arcsec), consistency of the last update."""
+        pair = f'{self.cfg.reference_tracker}-{name}'
+        aligner = self.engine.pairs[name]
+        if aligner.frames == 0:
+            return f'{pair}: 0 exposures, waiting for matched exposures'
+        current = aligner.output(aligner.last_stamp_ns or 0)
+        theta_arcsec = current.misalignment_rotvec_rad * ARCSEC_PER_RAD
+        last = self._pairs[name].last_update
+        consistent = True if last is None else bool(last.consistent)
+        return (f'{pair}: {aligner.frames} exposures, star pairs used '
+                f'{aligner.total_pairs_used} rejected {aligner.total_pairs_rejected}, theta = ['
+                + ', '.join(f'{x:.2f}' for x in theta_arcsec) + '] arcsec, largest semi-axis '
+                f'{float(np.max(current.semi_axes_arcsec)):.3f} arcsec, '
+                + ('consistent' if consistent else 'INCONSISTENT (ellipsoid inflated)'))
+
+    def _on_summary_timer(self) -> None:
+        for name in self.cfg.trackers:
+            self.get_logger().info(self.summary_line(name))
 
     def _on_diagnostics_timer(self) -> None:
         now_ns = self._now_ns()
@@ -640,7 +677,7 @@ class AlignmentNode(Node):
     def _save_if_due(self, now_ns: int) -> None:
         if not (self.cfg.state_file and self._state.dirty):
             return
-        period_ns = float(self.get_parameter('state_save_period_s').value) * 1e9
+        period_ns = self.cfg.state_save_period_s * 1e9
         last = self._state.last_save_ns
         if last is not None and now_ns - last < period_ns:
             return
@@ -706,9 +743,13 @@ class AlignmentNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Entry point (demo shape, ``_main.run_node``): spin until SIGINT, save the state, destroy.
 
-    Returns 0 on a normal shutdown, 1 when the parameters are invalid or the final save failed
-    (reason logged).
+    Returns 0 on a normal shutdown, 2 when the parameters are invalid (one FATAL line), 1 when
+    the final save failed (reason logged). ``--help``: prints :func:`help_text` and returns 0
+    without starting ROS.
     """
+    if wants_help(args):
+        print(help_text())
+        return 0
     return run_node(AlignmentNode, NODE_NAME, args,
                     before_destroy=lambda node: node.save_state_on_shutdown())
 

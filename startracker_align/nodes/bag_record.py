@@ -53,12 +53,13 @@ from startracker_align.bags import (
     message_class,
     qos_to_rosbags,
 )
+from startracker_align.core.names import TRACKER_NAME_PATTERN
 from startracker_align.nodes._argtypes import positive_float, positive_int
 
 #: Depth of each recording subscription: room for bursts while the bag is being written.
 SUBSCRIPTION_DEPTH = 1000
 
-_TRACKER_TOPIC = re.compile(r'^/[A-Za-z][A-Za-z0-9_]*/(attitude|stars)$')
+_TRACKER_TOPIC = re.compile(rf'^/{TRACKER_NAME_PATTERN}/(attitude|stars)$')
 _TRACKER_TYPES = {'attitude': ATTITUDE_MSGTYPE, 'stars': STARS_MSGTYPE}
 
 

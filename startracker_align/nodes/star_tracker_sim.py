@@ -5,11 +5,12 @@ Usage::
     ros2 run startracker_align star_tracker_sim --ros-args -r __node:=st1_sim \\
         --params-file config/st1.yaml [-p rate_hz:=20] [-p max_exposures:=100]
 
-Parameters: every :class:`~startracker_align.core.simulator.TrackerSpec` key (keys, units and
-ranges: the table of :mod:`startracker_align.core.simulator`), read-only, validated together by
-``TrackerSpec.from_params`` at start-up (a bad value stops the node with the reason), plus
-``max_exposures`` (integer >= 0, 0 = unlimited: after that many exposures the node stops
-publishing and idles until shut down).
+Parameters: :data:`~startracker_align.core.simulator.SIMULATOR_NODE_PARAMETERS`, the table of
+the :class:`~startracker_align.core.simulator.TrackerSpec` fields plus ``max_exposures`` (units,
+ranges: ``star_tracker_sim --help`` or ``docs/parameters.md``), all read-only. At start-up every
+override goes through ``TrackerSpec.from_params``: an unknown name (other than ROS's own,
+``use_sim_time``, ...) or an invalid value stops the node with one FATAL line naming it (with
+the nearest known name) and exit code 2.
 
 Exposure grid. Exposure ``k`` has the stamp ``k * period_ns`` (``period_ns = round(1e9 /
 rate_hz)``) and is a pure function of the parameters and ``k``; ``k`` is taken from the node's
@@ -42,11 +43,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from startracker_align.core.config import ParameterSpec
-from startracker_align.core.simulator import TrackerSimulator, TrackerSpec
+from startracker_align.core.parameters import check_known, parameters_text
+from startracker_align.core.simulator import (MAX_EXPOSURES, SIMULATOR_NODE_PARAMETERS,
+                                              TrackerSimulator, TrackerSpec)
 from msg_adapters import numpy_to_quaternion_stamped, stars_to_pointcloud2
 from startracker_align.nodes._main import run_node
-from startracker_align.nodes._ros_params import declare_spec, is_float_kind, read_parameter
+from startracker_align.nodes._ros_params import declare_spec, take_overrides, wants_help
 
 NODE_NAME = 'star_tracker_sim'
 
@@ -61,77 +63,44 @@ TRACKER_QOS = QoSProfile(
 #: Clock polls per exposure period (see the module docstring).
 POLLS_PER_PERIOD = 4
 
-#: One-line description (with unit) of each TrackerSpec key, for the parameter descriptors;
-#: ranges and details are in the simulator's table. test_nodes.py checks that the keys are
-#: exactly ``TrackerSpec.param_names()``.
-PARAMETER_DESCRIPTIONS: dict[str, str] = {
-    'tracker_name': 'tracker and frame name; topics /<name>/attitude and /<name>/stars (required)',
-    'rate_hz': 'exposure rate, Hz; stamps on the grid k * round(1e9 / rate_hz) ns',
-    'start_index': 'no exposure with an index k below this is published',
-    'seed': 'random seed, equal for all trackers of one scenario',
-    'source': 'paper: the paper\'s synthetic stars; catalog: bundled BSC5 stars',
-    'mounting_xyzw': 'design orientation of the tracker in the body, x y z w',
-    'true_misalignment_rotvec_arcsec': 'true mounting error, rotation vector in the body '
-                                       'frame, arcsec (R_actual = Exp(phi) R_design)',
-    'fov_half_angle_deg': 'half-angle of the circular field of view, deg',
-    'stars_per_frame': 'paper: stars per exposure; catalog: at most this many',
-    'magnitude_limit': 'faintest visual magnitude kept (catalog source), mag',
-    'noise_model': 'polar_angles | isotropic | bounded_uniform',
-    'noise_sigma_arcsec': '1-sigma of the star direction noise, arcsec',
-    'bias_azimuth_arcsec': 'constant azimuth error (polar_angles), arcsec',
-    'bias_off_axis_arcsec': 'constant off-boresight-angle error (polar_angles), arcsec',
-    'noise_bound_arcsec': 'radius of the bounded_uniform error disk, arcsec',
-    'attitude_error_bias_arcsec': 'constant error of the reported attitude, tracker frame, '
-                                  'arcsec',
-    'attitude_error_sigma_arcsec': '1-sigma of the reported attitude error per tracker axis, '
-                                   'arcsec',
-    'misid_rate_per_exposure': 'probability that one star of an exposure is misidentified',
-    'profile': 'spacecraft attitude profile: inertial | slew | orbit',
-    'profile_initial_xyzw': 'orientation of the body in icrf at t = 0, x y z w',
-    'profile_axis_body': 'body-fixed rotation axis of the slew / orbit profile',
-    'profile_rate_deg_s': 'slew rate about the profile axis, deg/s',
-    'orbit_period_s': 'orbit period of the orbit profile, s',
-    'sun_direction_icrf': 'direction of the Sun, icrf',
-    'sun_exclusion_deg': 'Sun exclusion half-angle, deg (0 = off)',
-}
-
-MAX_EXPOSURES = ParameterSpec(
-    'max_exposures', int, 0,
-    'stop publishing after this many exposures (0 = unlimited)', 0, 2**62)
+__all__ = ['MAX_EXPOSURES', 'StarTrackerSim', 'TRACKER_QOS', 'help_text', 'main']
 
 
-def tracker_parameter_specs() -> list[ParameterSpec]:
-    """A :class:`ParameterSpec` per TrackerSpec key (defaults from ``TrackerSpec.defaults()``).
-
-    ``tracker_name`` has no default (an empty string: required).
-    """
-    defaults = TrackerSpec.defaults()
-    specs = []
-    for name in TrackerSpec.param_names():
-        default = defaults.get(name, '')
-        kind = list if isinstance(default, list) else type(default)
-        specs.append(ParameterSpec(name, kind, default, PARAMETER_DESCRIPTIONS[name]))
-    return specs
+def help_text() -> str:
+    """``star_tracker_sim --help``: usage and the parameter table (units, ranges)."""
+    return '\n'.join([
+        'usage: ros2 run startracker_align star_tracker_sim --ros-args '
+        '[--params-file FILE] [-p NAME:=VALUE ...]',
+        '',
+        'One simulated star tracker publishing /<tracker_name>/attitude and '
+        '/<tracker_name>/stars.',
+        'Parameters (all read-only; unknown names and invalid values stop the node, exit code '
+        '2):',
+        '',
+        parameters_text(SIMULATOR_NODE_PARAMETERS),
+        '',
+        "ROS's own parameters (use_sim_time, ...) are accepted.",
+    ])
 
 
 class StarTrackerSim(Node):
     """Publishes exposure ``k = now // period`` of one :class:`TrackerSimulator` per grid step."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(NODE_NAME, **kwargs)
-        specs = tracker_parameter_specs()
-        for spec in specs:
-            declare_spec(self, spec.name, spec, read_only=True,
-                         extra_constraints='validated by TrackerSpec '
-                                           '(startracker_align.core.simulator)')
-        declare_spec(self, MAX_EXPOSURES.name, MAX_EXPOSURES, read_only=True)
-        params = {s.name: read_parameter(self, s.name, is_float_kind(s)) for s in specs}
-        if not params['tracker_name']:
+        super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True,
+                         **kwargs)
+        # the one check, as offline: unknown names (with the nearest known), types, ranges
+        overrides = take_overrides(self)
+        check_known(overrides, (s.name for s in SIMULATOR_NODE_PARAMETERS))
+        if not overrides.get('tracker_name'):
             raise ValueError('tracker parameter `tracker_name` is required (e.g. '
                              '--params-file config/st1.yaml or -p tracker_name:=st1)')
-        self.spec = TrackerSpec.from_params(params)
+        self.max_exposures: int = MAX_EXPOSURES.check(
+            overrides.pop(MAX_EXPOSURES.name, MAX_EXPOSURES.default))
+        self.spec = TrackerSpec.from_params(overrides)
+        for spec in SIMULATOR_NODE_PARAMETERS:
+            declare_spec(self, spec.name, spec)
         self.simulator = TrackerSimulator(self.spec)
-        self.max_exposures: int = self.get_parameter(MAX_EXPOSURES.name).value
         self.published = 0
         self.last_k: int | None = None
         name = self.spec.tracker_name
@@ -184,8 +153,12 @@ class StarTrackerSim(Node):
 def main(args: list[str] | None = None) -> int:
     """Entry point (demo shape, ``_main.run_node``): spin until SIGINT, destroy, shut down.
 
-    Returns 0 on a normal shutdown, 1 when the parameters are invalid (reason logged).
+    Returns 0 on a normal shutdown, 2 when the parameters are invalid (one FATAL line).
+    ``--help``: prints :func:`help_text` and returns 0 without starting ROS.
     """
+    if wants_help(args):
+        print(help_text())
+        return 0
     return run_node(StarTrackerSim, NODE_NAME, args)
 
 

@@ -1,6 +1,6 @@
 # alignment_node parameters: the paper scenario (config/st1.yaml + config/st2.yaml,
-# config/scenarios/paper.yaml). Names, units and ranges: docs/parameters.md (generated from
-# startracker_align/core/config.py); the offline `startracker-align process --params` reads
+# config/scenarios/paper.yaml). Names, units and ranges: docs/interfaces.md and
+# startracker_align/core/config.py; the offline `startracker-align process --params` reads
 # this same file.
 alignment_node:
   ros__parameters:

@@ -206,8 +206,9 @@ def extract_ros_parameters(doc: Any, node_name: str,
         raise ValueError(f"{where}: expected a mapping of node names")
     for key in (node_name, "/" + node_name, "/**"):
         sect = doc.get(key)
-        if isinstance(sect, dict) and isinstance(sect.get("ros__parameters"), dict):
-            return sect["ros__parameters"]
+        params = sect.get("ros__parameters") if isinstance(sect, dict) else None
+        if isinstance(params, dict):
+            return params
     raise ValueError(f"{where}: no '{node_name}: ros__parameters:' section")
 
 

@@ -8,10 +8,12 @@ from dataclasses import dataclass
 
 
 from startracker_align.bags.errors import BagError
+from startracker_align.core.names import TRACKER_NAME_PATTERN
 from startracker_align.bags.serialization import ATTITUDE_MSGTYPE, STARS_MSGTYPE
 
 
-_TRACKER_TOPIC = re.compile(r'^/(?P<name>[A-Za-z][A-Za-z0-9_]*)/(?P<kind>attitude|stars)$')
+#: ``/<name>/attitude`` or ``/<name>/stars``, ``<name>`` by the one tracker-name rule.
+_TRACKER_TOPIC = re.compile(rf'^/(?P<name>{TRACKER_NAME_PATTERN})/(?P<kind>attitude|stars)$')
 
 
 @dataclass(frozen=True)

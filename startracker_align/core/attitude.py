@@ -266,7 +266,8 @@ def wahba_svd(body_unit: FloatArray, icrf_unit: FloatArray, weights: FloatArray)
     b_mat = (icrf_unit * weights[:, None]).T @ body_unit   # attitude profile B = Σ w r bᵀ
     u, _, vt = np.linalg.svd(b_mat)
     d = float(np.sign(np.linalg.det(u) * np.linalg.det(vt)))  # proper rotation: det A = +1
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+    a_mat: FloatArray = u @ np.diag([1.0, 1.0, d]) @ vt
+    return a_mat
 
 
 def fuse_attitude(trackers: Sequence[TrackerStars],

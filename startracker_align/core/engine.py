@@ -530,8 +530,9 @@ def save_state_file(path: str | Path, state: dict[str, Any]) -> None:
     write_text_atomic(path, json.dumps(state, allow_nan=False))
 
 
-def load_state_file(path: str | Path) -> dict[str, Any]:
-    """Read a state file; raises :class:`StateError` for a missing, truncated or corrupt one."""
+def load_state_file(path: str | Path) -> Any:
+    """Read a state file (the JSON document, checked by :meth:`AlignmentEngine.load_state_dict`);
+    raises :class:`StateError` for a missing, truncated or corrupt one."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:

@@ -18,7 +18,14 @@ from msg_adapters.diagnostics import (
     make_diagnostic_array,
     numpy_to_diagnostic_status,
 )
-from msg_adapters.ellipsoid import ellipsoid_to_numpy, numpy_to_ellipsoid
+from msg_adapters.ellipsoid import (
+    attitude_covariance_to_numpy,
+    ellipsoid_to_numpy,
+    numpy_to_attitude_covariance,
+    numpy_to_ellipsoid,
+    numpy_to_spd_matrix,
+    spd_matrix_to_numpy,
+)
 from msg_adapters.errors import AdapterError, AdapterReason
 from msg_adapters.quaternion_stamped import (
     numpy_to_quaternion_stamped,
@@ -35,17 +42,21 @@ __all__ = [
     'AdapterError',
     'AdapterReason',
     'StarArrays',
+    'attitude_covariance_to_numpy',
     'diagnostic_array_stamp_ns',
     'diagnostic_array_to_dicts',
     'diagnostic_status_to_dict',
     'ellipsoid_to_numpy',
     'format_diagnostic_value',
     'make_diagnostic_array',
+    'numpy_to_attitude_covariance',
     'numpy_to_diagnostic_status',
     'numpy_to_ellipsoid',
     'numpy_to_quaternion_stamped',
+    'numpy_to_spd_matrix',
     'pointcloud2_to_stars',
     'quaternion_stamped_to_numpy',
+    'spd_matrix_to_numpy',
     'stamp_ns_to_time',
     'star_cloud_stamp_ns',
     'stars_to_pointcloud2',

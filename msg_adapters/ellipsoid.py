@@ -1,9 +1,16 @@
-"""``std_msgs/msg/Float64MultiArray`` <-> the ellipsoid shape matrix ``P`` (3, 3), rad².
+"""``std_msgs/msg/Float64MultiArray`` <-> a symmetric positive definite (3, 3) matrix, rad².
 
-Contract (``/alignment/<name>/ellipsoid``): ``P`` row-major in ``data``,
-``layout.dim = [rows size 3 stride 9, cols size 3 stride 3]``, ``data_offset = 0``.
-``P`` is the symmetric positive definite matrix of the guaranteed set
-``{θ : (θ − θ̂)ᵀ P⁻¹ (θ − θ̂) ≤ 1}``.
+Two topics of the contract carry one, in the same layout: the matrix row-major in ``data``,
+``layout.dim = [rows size 3 stride 9, cols size 3 stride 3]``, ``data_offset = 0``:
+
+* ``/alignment/<name>/ellipsoid``: the shape matrix ``P`` of the guaranteed set
+  ``{θ : (θ − θ̂)ᵀ P⁻¹ (θ − θ̂) ≤ 1}`` (:func:`ellipsoid_to_numpy` / :func:`numpy_to_ellipsoid`);
+* ``/alignment/attitude_covariance``: the error covariance ``C`` of the fused attitude
+  (rotation-vector error in the ``<ref>`` frame; :func:`attitude_covariance_to_numpy` /
+  :func:`numpy_to_attitude_covariance`).
+
+Both pairs are :func:`spd_matrix_to_numpy` / :func:`numpy_to_spd_matrix`, with the argument's
+name in the writer's errors.
 """
 
 from __future__ import annotations
@@ -43,19 +50,20 @@ def _validate_matrix(p: np.ndarray, path: str, symmetry_rtol: float) -> None:
         ) from None
 
 
-def ellipsoid_to_numpy(msg: Any, symmetry_rtol: float = SYMMETRY_RTOL) -> FloatArray:
-    """Read the ellipsoid matrix ``P`` from a ``Float64MultiArray``.
+def spd_matrix_to_numpy(msg: Any, symmetry_rtol: float = SYMMETRY_RTOL) -> FloatArray:
+    """Read a symmetric positive definite ``(3, 3)`` matrix from a ``Float64MultiArray``.
 
     Args:
         msg: a ``std_msgs/msg/Float64MultiArray`` (or an object with the same attributes).
         symmetry_rtol: largest accepted ``max|P - Pᵀ| / max|P|``.
 
     Returns:
-        ``P`` as a float64 array ``(3, 3)``, the message's values exactly (not symmetrised).
+        The matrix as a float64 array ``(3, 3)``, the message's values exactly (not
+        symmetrised).
 
     Raises:
         AdapterError: layout other than the contract's, ``len(data) != 9``, non-finite,
-            asymmetric or non-positive-definite ``P``.
+            asymmetric or non-positive-definite matrix.
     """
     layout = get_field(msg, 'layout', 'layout')
     dims = list(get_field(layout, 'dim', 'layout.dim'))
@@ -90,29 +98,66 @@ def ellipsoid_to_numpy(msg: Any, symmetry_rtol: float = SYMMETRY_RTOL) -> FloatA
     return p
 
 
-def numpy_to_ellipsoid(p_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL
-                       ) -> Float64MultiArray:
-    """Build the contract's ``Float64MultiArray`` for ``P``.
+def numpy_to_spd_matrix(m_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL,
+                        name: str = 'm_rad2') -> Float64MultiArray:
+    """Build the contract's ``Float64MultiArray`` for a symmetric positive definite matrix.
 
     Args:
-        p_rad2: ``(3, 3)`` symmetric positive definite shape matrix, rad²; written row-major
-            exactly as given.
-        symmetry_rtol: largest accepted ``max|P - Pᵀ| / max|P|``.
+        m_rad2: ``(3, 3)`` symmetric positive definite matrix, rad²; written row-major exactly
+            as given.
+        symmetry_rtol: largest accepted ``max|M - Mᵀ| / max|M|``.
+        name: the argument's name in the errors.
 
     Raises:
-        AdapterError: wrong shape, non-finite, asymmetric or non-positive-definite ``P``.
+        AdapterError: wrong shape, non-finite, asymmetric or non-positive-definite matrix.
     """
     try:
-        p = np.array(p_rad2, dtype=np.float64)
+        m = np.array(m_rad2, dtype=np.float64)
     except (TypeError, ValueError):
-        raise AdapterError('p_rad2', f'expected a (3, 3) float matrix, got '
-                           f'{type(p_rad2).__name__}') from None
-    if p.shape != (3, 3):
-        raise AdapterError('p_rad2', f'expected shape (3, 3), got {p.shape}')
-    _validate_matrix(p, 'p_rad2', symmetry_rtol)
+        raise AdapterError(name, f'expected a (3, 3) float matrix, got '
+                           f'{type(m_rad2).__name__}') from None
+    if m.shape != (3, 3):
+        raise AdapterError(name, f'expected shape (3, 3), got {m.shape}')
+    _validate_matrix(m, name, symmetry_rtol)
     layout = MultiArrayLayout(
         dim=[MultiArrayDimension(label=label, size=size, stride=stride)
              for label, size, stride in _DIMS],
         data_offset=0,
     )
-    return Float64MultiArray(layout=layout, data=array.array('d', p.ravel(order='C').tolist()))
+    return Float64MultiArray(layout=layout, data=array.array('d', m.ravel(order='C').tolist()))
+
+
+def ellipsoid_to_numpy(msg: Any, symmetry_rtol: float = SYMMETRY_RTOL) -> FloatArray:
+    """Read the ellipsoid matrix ``P`` ``(3, 3)`` (rad²) from ``/alignment/<name>/ellipsoid``.
+
+    As :func:`spd_matrix_to_numpy`.
+    """
+    return spd_matrix_to_numpy(msg, symmetry_rtol)
+
+
+def numpy_to_ellipsoid(p_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL
+                       ) -> Float64MultiArray:
+    """Build ``/alignment/<name>/ellipsoid`` for the shape matrix ``P`` ``(3, 3)``, rad².
+
+    As :func:`numpy_to_spd_matrix` (errors name ``p_rad2``).
+    """
+    return numpy_to_spd_matrix(p_rad2, symmetry_rtol, 'p_rad2')
+
+
+def attitude_covariance_to_numpy(msg: Any, symmetry_rtol: float = SYMMETRY_RTOL) -> FloatArray:
+    """Read the fused attitude's covariance ``C`` ``(3, 3)`` (rad²) from
+    ``/alignment/attitude_covariance``.
+
+    As :func:`spd_matrix_to_numpy`.
+    """
+    return spd_matrix_to_numpy(msg, symmetry_rtol)
+
+
+def numpy_to_attitude_covariance(c_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL
+                                 ) -> Float64MultiArray:
+    """Build ``/alignment/attitude_covariance`` for the covariance ``C`` ``(3, 3)``, rad²
+    (rotation-vector error of the fused attitude, ``<ref>`` frame).
+
+    As :func:`numpy_to_spd_matrix` (errors name ``c_rad2``).
+    """
+    return numpy_to_spd_matrix(c_rad2, symmetry_rtol, 'c_rad2')

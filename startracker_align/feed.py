@@ -5,8 +5,11 @@ of tracker ``<name>`` becomes a call of :meth:`AlignmentEngine.add_attitude` /
 :meth:`AlignmentEngine.add_stars`: the same adapters, the same checks, the same drop reasons.
 The live node calls it from its subscription callbacks with the receive time;
 :func:`startracker_align.offline.process.process_bag` calls it for every tracker message of a bag,
-in log-time order, with the log time (= the recorder's receive time) as receive time. The same
-message sequence therefore gives bit-identical estimates live and offline.
+in log-time order, with the log time (= the recorder's receive time) as receive time. Each call
+returns a :class:`FeedOutput`: the pair updates the message completed and the fused attitudes
+(:meth:`AlignmentEngine.take_fused_attitudes`, taken here and nowhere else) of the exposures they
+completed. The same message sequence therefore gives bit-identical estimates and fused attitudes
+live and offline.
 
 A message the adapters refuse is counted with :meth:`AlignmentEngine.reject` under the
 :class:`~startracker_align.core.reasons.DropReason` that :func:`rejection_reason` maps the
@@ -18,6 +21,7 @@ Clouds of more than ``max_stars_per_frame`` points are refused by the adapter be
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 from msg_adapters import (
@@ -27,6 +31,7 @@ from msg_adapters import (
     quaternion_stamped_to_numpy,
     star_cloud_stamp_ns,
 )
+from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
 from startracker_align.core.reasons import DropReason
 from startracker_align.core.types import StarFrame
@@ -64,6 +69,21 @@ def rejection_reason(error: AdapterError, kind: str) -> DropReason:
 RefusedCallback = Callable[[str, str, DropReason, AdapterError], None]
 
 
+@dataclass(frozen=True)
+class FeedOutput:
+    """What one tracker message produced, oldest first; both lists possibly empty.
+
+    Attributes:
+        updates: the pair updates it completed (``/alignment/<name>/...``, ``--history``).
+        attitudes: the fused attitudes of the reference exposures those updates completed
+            (``/alignment/attitude`` + ``/alignment/attitude_covariance``, ``--attitude``);
+            published after the updates.
+    """
+
+    updates: list[PairUpdate] = field(default_factory=list)
+    attitudes: list[FusedAttitude] = field(default_factory=list)
+
+
 class EngineFeed:
     """Turn tracker messages into engine calls (shared by the node and the offline tool).
 
@@ -79,7 +99,7 @@ class EngineFeed:
         self.engine = engine
         self.on_refused = on_refused
 
-    def attitude(self, tracker: str, msg: Any, receive_ns: int | None = None) -> list[PairUpdate]:
+    def attitude(self, tracker: str, msg: Any, receive_ns: int | None = None) -> FeedOutput:
         """Feed ``/<tracker>/attitude`` (``geometry_msgs/msg/QuaternionStamped``, frame icrf).
 
         Args:
@@ -88,7 +108,7 @@ class EngineFeed:
             receive_ns: receive time, ns (live: node clock; offline: the bag's log time).
 
         Returns:
-            The pair updates this message completed (possibly none).
+            The pair updates and fused attitudes this message completed (possibly none).
         """
         try:
             stamp_ns, q_xyzw = quaternion_stamped_to_numpy(
@@ -96,10 +116,10 @@ class EngineFeed:
             )
         except AdapterError as exc:
             self._refuse(tracker, 'attitude', exc)
-            return []
-        return self.engine.add_attitude(tracker, stamp_ns, q_xyzw, receive_ns)
+            return self._output([])
+        return self._output(self.engine.add_attitude(tracker, stamp_ns, q_xyzw, receive_ns))
 
-    def stars(self, tracker: str, msg: Any, receive_ns: int | None = None) -> list[PairUpdate]:
+    def stars(self, tracker: str, msg: Any, receive_ns: int | None = None) -> FeedOutput:
         """Feed ``/<tracker>/stars`` (``sensor_msgs/msg/PointCloud2``, frame ``<tracker>``).
 
         Args and returns as :meth:`attitude`.
@@ -110,8 +130,14 @@ class EngineFeed:
             stamp_ns = star_cloud_stamp_ns(msg)
         except AdapterError as exc:
             self._refuse(tracker, 'stars', exc)
-            return []
-        return self.engine.add_stars(tracker, stamp_ns, StarFrame(*arrays), receive_ns)
+            return self._output([])
+        return self._output(self.engine.add_stars(tracker, stamp_ns, StarFrame(*arrays),
+                                                  receive_ns))
+
+    def _output(self, updates: list[PairUpdate]) -> FeedOutput:
+        """The updates and every fused attitude the engine holds: taken after every message
+        (a refused one too), so none waits for a later message."""
+        return FeedOutput(updates, self.engine.take_fused_attitudes())
 
     def _refuse(self, tracker: str, kind: str, error: AdapterError) -> None:
         reason = rejection_reason(error, kind)

@@ -34,7 +34,7 @@ from msg_adapters import (  # noqa: E402
     numpy_to_quaternion_stamped,
     stars_to_pointcloud2,
 )
-from startracker_align.feed import EngineFeed  # noqa: E402
+from startracker_align.feed import EngineFeed, FeedOutput  # noqa: E402
 from startracker_align.offline.process import HISTORY_COLUMNS  # noqa: E402
 from startracker_align.offline.simulate import write_scenario_bag  # noqa: E402
 
@@ -267,8 +267,8 @@ def test_engine_feed_counts_refused_messages_and_leaves_the_estimate(work: Path)
     bad_att = numpy_to_quaternion_stamped(e2.stamp_ns, e2.attitude_xyzw, 'icrf')
     bad_att.header.frame_id = 'st2'
     cloud = stars_to_pointcloud2(e2.stamp_ns, 'st2', e2.stars)
-    assert feed.attitude('st2', bad_att, e2.stamp_ns) == []
-    assert feed.stars('st1', cloud, e2.stamp_ns) == []  # frame st2 on st1's topic
+    assert feed.attitude('st2', bad_att, e2.stamp_ns) == FeedOutput([], [])
+    assert feed.stars('st1', cloud, e2.stamp_ns) == FeedOutput([], [])  # st2 on st1's topic
     assert refused == [('st2', 'attitude', 'wrong_frame_id'), ('st1', 'stars', 'wrong_frame_id')]
     assert engine.counters['st2']['wrong_frame_id'] == 1
     assert engine.counters['st1']['wrong_frame_id'] == 1
@@ -276,9 +276,14 @@ def test_engine_feed_counts_refused_messages_and_leaves_the_estimate(work: Path)
     # the good messages of the same exposure still make an update
     feed.attitude('st1', numpy_to_quaternion_stamped(e1.stamp_ns, e1.attitude_xyzw, 'icrf'))
     feed.stars('st1', stars_to_pointcloud2(e1.stamp_ns, 'st1', e1.stars))
-    assert feed.attitude('st2', good_att) == []
-    (update,) = feed.stars('st2', cloud)
+    assert feed.attitude('st2', good_att) == FeedOutput([], [])
+    out = feed.stars('st2', cloud)
+    (update,) = out.updates
     assert update.tracker == 'st2' and update.frames == 1
+    # the exposure's fused attitude comes with the update that completed it, taken once
+    (fused,) = out.attitudes
+    assert fused.stamp_ns == e1.stamp_ns and fused.reference == 'st1'
+    assert engine.take_fused_attitudes() == []
 
 
 def test_engine_feed_refuses_oversized_clouds_before_decoding(work: Path) -> None:
@@ -288,7 +293,7 @@ def test_engine_feed_refuses_oversized_clouds_before_decoding(work: Path) -> Non
     e = load_scenario('paper').simulator('st2').exposure(0)
     cloud = stars_to_pointcloud2(e.stamp_ns, 'st2', e.stars)
     cloud.width = cfg.max_stars_per_frame + 1  # data no longer matches: must not be read
-    assert feed.stars('st2', cloud) == []
+    assert feed.stars('st2', cloud) == FeedOutput([], [])
     assert dict(engine.counters['st2']) == {'too_many_stars': 1}
 
 

@@ -20,11 +20,13 @@ from startracker_align.core.rotations import validate_unit_quat
 from startracker_align.core.types import StarFrame
 from msg_adapters import (
     AdapterError,
+    attitude_covariance_to_numpy,
     diagnostic_array_stamp_ns,
     diagnostic_array_to_dicts,
     ellipsoid_to_numpy,
     format_diagnostic_value,
     make_diagnostic_array,
+    numpy_to_attitude_covariance,
     numpy_to_diagnostic_status,
     numpy_to_ellipsoid,
     numpy_to_quaternion_stamped,
@@ -705,6 +707,40 @@ def test_ellipsoid_symmetry_tolerance_is_relative():
 def test_ellipsoid_writer_rejects(p, match):
     with pytest.raises(AdapterError, match=match):
         numpy_to_ellipsoid(p)
+
+
+def test_attitude_covariance_round_trip_bit_exact_in_the_ellipsoid_layout():
+    """``/alignment/attitude_covariance`` has the ellipsoid's layout (contract) and the same
+    message for the same matrix."""
+    rng = np.random.default_rng(15)
+    for _ in range(20):
+        c = _random_spd(rng, scale=10.0 ** rng.uniform(-14, -6))
+        msg = numpy_to_attitude_covariance(c)
+        assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [
+            ('rows', 3, 9), ('cols', 3, 3)]
+        assert msg.layout.data_offset == 0
+        assert list(msg.data) == c.ravel().tolist()  # row-major
+        assert msg == numpy_to_ellipsoid(c)
+        back = attitude_covariance_to_numpy(msg)
+        assert back.shape == (3, 3) and back.tobytes() == c.tobytes()
+
+
+@pytest.mark.parametrize('c, match', [
+    (np.eye(2), r'c_rad2: expected shape \(3, 3\), got \(2, 2\)'),
+    (np.diag([1.0, 1.0, 0.0]), r'c_rad2: not positive definite'),
+    (np.diag([1.0, math.nan, 1.0]), r'c_rad2: non-finite entry'),
+    (np.array([[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]), r'c_rad2: not symmetric'),
+])
+def test_attitude_covariance_writer_rejects(c, match):
+    with pytest.raises(AdapterError, match=match):
+        numpy_to_attitude_covariance(c)
+
+
+def test_attitude_covariance_reader_rejects_what_the_ellipsoid_reader_rejects():
+    with pytest.raises(AdapterError, match=r'data: not positive definite'):
+        attitude_covariance_to_numpy(_ellipsoid_ns(data=[1.0, 0, 0, 0, -1, 0, 0, 0, 1]))
+    with pytest.raises(AdapterError, match=r'layout.data_offset: expected 0, got 1'):
+        attitude_covariance_to_numpy(_ellipsoid_ns(data_offset=1))
 
 
 # ----------------------------------------------------------------------- diagnostics

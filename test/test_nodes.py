@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import array
 from collections.abc import Callable, Iterator
+from functools import partial
 import json
 import math
 from pathlib import Path
@@ -26,18 +27,21 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import GLOBAL_PARAMETERS, TRACKER_PARAMETERS, AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine, load_state_file
 from startracker_align.core.simulator import (TrackerSimulator, TrackerSpec, load_scenario,
                                               tracker_params_from_ros_yaml)
 from startracker_align.core.types import StarFrame
-from msg_adapters import (AdapterError, numpy_to_quaternion_stamped,
+from msg_adapters import (AdapterError, attitude_covariance_to_numpy, numpy_to_quaternion_stamped,
                           pointcloud2_to_stars, quaternion_stamped_to_numpy,
                           star_cloud_stamp_ns, stars_to_pointcloud2)
-from startracker_align.nodes.alignment_node import (NODE_PARAMETERS, AlignmentNode,
+from startracker_align.nodes.alignment_node import (NODE_PARAMETERS, OUTPUT_QOS, AlignmentNode,
                                                     rejection_reason)
+from startracker_align.feed import EngineFeed
 from startracker_align.nodes.star_tracker_sim import (PARAMETER_DESCRIPTIONS, TRACKER_QOS,
                                                       StarTrackerSim)
 
@@ -364,6 +368,99 @@ def test_bad_cloud_counted_and_estimate_unchanged(make_harness: Callable[..., Ha
     status = node.pair_status('st2')
     assert status.level == bytes([0]), status.message
     assert status.name == 'st1-st2' and isinstance(status.values[0], KeyValue)
+
+
+def _keep(store: dict[int, object], msg: object, info: dict) -> None:
+    store[info['publication_sequence_number']] = msg
+
+
+def test_fused_attitude_published_by_the_contract(make_harness: Callable[..., Harness]) -> None:
+    """``/alignment/attitude`` (frame icrf, the reference exposure's stamp) and
+    ``/alignment/attitude_covariance`` (the ellipsoid's layout), one pair per exposure, paired
+    by publication sequence number, equal to an EngineFeed run on the same messages."""
+    h = make_harness(AlignmentNode, paper_overrides())
+    attitude: dict[int, QuaternionStamped] = {}
+    covariance: dict[int, Float64MultiArray] = {}
+    h.helper.create_subscription(QuaternionStamped, '/alignment/attitude',
+                                 partial(_keep, attitude), RELIABLE_10)
+    h.helper.create_subscription(Float64MultiArray, '/alignment/attitude_covariance',
+                                 partial(_keep, covariance), RELIABLE_10)
+    feed = Feeder(h)
+    first = feed.k + 1
+    feed.exposures(3)
+    h.spin_until(lambda: len(attitude) == len(covariance) == 3, 'three fused attitudes')
+
+    offline = EngineFeed(AlignmentEngine(h.node.cfg))
+    expected = []
+    for k in range(first, first + 3):
+        for t in ('st1', 'st2'):
+            exp = feed.sims[t].exposure(k)
+            offline.attitude(t, numpy_to_quaternion_stamped(exp.stamp_ns, exp.attitude_xyzw,
+                                                            'icrf'))
+            expected += offline.stars(t, stars_to_pointcloud2(exp.stamp_ns, t, exp.stars)
+                                      ).attitudes
+    assert len(expected) == 3
+    assert sorted(attitude) == sorted(covariance)
+    for seq, fused, k in zip(sorted(attitude), expected, range(first, first + 3), strict=True):
+        msg = attitude[seq]
+        assert msg.header.frame_id == 'icrf'
+        stamp_ns, q = quaternion_stamped_to_numpy(msg, expected_frame_id='icrf')
+        assert stamp_ns == fused.stamp_ns == feed.sims['st1'].exposure(k).stamp_ns
+        assert q.tolist() == fused.q_ref_in_icrf_xyzw.tolist()
+        cov = covariance[seq]
+        assert [(d.label, d.size, d.stride) for d in cov.layout.dim] == [
+            ('rows', 3, 9), ('cols', 3, 3)]
+        assert cov.layout.data_offset == 0
+        assert list(cov.data) == fused.covariance_rad2.ravel().tolist()
+        assert attitude_covariance_to_numpy(cov).tobytes() == fused.covariance_rad2.tobytes()
+    # the same QoS as the other estimates (the graph does not report the depth)
+    for topic in ('/alignment/attitude', '/alignment/attitude_covariance'):
+        (info,) = h.helper.get_publishers_info_by_topic(topic)
+        assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+    assert [pub.qos_profile for pub in h.node._attitude_outputs] == [OUTPUT_QOS, OUTPUT_QOS]
+    assert OUTPUT_QOS.depth == 10
+
+
+def test_non_finite_fused_attitude_not_published_and_counted(
+        make_harness: Callable[..., Harness]) -> None:
+    h = make_harness(AlignmentNode, paper_overrides())
+    node = h.node
+    received: dict[int, QuaternionStamped] = {}
+    h.helper.create_subscription(QuaternionStamped, '/alignment/attitude',
+                                 partial(_keep, received), RELIABLE_10)
+    h.spin_until(lambda: node.count_subscribers('/alignment/attitude') == 1, 'the subscriber')
+    good = FusedAttitude(10**9, 'st1', np.array([0.0, 0.0, 0.0, 1.0]), 1e-10 * np.eye(3),
+                         {'st1': 3}, {'st1': 0})
+    bad_q = FusedAttitude(10**9, 'st1', np.array([0.0, math.nan, 0.0, 1.0]),
+                          1e-10 * np.eye(3), {'st1': 3}, {'st1': 0})
+    bad_c = FusedAttitude(10**9, 'st1', np.array([0.0, 0.0, 0.0, 1.0]),
+                          np.diag([1e-10, math.inf, 1e-10]), {'st1': 3}, {'st1': 0})
+    not_spd = FusedAttitude(10**9, 'st1', np.array([0.0, 0.0, 0.0, 1.0]),
+                            np.diag([1e-10, -1e-10, 1e-10]), {'st1': 3}, {'st1': 0})
+    assert not node._publish_attitude(bad_q)
+    assert not node._publish_attitude(bad_c)
+    assert not node._publish_attitude(not_spd)
+    assert dict(node.engine.counters['st1']) == {'non_finite_output': 2, 'invalid_output': 1}
+    assert node._publish_attitude(good)
+    h.spin_until(lambda: len(received) == 1, 'the good one')
+    for _ in range(5):
+        h.executor.spin_once(timeout_sec=0.05)
+    assert len(received) == 1
+
+
+def test_no_fused_attitude_when_switched_off(make_harness: Callable[..., Harness]) -> None:
+    h = make_harness(AlignmentNode, paper_overrides(fused_attitude=False))
+    received: list[QuaternionStamped] = []
+    misalignment: list[QuaternionStamped] = []
+    h.helper.create_subscription(QuaternionStamped, '/alignment/attitude', received.append,
+                                 RELIABLE_10)
+    h.helper.create_subscription(QuaternionStamped, '/alignment/st2/misalignment',
+                                 misalignment.append, RELIABLE_10)
+    Feeder(h).exposures(2)
+    h.spin_until(lambda: len(misalignment) == 2, 'the two estimates')
+    for _ in range(5):
+        h.executor.spin_once(timeout_sec=0.05)
+    assert received == []
 
 
 def test_reset_and_save_services(make_harness: Callable[..., Harness], tmp_path: Path) -> None:

@@ -40,8 +40,16 @@ each of the three publishers publishes nothing but these updates, so the outputs
 carry equal publication sequence numbers (rmw message info), which is how a subscriber pairs an
 ellipsoid with its stamp. An update whose outputs are not finite (or that the
 adapters refuse) is not published at all and is counted (``non_finite_output`` /
-``invalid_output``). ``/diagnostics`` (``DiagnosticArray``, every ``diagnostics_period_s``): one
-status per pair, named ``<ref>-<name>``, see :meth:`AlignmentNode.pair_status`.
+``invalid_output``). The fused attitude of an exposure (``fused_attitude`` on), same QoS:
+``/alignment/attitude`` (``QuaternionStamped``, frame ``icrf``, orientation of ``<ref>``,
+stamped with the reference exposure) and ``/alignment/attitude_covariance``
+(``Float64MultiArray``, C 3 x 3 row-major, rad², the ellipsoid's layout; paired with its
+attitude by publication sequence number, as the ellipsoid), published back to back in the same
+callback right after the pair outputs of that exposure, every one (``publish_rate_limit_hz`` is
+per aligned tracker and does not apply), exactly the rows of ``process --attitude``; a
+non-finite (or refused) one is not published and is counted under the reference tracker.
+``/diagnostics`` (``DiagnosticArray``, every ``diagnostics_period_s``): one status per pair,
+named ``<ref>-<name>``, see :meth:`AlignmentNode.pair_status`.
 
 Parameters: the core's tables (:data:`~startracker_align.core.config.GLOBAL_PARAMETERS`, and
 :data:`~startracker_align.core.config.TRACKER_PARAMETERS` as ``<name>.<param>`` for the reference
@@ -96,6 +104,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
+from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import (GLOBAL_PARAMETERS, TRACKER_PARAMETERS,
                                            AlignmentConfig, ParameterSpec)
 from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateError,
@@ -103,13 +112,13 @@ from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateErr
 from startracker_align.core.reasons import DropReason
 from startracker_align.core.rotations import ARCSEC_PER_RAD
 from msg_adapters import (AdapterError, make_diagnostic_array,
-                          numpy_to_diagnostic_status, numpy_to_ellipsoid,
-                          numpy_to_quaternion_stamped)
+                          numpy_to_attitude_covariance, numpy_to_diagnostic_status,
+                          numpy_to_ellipsoid, numpy_to_quaternion_stamped)
 from msg_adapters.diagnostics import OK, WARN
 from startracker_align.nodes._main import run_node
 from startracker_align.nodes._ros_params import (declare_spec, is_float_kind, merged_values,
                                                  python_value, read_parameter)
-from startracker_align.feed import EngineFeed, rejection_reason
+from startracker_align.feed import ATTITUDE_FRAME_ID, EngineFeed, FeedOutput, rejection_reason
 
 __all__ = ['AlignmentNode', 'INPUT_QOS', 'NODE_PARAMETERS', 'OUTPUT_QOS', 'main',
            'rejection_reason']
@@ -235,6 +244,11 @@ class AlignmentNode(Node):
                 self.create_publisher(Float64MultiArray, f'/alignment/{name}/ellipsoid',
                                       OUTPUT_QOS),
             )
+        self._attitude_outputs = (
+            self.create_publisher(QuaternionStamped, '/alignment/attitude', OUTPUT_QOS),
+            self.create_publisher(Float64MultiArray, '/alignment/attitude_covariance',
+                                  OUTPUT_QOS),
+        )
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         overrides = QoSOverridingOptions.with_default_policies()
         for name in self.cfg.all_trackers:
@@ -356,7 +370,7 @@ class AlignmentNode(Node):
     def _on_stars(self, tracker: str, msg: PointCloud2) -> None:
         self._on_message(tracker, 'stars', self._feed.stars, msg)
 
-    def _on_message(self, tracker: str, kind: str, feed: Callable[..., list[PairUpdate]],
+    def _on_message(self, tracker: str, kind: str, feed: Callable[..., FeedOutput],
                     msg: Any) -> None:
         """One tracker message: bookkeeping, the feed, publishing what it returns.
 
@@ -368,7 +382,7 @@ class AlignmentNode(Node):
         receive_ns = self._now_ns()
         self._heard(tracker, receive_ns)
         try:
-            updates = feed(tracker, msg, receive_ns)
+            out = feed(tracker, msg, receive_ns)
         except Exception as exc:  # noqa: BLE001 - one message must never stop the node
             self.engine.reject(tracker, DropReason.INTERNAL_ERROR)
             self.get_logger().error(
@@ -376,7 +390,9 @@ class AlignmentNode(Node):
                 f'{type(exc).__name__}: {exc}\n{traceback.format_exc()}',
                 throttle_duration_sec=LOG_THROTTLE_S)
             return
-        self._handle(updates)
+        self._handle(out.updates)
+        for fused in out.attitudes:
+            self._publish_attitude(fused)
 
     # -- outputs ---------------------------------------------------------------------------
     def _handle(self, updates: list[PairUpdate]) -> None:
@@ -429,6 +445,30 @@ class AlignmentNode(Node):
             pub.publish(msg)
         status.last_published_stamp_ns = update.stamp_ns
         status.published += 1
+        return True
+
+    def _publish_attitude(self, fused: FusedAttitude) -> bool:
+        """Publish ``/alignment/attitude`` and its covariance back to back; ``False`` (and
+        counted under the reference tracker) if not finite or refused by the adapters."""
+        ref = fused.reference
+        if not (np.all(np.isfinite(fused.q_ref_in_icrf_xyzw)) and
+                np.all(np.isfinite(fused.covariance_rad2))):
+            self.engine.reject(ref, DropReason.NON_FINITE_OUTPUT)
+            self.get_logger().error(f'{ref}: non-finite fused attitude at stamp '
+                                    f'{fused.stamp_ns} not published',
+                                    throttle_duration_sec=LOG_THROTTLE_S)
+            return False
+        try:
+            msgs = (numpy_to_quaternion_stamped(fused.stamp_ns, fused.q_ref_in_icrf_xyzw,
+                                                ATTITUDE_FRAME_ID),
+                    numpy_to_attitude_covariance(fused.covariance_rad2))
+        except AdapterError as exc:
+            self.engine.reject(ref, DropReason.INVALID_OUTPUT)
+            self.get_logger().error(f'{ref}: fused attitude at stamp {fused.stamp_ns} not '
+                                    f'published: {exc}', throttle_duration_sec=LOG_THROTTLE_S)
+            return False
+        for pub, msg in zip(self._attitude_outputs, msgs):
+            pub.publish(msg)
         return True
 
     # -- diagnostics -----------------------------------------------------------------------

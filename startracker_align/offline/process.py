@@ -24,9 +24,10 @@ from startracker_align.bags import (
     message_decoder,
     open_bag,
 )
+from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
-from startracker_align.feed import EngineFeed
+from startracker_align.feed import EngineFeed, FeedOutput
 
 #: Columns of the ``--history`` CSV, one row per estimate update.
 HISTORY_COLUMNS: tuple[str, ...] = (
@@ -47,6 +48,7 @@ class OfflineResult:
         config: the alignment configuration used.
         final: last update of every aligned tracker that got one, ``{name: PairUpdate}``.
         history: every update, in order.
+        attitudes: every fused attitude (one per fused reference exposure), in order.
         pairs_used: total star pairs used per aligned tracker over all exposures.
         counters: drop counters by tracker and reason (engine's and :class:`EngineFeed`'s).
         messages: tracker messages fed.
@@ -56,6 +58,7 @@ class OfflineResult:
     config: AlignmentConfig
     final: dict[str, PairUpdate] = field(default_factory=dict)
     history: list[PairUpdate] = field(default_factory=list)
+    attitudes: list[FusedAttitude] = field(default_factory=list)
     pairs_used: dict[str, int] = field(default_factory=dict)
     counters: dict[str, dict[str, int]] = field(default_factory=dict)
     messages: int = 0
@@ -113,7 +116,7 @@ def process_bag(
         _check_tracker_topics(bag.topics, cfg)
         engine = AlignmentEngine(cfg)
         feed = EngineFeed(engine)
-        route: dict[str, tuple[Callable[..., list[PairUpdate]], str]] = {}
+        route: dict[str, tuple[Callable[..., FeedOutput], str]] = {}
         for name in cfg.all_trackers:
             route[f'/{name}/attitude'] = (feed.attitude, name)
             route[f'/{name}/stars'] = (feed.stars, name)
@@ -121,9 +124,11 @@ def process_bag(
         for i, m in enumerate(bag.messages([t for t in route if t in bag.topics])):
             handler, name = route[m.topic]
             msg = decode(m.msgtype, m.cdr_bytes)
-            for update in handler(name, msg, m.log_time_ns):
+            out = handler(name, msg, m.log_time_ns)
+            for update in out.updates:
                 result.history.append(update)
                 result.final[update.tracker] = update
+            result.attitudes.extend(out.attitudes)
             result.messages = i + 1
             if progress is not None and i % 256 == 0:
                 progress(i + 1, total)

@@ -5,13 +5,17 @@ Subcommands::
     startracker-align simulate --duration S --out BAG [--params FILE] [--storage mcap|sqlite3]
                                [--scenario NAME|YAML | --tracker-params ST1.yaml ST2.yaml ...]
     startracker-align process BAG --params FILE --output OUT.json [--history OUT.csv]
-                              [--plot OUT.png] [--decoder builtin|rclpy|rosbags]
+                              [--attitude OUT.csv] [--plot OUT.png]
+                              [--decoder builtin|rclpy|rosbags]
     startracker-align bench [...]          (forwarded to startracker_align.benchmarks)
 
 ``simulate`` writes the bag the ``star_tracker_sim`` nodes would produce, straight from the
 simulator (see :func:`startracker_align.offline.simulate.write_scenario_bag`). ``process`` runs the
 alignment over a bag through the same message -> engine path as ``alignment_node``
-(:class:`startracker_align.feed.EngineFeed`) and writes the contract's JSON result.
+(:class:`startracker_align.feed.EngineFeed`) and writes the contract's JSON result, optionally
+the per-update history, the fused attitude of every exposure (``--attitude``, the values
+``alignment_node`` publishes on ``/alignment/attitude`` and ``/alignment/attitude_covariance``)
+and a convergence figure.
 
 Bad input (missing or unreadable bag or parameter file, wrong topic types, missing topics, one
 tracker only, truncated / corrupt / empty bag, unknown storage, ...) ends with one line
@@ -84,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--output', type=Path, required=True, metavar='OUT.json')
     r.add_argument('--history', type=Path, default=None, metavar='OUT.csv',
                    help='per-exposure θ̂ (rad) and ellipsoid semi-axes (arcsec)')
+    r.add_argument('--attitude', type=Path, default=None, metavar='OUT.csv',
+                   help='fused attitude of the reference per exposure: q (x y z w, icrf) and '
+                        'its covariance (upper triangle, rad²); needs fused_attitude: true')
     r.add_argument('--plot', type=Path, default=None, metavar='OUT.png',
                    help='convergence figure')
     r.add_argument('--decoder', choices=('builtin', 'rclpy', 'rosbags'), default='builtin',
@@ -210,14 +217,18 @@ def cmd_process(args: argparse.Namespace) -> int:
         plot_convergence,
         process_bag,
         result_json,
+        write_attitude_csv,
         write_history_csv,
     )
     from startracker_align.core.atomic import atomic_path
 
     cfg = _load_config(args.params)
-    outputs: list[Path] = [args.output] + [p for p in (args.history, args.plot) if p is not None]
+    optional = (args.history, args.attitude, args.plot)
+    outputs: list[Path] = [args.output] + [p for p in optional if p is not None]
     if len({p.resolve() for p in outputs}) != len(outputs):
-        raise CliError('--output, --history and --plot must be different files')
+        raise CliError('--output, --history, --attitude and --plot must be different files')
+    if args.attitude is not None and not cfg.fused_attitude:
+        raise CliError(f'--attitude needs fused_attitude: true (it is false in {args.params})')
     for path in outputs:
         _check_output_dir(path, 'output')
         if path.is_dir():
@@ -239,6 +250,9 @@ def cmd_process(args: argparse.Namespace) -> int:
             if args.history is not None:
                 with open(temps[args.history], 'w', encoding='utf-8', newline='') as f:
                     write_history_csv(result.history, f)
+            if args.attitude is not None:
+                with open(temps[args.attitude], 'w', encoding='utf-8', newline='') as f:
+                    write_attitude_csv(result.attitudes, f)
             if args.plot is not None:
                 plot_convergence(result, temps[args.plot])
     except OSError as exc:

@@ -35,7 +35,10 @@ from msg_adapters import (  # noqa: E402
     stars_to_pointcloud2,
 )
 from startracker_align.feed import EngineFeed, FeedOutput  # noqa: E402
-from startracker_align.offline.process import HISTORY_COLUMNS  # noqa: E402
+from startracker_align.offline.process import (  # noqa: E402
+    ATTITUDE_COLUMNS,
+    HISTORY_COLUMNS,
+)
 from startracker_align.offline.simulate import write_scenario_bag  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -175,6 +178,58 @@ def test_process_equals_direct_engine_feed(tmp_path: Path, work: Path, paper_bag
     assert via_bag['ellipsoid_rad2'] == last.ellipsoid_rad2.tolist()
     assert via_bag['relative_attitude_xyzw'] == last.relative_attitude_xyzw.tolist()
     assert via_bag['frames'] == last.frames
+
+
+CONTRACT_ATTITUDE_COLUMNS = [  # docs/interfaces.md, `--attitude OUT.csv`
+    'stamp_ns', 'q_x', 'q_y', 'q_z', 'q_w',
+    'c_xx_rad2', 'c_xy_rad2', 'c_xz_rad2', 'c_yy_rad2', 'c_yz_rad2', 'c_zz_rad2',
+]
+
+
+def test_process_attitude_csv_round_trip(tmp_path: Path, work: Path, paper_bag: Path) -> None:
+    """``process --attitude``: the contract's header, one row per exposure, the values of the
+    engine's fused attitudes for the simulator's arrays bit for bit (floats by repr)."""
+    out, att = tmp_path / 'out.json', tmp_path / 'attitude.csv'
+    res = run_cli('process', paper_bag, '--params', work / 'params.yaml', '--output', out,
+                  '--attitude', att)
+    assert res.returncode == 0, res.stderr
+    with att.open(newline='') as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == CONTRACT_ATTITUDE_COLUMNS
+    assert list(ATTITUDE_COLUMNS) == CONTRACT_ATTITUDE_COLUMNS
+    assert len(rows) == 1 + 20  # one per exposure of the 2 s bag
+
+    engine = AlignmentEngine(AlignmentConfig.from_yaml(work / 'params.yaml'))
+    scn = load_scenario('paper')
+    sims = [scn.simulator(n) for n in scn.tracker_names]
+    fused = []
+    for k in range(20):
+        for sim in sims:
+            e = sim.exposure(k)
+            engine.add_attitude(sim.name, e.stamp_ns, e.attitude_xyzw, e.stamp_ns)
+            engine.add_stars(sim.name, e.stamp_ns, e.stars, e.stamp_ns)
+            fused += engine.take_fused_attitudes()
+    assert len(fused) == 20
+    for k, (row, f) in enumerate(zip(rows[1:], fused, strict=True)):
+        assert int(row[0]) == f.stamp_ns == sims[0].exposure(k).stamp_ns  # st1's exposure k
+        assert [float(v) for v in row[1:5]] == f.q_ref_in_icrf_xyzw.tolist()
+        c = f.covariance_rad2
+        assert [float(v) for v in row[5:]] == [c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2],
+                                               c[2, 2]]
+        assert row[5:] == [repr(float(v)) for v in c[np.triu_indices(3)]]
+
+
+def test_process_attitude_bad_input(tmp_path: Path, work: Path, paper_bag: Path) -> None:
+    out = tmp_path / 'out.json'
+    res = run_cli('process', paper_bag, '--params', work / 'params.yaml', '--output', out,
+                  '--attitude', out)
+    assert_bad_input(res, '--output, --history, --attitude and --plot must be different files')
+    off = tmp_path / 'off.yaml'
+    off.write_text(params_text(extra='    fused_attitude: false\n'))
+    res = run_cli('process', paper_bag, '--params', off, '--output', out,
+                  '--attitude', tmp_path / 'att.csv')
+    assert_bad_input(res, '--attitude needs fused_attitude: true')
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['off.yaml']
 
 
 def _to_rosbags(store, msg):
@@ -444,7 +499,8 @@ def test_process_bad_input(tmp_path: Path, work: Path, case: str) -> None:
     out = tmp_path / 'out' / 'result.json'
     out.parent.mkdir()
     res = run_cli('process', bag, '--params', work / 'params.yaml', '--output', out,
-                  '--history', out.with_suffix('.csv'), '--plot', out.with_suffix('.png'))
+                  '--history', out.with_suffix('.csv'), '--plot', out.with_suffix('.png'),
+                  '--attitude', out.with_suffix('.attitude.csv'))
     assert_bad_input(res, 'startracker-align process: error:', *fragments)
     assert list(out.parent.iterdir()) == []  # nothing at (or next to) the output paths
 

@@ -2,7 +2,8 @@
 
 :func:`process_bag` (bag -> :class:`OfflineResult`) feeds every tracker message through
 :class:`startracker_align.feed.EngineFeed`, the node's own glue; :func:`result_json`,
-:func:`write_history_csv` and :func:`plot_convergence` write the contract's offline outputs.
+:func:`write_history_csv`, :func:`write_attitude_csv` and :func:`plot_convergence` write the
+contract's offline outputs.
 """
 
 from __future__ import annotations
@@ -34,6 +35,15 @@ HISTORY_COLUMNS: tuple[str, ...] = (
     'stamp_ns', 'tracker', 'theta_x_rad', 'theta_y_rad', 'theta_z_rad',
     'semi_axis_1_arcsec', 'semi_axis_2_arcsec', 'semi_axis_3_arcsec',
 )
+
+#: Columns of the ``--attitude`` CSV (contract), one row per fused exposure: the orientation of
+#: ``<ref>`` in ``icrf`` (x, y, z, w), then the upper triangle of its covariance C, rad².
+ATTITUDE_COLUMNS: tuple[str, ...] = (
+    'stamp_ns', 'q_x', 'q_y', 'q_z', 'q_w',
+    'c_xx_rad2', 'c_xy_rad2', 'c_xz_rad2', 'c_yy_rad2', 'c_yz_rad2', 'c_zz_rad2',
+)
+#: Row-major indices of the upper triangle of a (3, 3) matrix, in ATTITUDE_COLUMNS' order.
+_UPPER_3 = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 class ProcessError(ValueError):
@@ -198,6 +208,25 @@ def write_history_csv(history: Iterable[PairUpdate], stream: io.TextIOBase) -> N
     writer = csv.writer(stream, lineterminator='\n')
     writer.writerow(HISTORY_COLUMNS)
     writer.writerows(history_rows(history))
+
+
+def attitude_rows(attitudes: Iterable[FusedAttitude]) -> list[list[Any]]:
+    """Rows of :data:`ATTITUDE_COLUMNS`, one per fused attitude; floats by ``repr``
+    (bit-exact when read back with ``float``)."""
+    rows = []
+    for a in attitudes:
+        q = np.asarray(a.q_ref_in_icrf_xyzw, dtype=np.float64)
+        c = np.asarray(a.covariance_rad2, dtype=np.float64)
+        rows.append([int(a.stamp_ns), *map(repr, q.tolist()),
+                     *(repr(float(c[i, j])) for i, j in _UPPER_3)])
+    return rows
+
+
+def write_attitude_csv(attitudes: Iterable[FusedAttitude], stream: io.TextIOBase) -> None:
+    """Write the fused attitudes as CSV (header :data:`ATTITUDE_COLUMNS`)."""
+    writer = csv.writer(stream, lineterminator='\n')
+    writer.writerow(ATTITUDE_COLUMNS)
+    writer.writerows(attitude_rows(attitudes))
 
 
 def plot_convergence(result: OfflineResult, path: str | os.PathLike[str]) -> None:

@@ -6,8 +6,10 @@ processes it with ``startracker-align process`` (default decoder: the built-in C
 runs ``alignment_node`` (``config/alignment.yaml``) and ``bag_replay`` of the same bag as
 processes on a private ROS domain and compares what the node publishes with the offline result:
 the final ``/alignment/st2/misalignment`` and ``/alignment/st2/ellipsoid`` against the JSON's
-``misalignment_xyzw`` / ``ellipsoid_rad2`` (float64 through JSON with repr is exact), and every
-update of the run against the offline history.
+``misalignment_xyzw`` / ``ellipsoid_rad2`` (float64 through JSON with repr is exact), every
+update of the run against the offline history, and every fused attitude
+(``/alignment/attitude`` + ``/alignment/attitude_covariance``) against the rows of
+``process --attitude`` (floats by repr: exact) and the offline run's full covariance matrices.
 
 The node's tracker subscriptions are made RELIABLE for this run (its
 ``qos_overrides./<topic>.subscription.reliability`` parameters; by default they are best
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import array
 from functools import partial
+import csv
 import json
 from pathlib import Path
 import struct
@@ -275,13 +278,18 @@ def test_alignment_node_fed_by_bag_replay_equals_offline_processing(
     res = run_cli('simulate', '--params', PARAMS, '--duration', DURATION_S, '--out', bag,
                   env=env)
     assert res.returncode == 0, res.stderr
-    out_json = tmp_path / 'offline.json'
-    res = run_cli('process', bag, '--params', PARAMS, '--output', out_json, env=env)
+    out_json, out_attitude = tmp_path / 'offline.json', tmp_path / 'attitude.csv'
+    res = run_cli('process', bag, '--params', PARAMS, '--output', out_json,
+                  '--attitude', out_attitude, env=env)
     assert res.returncode == 0, res.stderr
     offline = json.loads(out_json.read_text())['trackers']['st2']
-    # every update of the offline run, for the step-by-step comparison
-    history = process_bag(bag, AlignmentConfig.from_yaml(PARAMS)).history
+    with out_attitude.open(newline='') as f:
+        attitude_rows = list(csv.reader(f))[1:]
+    # every update and fused attitude of the offline run, for the step-by-step comparison
+    offline_run = process_bag(bag, AlignmentConfig.from_yaml(PARAMS))
+    history = offline_run.history
     assert offline['frames'] == len(history) == int(round(DURATION_S * 10))
+    assert len(attitude_rows) == len(offline_run.attitudes) == len(history)
     with open_bag(bag) as reader:
         n_messages = reader.message_count
 
@@ -290,6 +298,8 @@ def test_alignment_node_fed_by_bag_replay_equals_offline_processing(
     misalignment: dict[int, QuaternionStamped] = {}
     relative: dict[int, QuaternionStamped] = {}
     ellipsoid: dict[int, Float64MultiArray] = {}
+    attitude: dict[int, QuaternionStamped] = {}
+    covariance: dict[int, Float64MultiArray] = {}
     nodes = []
     replay = None
     codes: dict[str, int] = {}
@@ -303,6 +313,10 @@ def test_alignment_node_fed_by_bag_replay_equals_offline_processing(
                                           partial(_keep, relative), qos),
             collector.create_subscription(Float64MultiArray, '/alignment/st2/ellipsoid',
                                           partial(_keep, ellipsoid), qos),
+            collector.create_subscription(QuaternionStamped, '/alignment/attitude',
+                                          partial(_keep, attitude), qos),
+            collector.create_subscription(Float64MultiArray, '/alignment/attitude_covariance',
+                                          partial(_keep, covariance), qos),
         ]
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(collector)
@@ -324,7 +338,8 @@ def test_alignment_node_fed_by_bag_replay_equals_offline_processing(
                     replay_log = replay_log_path.read_text() if replay is not None else ''
                     raise AssertionError(
                         f'waiting for {what}: exited {dead}; updates received '
-                        f'{len(misalignment)}/{len(ellipsoid)} of {len(history)}; logs {logs}; '
+                        f'{len(misalignment)}/{len(ellipsoid)} of {len(history)}, attitudes '
+                        f'{len(attitude)}/{len(covariance)} of {len(attitude_rows)}; logs {logs}; '
                         f'bag_replay: {replay_log[-2000:]}')
 
         spin_until(lambda: all(s.get_publisher_count() >= 1 for s in subs) and all(
@@ -341,7 +356,8 @@ def test_alignment_node_fed_by_bag_replay_equals_offline_processing(
             spin_until(lambda: replay.poll() is not None, 'bag_replay to finish')
             assert replay.returncode == 0, replay_log_path.read_text()
             spin_until(lambda: min(len(misalignment), len(relative), len(ellipsoid))
-                       >= len(history), 'every update of the replay')
+                       >= len(history) and min(len(attitude), len(covariance))
+                       >= len(attitude_rows), 'every update and fused attitude of the replay')
         codes = stop_nodes(nodes)
         for _ in range(10):  # anything still in flight (there must be nothing more)
             executor.spin_once(timeout_sec=0.02)
@@ -377,6 +393,16 @@ def test_alignment_node_fed_by_bag_replay_equals_offline_processing(
         assert (stamp_ns, q_err.tolist(), list(ellipsoid[seq].data)) == \
                (upd.stamp_ns, upd.misalignment_xyzw.tolist(),
                 upd.ellipsoid_rad2.ravel().tolist()), f'update {seq}'
+    # every fused attitude, in order: the --attitude rows and the offline matrices, exactly
+    att_seqs = sorted(attitude)
+    assert len(att_seqs) == len(attitude_rows), (len(att_seqs), len(attitude_rows))
+    assert sorted(covariance) == att_seqs
+    for seq, row, fused in zip(att_seqs, attitude_rows, offline_run.attitudes, strict=True):
+        stamp_ns, q = quaternion_stamped_to_numpy(attitude[seq], expected_frame_id='icrf')
+        c = list(covariance[seq].data)
+        assert [stamp_ns, *q.tolist(), c[0], c[1], c[2], c[4], c[5], c[8]] == \
+               [int(row[0]), *map(float, row[1:])], f'fused attitude {seq}'
+        assert c == fused.covariance_rad2.ravel().tolist(), f'fused attitude {seq}'
 
 
 def test_bench_bags_small_run_checks_its_own_equivalences(

@@ -9,11 +9,18 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
-from startracker_align.demo import config_path, node_command
+from startracker_align.core.attitude import rotvec_error_rad
+from startracker_align.core.config import AlignmentConfig
+from startracker_align.core.engine import AlignmentEngine
+from startracker_align.demo import (AttitudeTrack, config_path, node_command, plot_convergence,
+                                    scenario_from_files)
 
 REPO = Path(__file__).resolve().parent.parent
+ATTITUDE_LINE = re.compile(r'^attitude of st1 at t= *[0-9.]+s: \|e\| own= *[0-9.]+″ '
+                           r'fused q_nom= *[0-9.]+″ fused live= *[0-9.]+″$')
 STATUS_LINE = re.compile(r'^t= *[0-9.]+s st2 frame= *\d+ \|θ̂−θ_true\|= *[0-9.]+″ '
                          r'largest semi-axis= *[0-9.]+″ contained=(yes|NO)$')
 
@@ -27,6 +34,7 @@ def test_demo_runs_and_writes_its_outputs(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stdout + proc.stderr
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith('t=')]
     assert lines and all(STATUS_LINE.match(ln) for ln in lines), proc.stdout
+    assert any(ATTITUDE_LINE.match(ln) for ln in proc.stdout.splitlines()), proc.stdout
 
     summary = json.loads((out / 'summary.json').read_text(encoding='utf-8'))
     assert summary['duration_s'] == 8.0 and summary['ok'] is True
@@ -42,6 +50,13 @@ def test_demo_runs_and_writes_its_outputs(tmp_path: Path) -> None:
     assert st2['final_error_arcsec'] < 5.0
     assert st2['largest_semi_axis_arcsec'] > 0.0
     assert st2['true_misalignment_arcsec'] == pytest.approx([-60.0, 30.0, -90.0], abs=1e-9)
+    # the fused attitude panel: every exposure fused, the live one far better than the
+    # reference's own quaternion (~64″ rms) and than the uncalibrated fusion (~86″)
+    att = summary['attitude']
+    assert att['reference'] == 'st1' and att['off_grid'] == 0
+    assert att['fused_received'] >= st2['exposures'] - 1
+    own, nom, live = att['rms_total_arcsec'].values()
+    assert live < 3.0 < 30.0 < min(own, nom)
 
     png = (out / 'convergence.png').read_bytes()
     assert png[:8] == b'\x89PNG\r\n\x1a\n' and len(png) > 10_000
@@ -72,3 +87,42 @@ def test_launch_file_compiles(tmp_path: Path) -> None:
     """The Jazzy launch file cannot run here (no `launch` package); it must at least compile."""
     py_compile.compile(str(REPO / 'launch' / 'demo.launch.py'),
                        cfile=str(tmp_path / 'demo.launch.pyc'), doraise=True)
+
+
+def test_attitude_track_compares_with_the_simulators_truth(tmp_path: Path) -> None:
+    """The monitor's fused-attitude rows, without ROS: (a) the reference's own quaternion error,
+    (d) finite and large (uncalibrated), (e) the received quaternion against the truth of its
+    stamp; a stamp off the exposure grid is counted, not compared."""
+    cfg = AlignmentConfig.from_yaml(config_path('alignment.yaml'))
+    scenario = scenario_from_files([config_path(f'{t}.yaml') for t in cfg.all_trackers])
+    track = AttitudeTrack(cfg, scenario)
+    engine = AlignmentEngine(cfg)
+    k0 = 10**9  # stamps near the node clock, as live
+    for k in range(k0, k0 + 5):
+        for name in cfg.all_trackers:
+            e = track.sims[name].exposure(k)
+            engine.add_attitude(name, e.stamp_ns, e.attitude_xyzw)
+            engine.add_stars(name, e.stamp_ns, e.stars)
+        (fused,) = engine.take_fused_attitudes()
+        track.add(float(k - k0), fused.stamp_ns, fused.q_ref_in_icrf_xyzw)
+    track.add(5.0, fused.stamp_ns + 1, fused.q_ref_in_icrf_xyzw)
+    assert track.off_grid == 1 and len(track.samples) == 5
+    own, nom, live = track.errors_rad().values()
+    ref = track.sims['st1']
+    for i, k in enumerate(range(k0, k0 + 5)):
+        exp, truth = ref.exposure_and_truth(k)
+        assert track.samples[i][1] == exp.stamp_ns
+        np.testing.assert_allclose(own[i], truth['attitude_error_rotvec_rad'], rtol=0,
+                                   atol=1e-12)
+    q_last = fused.q_ref_in_icrf_xyzw
+    truth_last = ref.truth(k0 + 4)['attitude_xyzw']
+    np.testing.assert_array_equal(live[-1], rotvec_error_rad(q_last, truth_last))
+    arcsec = 180 / np.pi * 3600
+    assert np.all(np.linalg.norm(nom, axis=1) * arcsec > 30.0)  # q_nom: ~86″ off
+    assert np.all(np.linalg.norm(live, axis=1) * arcsec < 30.0)
+    summary = track.summary()
+    assert summary['fused_received'] == 5 and summary['off_grid'] == 1
+    assert list(summary['rms_total_arcsec']) == list(track.rows)
+    png = tmp_path / 'c.png'
+    plot_convergence({}, png, 1800.0, 0.1, track)
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'

@@ -141,12 +141,19 @@ def test_simulate_then_process(tmp_path: Path, work: Path, storage: str) -> None
     with hist.open() as f:
         rows = list(csv.reader(f))
     assert tuple(rows[0]) == HISTORY_COLUMNS
+    # the contract's columns, in its order (v2); ours follow
+    assert tuple(rows[0][:11]) == ('stamp_ns', 'tracker', 'theta_x_rad', 'theta_y_rad',
+                                   'theta_z_rad', 'p_xx_rad2', 'p_xy_rad2', 'p_xz_rad2',
+                                   'p_yy_rad2', 'p_yz_rad2', 'p_zz_rad2')
     assert len(rows) == 1 + 20
     assert all(r[1] == 'st2' for r in rows[1:])
     stamps = [int(r[0]) for r in rows[1:]]
     assert stamps == sorted(stamps) and stamps[-1] == entry['stamp_ns']
     np.testing.assert_allclose([float(v) for v in rows[-1][2:5]], theta, rtol=0, atol=0)
-    axes = np.array([[float(v) for v in r[5:8]] for r in rows[1:]])
+    p_last = np.array(entry['ellipsoid_rad2'])
+    assert [float(v) for v in rows[-1][5:11]] == [p_last[i, j] for i, j in
+                                                  ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    axes = np.array([[float(v) for v in r[11:14]] for r in rows[1:]])
     assert np.all(axes > 0) and axes[-1].max() < axes[0].max()  # the set shrinks
     assert plot.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert sorted(p.name for p in tmp_path.iterdir()) == ['bag', 'conv.png', 'hist.csv',

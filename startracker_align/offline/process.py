@@ -33,8 +33,13 @@ from startracker_align.feed import EngineFeed, FeedOutput
 #: Columns of the ``--history`` CSV, one row per estimate update.
 HISTORY_COLUMNS: tuple[str, ...] = (
     'stamp_ns', 'tracker', 'theta_x_rad', 'theta_y_rad', 'theta_z_rad',
+    'p_xx_rad2', 'p_xy_rad2', 'p_xz_rad2', 'p_yy_rad2', 'p_yz_rad2', 'p_zz_rad2',
     'semi_axis_1_arcsec', 'semi_axis_2_arcsec', 'semi_axis_3_arcsec',
 )
+"""Contract v2: ``stamp_ns, tracker``, θ̂ (rad, ``<ref>``), the upper triangle of P (rad², row
+by row); then, ours ("more may follow"), the semi-axes of P ascending (arcsec)."""
+#: Upper-triangle indices of a 3 x 3 matrix, row by row (xx, xy, xz, yy, yz, zz).
+UPPER_TRIANGLE = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 #: Columns of the ``--attitude`` CSV (contract), one row per fused exposure: the orientation of
 #: ``<ref>`` in ``icrf`` (x, y, z, w), then the upper triangle of its covariance C, rad².
@@ -197,8 +202,10 @@ def history_rows(history: Iterable[PairUpdate]) -> list[list[Any]]:
     rows = []
     for u in history:
         theta = np.asarray(u.misalignment_rotvec_rad, dtype=np.float64)
+        p = np.asarray(u.ellipsoid_rad2, dtype=np.float64)
         axes = np.asarray(u.semi_axes_arcsec, dtype=np.float64)
         rows.append([int(u.stamp_ns), u.tracker, *map(repr, theta.tolist()),
+                     *(repr(float(p[i, j])) for i, j in UPPER_TRIANGLE),
                      *map(repr, axes.tolist())])
     return rows
 

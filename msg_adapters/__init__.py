@@ -27,6 +27,8 @@ from msg_adapters.ellipsoid import (
     spd_matrix_to_numpy,
 )
 from msg_adapters.errors import AdapterError, AdapterReason
+from msg_adapters.feasible_set import feasible_set_to_numpy, numpy_to_feasible_set
+from msg_adapters.markers import marker_array_to_numpy, numpy_to_marker_array
 from msg_adapters.quaternion_stamped import (
     numpy_to_quaternion_stamped,
     quaternion_stamped_to_numpy,
@@ -44,6 +46,10 @@ __all__ = [
     'StarArrays',
     'attitude_covariance_to_numpy',
     'diagnostic_array_stamp_ns',
+    'feasible_set_to_numpy',
+    'marker_array_to_numpy',
+    'numpy_to_feasible_set',
+    'numpy_to_marker_array',
     'diagnostic_array_to_dicts',
     'diagnostic_status_to_dict',
     'ellipsoid_to_numpy',

@@ -1,0 +1,121 @@
+"""``visualization_msgs/msg/MarkerArray`` of one pair's estimate, for RViz / Foxglove.
+
+Contract (``docs/interfaces.md``, version 2): namespace ``<name>``, ``frame_id = "<ref>"``, drawn
+at 1 m per arcsec of θ: id 0 the ellipsoid (``SPHERE``, centre θ̂, orientation and scale from P),
+id 1 the feasible set (``TRIANGLE_LIST``, its hull), id 2 the estimate (``SPHERE``, small).
+
+This module only builds the message from geometry already in marker units (metres = arcsec):
+the ellipsoid's centre, orientation quaternion (x, y, z, w) and full axis lengths, and the
+hull's triangles. The geometry itself is computed by the shell's core
+(``startracker_align.core.markers``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import Point, Pose, Quaternion, Vector3
+import numpy as np
+from numpy.typing import ArrayLike
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
+
+from msg_adapters._common import (CONTRACT_UNIT_TOLERANCE, FloatArray, check_unit_quat,
+                                  make_header)
+from msg_adapters.errors import AdapterError, AdapterReason
+
+ELLIPSOID_ID, HULL_ID, ESTIMATE_ID = 0, 1, 2
+#: Colours (r, g, b, a): ellipsoid translucent blue, hull translucent orange, estimate red.
+_COLOURS = {ELLIPSOID_ID: (0.2, 0.4, 1.0, 0.25), HULL_ID: (1.0, 0.6, 0.1, 0.5),
+            ESTIMATE_ID: (1.0, 0.1, 0.1, 1.0)}
+
+
+def _finite(a: ArrayLike, shape: tuple[int | None, ...], path: str) -> FloatArray:
+    """``a`` as float64 of ``shape`` (``None``: any length), all finite."""
+    v = np.asarray(a, dtype=np.float64)
+    if v.ndim != len(shape) or any(n is not None and n != m for n, m in zip(shape, v.shape)):
+        raise AdapterError(path, f'expected shape {shape}, got {v.shape}')
+    if not np.all(np.isfinite(v)):
+        raise AdapterError(path, 'non-finite value', AdapterReason.NON_FINITE_VALUE)
+    return v
+
+
+def _marker(header: Any, ns: str, marker_id: int, kind: int) -> Marker:
+    r, g, b, a = _COLOURS[marker_id]
+    return Marker(header=header, ns=ns, id=marker_id, type=kind, action=Marker.ADD,
+                  color=ColorRGBA(r=r, g=g, b=b, a=a), lifetime=Duration(sec=0, nanosec=0),
+                  frame_locked=False)
+
+
+def numpy_to_marker_array(
+    stamp_ns: int,
+    frame_id: str,
+    ns: str,
+    center_m: ArrayLike,
+    orientation_xyzw: ArrayLike,
+    axis_lengths_m: ArrayLike,
+    hull_triangles_m: ArrayLike,
+    estimate_diameter_m: float,
+) -> MarkerArray:
+    """The contract's three markers.
+
+    Args:
+        stamp_ns: stamp of the update drawn.
+        frame_id: the reference tracker.
+        ns: the aligned tracker's name.
+        center_m: ``(3,)`` θ̂ in marker units (1 m per arcsec).
+        orientation_xyzw: ``(4,)`` unit quaternion of the ellipsoid's principal axes.
+        axis_lengths_m: ``(3,)`` full axis lengths (twice the semi-axes), > 0.
+        hull_triangles_m: ``(T, 3, 3)`` triangles of the feasible set's hull (T may be 0).
+        estimate_diameter_m: diameter of the estimate's sphere, > 0.
+
+    Raises:
+        AdapterError: bad stamp or frame, wrong shapes, non-finite values, non-unit quaternion,
+            non-positive sizes.
+    """
+    header = make_header(stamp_ns, frame_id)
+    c = _finite(center_m, (3,), 'center_m')
+    q = check_unit_quat(orientation_xyzw, 'orientation_xyzw', CONTRACT_UNIT_TOLERANCE)
+    axes = _finite(axis_lengths_m, (3,), 'axis_lengths_m')
+    tri = _finite(hull_triangles_m, (None, 3, 3), 'hull_triangles_m')
+    if not np.all(axes > 0) or not estimate_diameter_m > 0:
+        raise AdapterError('axis_lengths_m', f'expected sizes > 0, got {axes.tolist()} and '
+                           f'{estimate_diameter_m!r}')
+    centre = Point(x=float(c[0]), y=float(c[1]), z=float(c[2]))
+    ellipsoid = _marker(header, ns, ELLIPSOID_ID, Marker.SPHERE)
+    ellipsoid.pose = Pose(position=centre, orientation=Quaternion(
+        x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+    ellipsoid.scale = Vector3(x=float(axes[0]), y=float(axes[1]), z=float(axes[2]))
+    hull = _marker(header, ns, HULL_ID, Marker.TRIANGLE_LIST)
+    hull.pose = Pose(orientation=Quaternion(w=1.0))
+    hull.scale = Vector3(x=1.0, y=1.0, z=1.0)
+    hull.points = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+                   for p in tri.reshape(-1, 3)]
+    estimate = _marker(header, ns, ESTIMATE_ID, Marker.SPHERE)
+    estimate.pose = Pose(position=centre, orientation=Quaternion(w=1.0))
+    d = float(estimate_diameter_m)
+    estimate.scale = Vector3(x=d, y=d, z=d)
+    return MarkerArray(markers=[ellipsoid, hull, estimate])
+
+
+def marker_array_to_numpy(msg: Any) -> dict[str, Any]:
+    """Read back :func:`numpy_to_marker_array`'s message (tests, tools): ``center_m``,
+    ``orientation_xyzw``, ``axis_lengths_m``, ``hull_triangles_m`` ``(T, 3, 3)``,
+    ``estimate_diameter_m``, ``ns``, ``frame_id``."""
+    markers = {m.id: m for m in msg.markers}
+    if sorted(markers) != [ELLIPSOID_ID, HULL_ID, ESTIMATE_ID]:
+        raise AdapterError('markers', f'expected ids 0, 1, 2, got {sorted(markers)}')
+    e, h, s = markers[ELLIPSOID_ID], markers[HULL_ID], markers[ESTIMATE_ID]
+    if (e.type, h.type, s.type) != (Marker.SPHERE, Marker.TRIANGLE_LIST, Marker.SPHERE):
+        raise AdapterError('markers.type', 'expected SPHERE, TRIANGLE_LIST, SPHERE')
+    o = e.pose.orientation
+    pts = np.array([[p.x, p.y, p.z] for p in h.points], dtype=np.float64).reshape(-1, 3, 3)
+    return {
+        'ns': e.ns, 'frame_id': e.header.frame_id,
+        'center_m': np.array([e.pose.position.x, e.pose.position.y, e.pose.position.z]),
+        'orientation_xyzw': np.array([o.x, o.y, o.z, o.w]),
+        'axis_lengths_m': np.array([e.scale.x, e.scale.y, e.scale.z]),
+        'hull_triangles_m': pts,
+        'estimate_diameter_m': float(s.scale.x),
+    }

@@ -121,6 +121,36 @@ def test_minkowski_sum_contains_shifted_points():
         assert ell.contains(x + 0.5 * w / np.linalg.norm(w))
 
 
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-6.0, 1.0))
+def test_minkowski_sum_has_the_minimal_trace_of_the_family(l0, l1, l2, log_r):
+    # P = diag(10^l) rotated; the family (1 + k) P + (1 + 1/k) r² I has its least trace
+    # (sqrt(tr P) + sqrt(3) r)² at k = sqrt(3 r² / tr P): the returned member must be that one
+    rng = np.random.default_rng(7)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    p = q @ np.diag(10.0 ** np.array([l0, l1, l2])) @ q.T
+    r = 10.0 ** log_r
+    p2 = minkowski_sum_ball(p, r)
+    tr_opt = (np.sqrt(np.trace(p)) + np.sqrt(3.0) * r) ** 2
+    np.testing.assert_allclose(np.trace(p2), tr_opt, rtol=1e-12)
+    ks = np.geomspace(1e-8, 1e8, 2001)
+    family = (1.0 + ks) * np.trace(p) + (1.0 + 1.0 / ks) * 3.0 * r * r
+    assert np.trace(p2) <= family.min() * (1.0 + 1e-12)
+    assert is_spd(p2)
+
+
+def test_minkowski_sum_degenerate_radii():
+    p = np.diag([4.0, 1.0, 0.25])
+    assert minkowski_sum_ball(p, 0.0) is p
+    # a radius far below the set's size: no overflow, P grows by about r sqrt(tr P / 3) I
+    p2 = minkowski_sum_ball(p, 1e-300)
+    assert np.all(np.isfinite(p2)) and is_spd(p2)
+    np.testing.assert_allclose(p2, p, rtol=1e-12)
+    # a radius far above: P' ≈ r² I (the ball dominates), still finite
+    p3 = minkowski_sum_ball(np.eye(3) * 1e-30, 1.0)
+    np.testing.assert_allclose(np.trace(p3), (np.sqrt(3e-30) + np.sqrt(3.0)) ** 2, rtol=1e-12)
+
+
 def test_ellipsoid_rejects_bad_shape_matrices():
     with pytest.raises(ValueError, match="positive definite"):
         Ellipsoid(np.zeros(3), np.diag([1.0, -1.0, 1.0]))

@@ -91,13 +91,29 @@ def mahalanobis(p: FloatArray, center: FloatArray, x: FloatArray) -> float:
 
 
 def minkowski_sum_ball(p: FloatArray, radius_rad: float) -> FloatArray:
-    """Shape of an ellipsoid containing ``E(c, P) ⊕ ball(radius)`` (minimal trace in the family).
+    """Shape of the minimal-trace ellipsoid of the family containing ``E(c, P) ⊕ ball(r)``.
 
-    ``P' = (1 + 1/k) P + (1 + k) r² I`` with ``k = sqrt(tr(r² I) / tr P)``: the outer bound
-    of the Minkowski sum used by the optional process model ``θ_{k+1} = θ_k + w, |w| <= r``.
+    For ``Q = r² I`` every member ``P'(k) = (1 + k) P + (1 + 1/k) Q``, ``k > 0``, contains the
+    Minkowski sum ``E(c, P) ⊕ E(0, Q)`` (Kurzhanski & Vályi); its trace
+    ``(1 + k) tr P + (1 + 1/k) tr Q`` is smallest at ``k = sqrt(tr Q / tr P)``, where it equals
+    ``(sqrt(tr P) + sqrt(tr Q))²``. This is the outer bound of the optional process model
+    ``θ_{k+1} = θ_k + w, |w| <= r``.
+
+    The ``1/k`` factor is written ``(1 + 1/k) r² = r² + r sqrt(tr P / 3)`` so that no division
+    by ``k`` can overflow when ``r`` is tiny against ``P``; ``r <= 0`` returns ``P`` unchanged.
+
+    Args:
+        p: ``(3, 3)`` SPD shape matrix (rad²).
+        radius_rad: radius ``r`` of the ball (rad).
+    Returns:
+        ``(3, 3)`` shape matrix ``P'`` (rad²).
     """
-    if radius_rad <= 0.0:
+    if not radius_rad > 0.0:
         return p
-    q = radius_rad**2 * np.eye(3)
-    k = float(np.sqrt(np.trace(q) / np.trace(p)))
-    return symmetrize((1.0 + 1.0 / k) * p + (1.0 + k) * q)
+    tr_p = float(np.trace(p))
+    if not tr_p > 0.0:
+        raise ValueError(f"Expected an SPD `p` (trace > 0), got trace {tr_p!r}.")
+    r2 = radius_rad * radius_rad
+    k = radius_rad * float(np.sqrt(3.0 / tr_p))              # k = sqrt(tr Q / tr P)
+    q_weight = r2 + radius_rad * float(np.sqrt(tr_p / 3.0))   # (1 + 1/k) r²
+    return symmetrize((1.0 + k) * p + q_weight * np.eye(3))

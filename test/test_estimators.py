@@ -98,8 +98,10 @@ def test_misidentified_stars_are_rejected_and_truth_kept():
 
 
 def test_inconsistent_ellipsoid_is_inflated_not_reset():
+    # the ellipsoidal observer (``guaranteed`` before the exact feasible set; see
+    # test_feasible_set.py for the polytope's inflation)
     ctxs, theta = _contexts("paper", 4, 20)
-    est = make_estimator("guaranteed", R0)
+    est = make_estimator("fogel_huang", R0)
     for c in ctxs[:10]:
         est.update(c)
     est.theta_rad = est.theta_rad + np.array([300.0, 0.0, 0.0]) / ARCSEC_PER_RAD  # push out

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from .estimators import ESTIMATORS
+from .estimators import CRITERIA, ESTIMATORS
 from .measurement import PAIRING_MODES
 
 NOISE_MODELS = ("isotropic", "polar_angles")
@@ -59,7 +59,6 @@ NODE_ONLY_PARAMETERS = ("state_save_period_s", "diagnostics_period_s", "tracker_
                         "use_sim_time")
 """Parameters of the node's own scheduling: accepted in a parameter file and ignored here."""
 NODE_ONLY_PREFIXES = ("qos_overrides.",)
-CRITERIA = ("volume", "trace")
 
 
 @dataclass(frozen=True)
@@ -83,7 +82,7 @@ GLOBAL_PARAMETERS: tuple[ParameterSpec, ...] = (
                   "radius of the initial ball P0 = r² I, arcmin", 1e-6, 600.0),
     ParameterSpec("pairing", str, "all", "all: every cross pair; paper: l-th with l-th",
                   choices=PAIRING_MODES),
-    ParameterSpec("estimator", str, "hybrid", "estimator published", choices=ESTIMATORS),
+    ParameterSpec("estimator", str, "hybrid", "estimator published", choices=tuple(ESTIMATORS)),
     ParameterSpec("ellipsoid_criterion", str, "volume",
                   "guaranteed observer: minimal-volume or minimal-trace outer ellipsoid",
                   choices=CRITERIA),

@@ -25,7 +25,7 @@ import json
 import os
 import tempfile
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +63,9 @@ class PairUpdate:
         consistent: False when this exposure found the ellipsoid inconsistent (and inflated it).
         inflations: inflations done in this exposure.
         guaranteed: whether ``ellipsoid_rad2`` is a guaranteed set (else a 3-σ region).
+        feasible_set_vertices_rad: ``(N, 3)`` vertices of the exact feasible set of θ (rad,
+            reference frame; every one inside ``ellipsoid_rad2``); ``(0, 3)`` for an estimator
+            without one.
     """
 
     tracker: str
@@ -80,6 +83,7 @@ class PairUpdate:
     consistent: bool
     inflations: int
     guaranteed: bool
+    feasible_set_vertices_rad: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 class PairAligner:
@@ -133,7 +137,7 @@ class PairAligner:
             raise FloatingPointError("estimator produced a non-finite or non-SPD state")
         self.last_report = report
         self.last_stamp_ns = other.stamp_ns
-        if report.pairs_used == 0 and self.estimator.name not in ("naive", "wahba"):
+        if report.pairs_used == 0 and self.estimator.uses_pairs:
             return None
         self.frames += 1
         self.total_pairs_used += report.pairs_used
@@ -153,7 +157,8 @@ class PairAligner:
         return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta, p,
                           semi_axes_rad(p) * ARCSEC_PER_RAD, self.frames, r.pairs_used,
                           r.pairs_rejected, r.stars_rejected, r.ellipsoid_consistent,
-                          r.inflations, bool(self.estimator.guaranteed))
+                          r.inflations, bool(self.estimator.guaranteed),
+                          self.estimator.feasible_set_vertices_rad.copy())
 
     def state_dict(self) -> dict[str, Any]:
         """JSON-able state of this pair."""

@@ -1,16 +1,23 @@
 """Exposure-level estimators of the misalignment θ of one tracker pair ``<ref>-<name>``.
 
-Each estimator consumes one matched exposure of both trackers at a time (an
-:class:`ExposureContext`) and keeps ``theta_rad`` (3,) and ``shape_rad2`` (3, 3). By name, its
-kind, and what its ``shape_rad2`` is:
+Every estimator has the one interface of :class:`Estimator`: ``update(ctx)`` consumes one matched
+exposure of both trackers (an :class:`ExposureContext`) and returns an :class:`ExposureReport`;
+it keeps ``theta_rad`` (3,), ``shape_rad2`` (3, 3) and ``feasible_set_vertices_rad`` (N, 3)
+(``(0, 3)`` for an estimator without a set). By name (the registry :data:`ESTIMATORS`), its kind,
+and what its ``shape_rad2`` is:
 
-* ``guaranteed`` — set-membership: the guaranteed ellipsoid (minimal volume), contains the truth.
-* ``paper`` — set-membership: the paper's observer as printed (δ = δ_r + δ_s, the true bound).
-* ``paper_tuned`` — set-membership: the paper's observer with δ scaled down (its "few arcsec";
-  not provable).
-* ``hybrid`` — both: GLS centre, guaranteed P scaled by (1 + d)²: contains the guaranteed set.
-* ``gls`` — point: batch generalised LS (pair correlation under ``all``); 3-σ covariance
-  ellipsoid.
+* ``hybrid`` (default) — both: GLS centre; the smallest ellipsoid with that centre containing
+  every vertex of the exact feasible set (so it contains the truth whenever the bounds hold).
+* ``guaranteed`` — set: the minimum-volume ellipsoid (MVEE, within 1 % in volume, certified) of
+  the exact feasible set, a polytope (``polytope.py``); its centre is the estimate.
+* ``fogel_huang`` — set: the recursive minimal-volume (or -trace) outer ellipsoid of
+  ellipsoid ∩ strip, one scalar at a time (Fogel & Huang 1982); also the fallback of the two
+  above when a polytope step fails.
+* ``paper`` — set: the paper's observer as printed (δ = δ_r + δ_s, the true bound).
+* ``paper_tuned`` — set: the paper's observer with δ scaled down (its "few arcsec"; not
+  provable).
+* ``gls`` — point: generalised LS (pair correlation under ``all``), information form, random-walk
+  process model when a drift bound is set; 3-σ covariance ellipsoid.
 * ``rls`` — point: scalar Kalman / recursive LS, pairs treated as independent; 3-σ covariance
   ellipsoid.
 * ``naive`` — point: mean of the relative attitude from the two attitude quaternions.
@@ -19,32 +26,53 @@ kind, and what its ``shape_rad2`` is:
 "3-σ covariance ellipsoid": covariance × :data:`COVARIANCE_ELLIPSOID_SCALE` (χ²₃ at 99.73 %);
 a confidence region, not a guarantee.
 
+The exact feasible set (:class:`FeasibleSetFilter`, used by ``guaranteed`` and ``hybrid``): the
+polytope of every θ consistent with every strip ``|y − h θ| <= δ`` so far (δ = the pair's noise
+bound + the linearisation remainder ``½ max_{v ∈ set} |v − θ_lin|²``, exact over the polytope),
+intersected with (an outer polyhedron of) the initial ball.
+
 Outliers (misidentified stars) are screened per exposure before the update by
-:func:`screen_pairs`: a pair is inconsistent when its strip misses the current ellipsoid
-(``|z̃| > δ + σ``); a star most of whose pairs are inconsistent is rejected as a whole; the
+:func:`screen_pairs`: a pair is inconsistent when its strip misses the current set (for the
+polytope: ``y − δ > max_v h v`` or ``y + δ < min_v h v``, exact; for an ellipsoid
+``|z̃| > δ + σ``); a star most of whose pairs are inconsistent is rejected as a whole; the
 remaining inconsistent pairs are rejected one by one. If more than half of an exposure's pairs are
-inconsistent, it is not a star but the *ellipsoid* that is taken to be inconsistent (the truth has
-left it, e.g. after a bound was violated): it is inflated by :data:`INFLATION_FACTOR` in radius and
-the test is repeated, up to :data:`MAX_INFLATIONS` times (then the exposure is not used); every
-inflation is counted and reported. The estimator never resets itself silently.
+inconsistent, it is not a star but the *set* that is taken to be inconsistent (the truth has
+left it, e.g. after a bound was violated): it is inflated (an ellipsoid by :data:`INFLATION_FACTOR`
+in radius; a polytope by widening every facet by its radius about its centroid, which about
+doubles it) and the test is repeated, up to :data:`MAX_INFLATIONS` times (then the exposure is
+not used); every inflation is counted and reported. When the pairs that pass the test together
+still empty the polytope, the star whose pairs empty it is rejected: each star's pairs are left
+out in turn, and the star whose omission leaves the smallest non-empty set (sum of its extents
+along the axes; ties: reference tracker first, lowest index) is rejected; if no single star does
+it, the set is inflated as above. The estimator never resets itself silently.
+
+Drift. With ``misalignment_rate_bound_arcsec_s = w > 0`` the truth may move by ``w Δt`` between
+exposures: the ellipsoidal observers add the ball of that radius (minimal-trace outer bound,
+``ellipsoid.minkowski_sum_ball``), the polytope widens every facet by it (outer bound of the
+Minkowski sum, ``polytope.py``), and the point estimators predict their covariance by
+:func:`random_walk_covariance`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
+from numpy.typing import NDArray
 
 from . import observers as obs
-from .ellipsoid import mahalanobis, minkowski_sum_ball, symmetrize
+from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
 from .measurement import (LINEARIZATION_CONSTANT, PairMeasurements, build_pair_measurements,
                           pair_noise_factor, tangent_covariances, tangent_factors)
-from .rotations import (quat_conjugate, quat_multiply, quat_to_matrix, quat_to_rotvec,
-                        rotvec_to_quat, skew)
+from .mvee import MveeResult, mvee, mvee_centered
+from .polytope import EmptySetError, FeasiblePolytope
+from .rotations import (matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix,
+                        quat_to_rotvec, rotvec_to_quat, skew)
 from .types import FloatArray, TrackerExposure
 
-ESTIMATORS = ("hybrid", "guaranteed", "paper", "paper_tuned", "gls", "rls", "naive", "wahba")
+CRITERIA: tuple[str, ...] = ("volume", "trace")
+"""``ellipsoid_criterion``: the Fogel–Huang observer's minimal-volume or minimal-trace bound."""
 COVARIANCE_ELLIPSOID_SCALE: float = 14.156
 """χ²₃ quantile at 0.9973 (the 3-σ level in 3 dof)."""
 INFLATION_FACTOR: float = 2.0
@@ -96,7 +124,18 @@ class ExposureContext:
 
 @dataclass
 class ExposureReport:
-    """What one exposure did to an estimator."""
+    """What one exposure did to an estimator (the same type for every estimator).
+
+    Attributes:
+        pairs_total: pairs the exposure offered.
+        pairs_used: pairs that updated the estimate.
+        pairs_rejected: ``pairs_total − pairs_used``.
+        stars_rejected: stars rejected as a whole (outliers).
+        inconsistent_pairs: pairs whose strip missed the set at the first test.
+        inflations: inflations of an inconsistent set in this exposure.
+        ellipsoid_consistent: False when the set was found inconsistent (and inflated).
+        fallback: True when a polytope step failed and the Fogel–Huang update was used instead.
+    """
 
     pairs_total: int = 0
     pairs_used: int = 0
@@ -105,6 +144,7 @@ class ExposureReport:
     inconsistent_pairs: int = 0
     inflations: int = 0
     ellipsoid_consistent: bool = True
+    fallback: bool = False
 
 
 @dataclass
@@ -153,23 +193,45 @@ def screen_pairs(meas: PairMeasurements, bad: np.ndarray) -> ScreenResult:
     return res
 
 
+NO_VERTICES: FloatArray = np.zeros((0, 3))
+"""``(0, 3)``: the ``feasible_set_vertices_rad`` of an estimator without a polytope."""
+
+
 class Estimator:
-    """Base class: state ``theta_rad`` (3,), ``shape_rad2`` (3, 3); see the module table."""
+    """Base class: state ``theta_rad`` (3,), ``shape_rad2`` (3, 3); see the module table.
 
-    name = "base"
-    guaranteed = False
+    Class attributes: ``name`` (the registry key), ``kind`` (``set``, ``point`` or ``both``),
+    ``guaranteed`` (whether ``shape_rad2`` is meant to contain the truth), ``uses_pairs``
+    (whether the estimate comes from the star pairs; ``naive`` and ``wahba`` do not).
+    """
 
-    def __init__(self, initial_radius_rad: float, process_rate_rad_s: float = 0.0) -> None:
+    name: ClassVar[str] = "base"
+    kind: ClassVar[str] = "point"
+    guaranteed: ClassVar[bool] = False
+    uses_pairs: ClassVar[bool] = True
+
+    def __init__(self, initial_radius_rad: float, process_rate_rad_s: float = 0.0,
+                 criterion: str = "volume") -> None:
         if not initial_radius_rad > 0.0:
             raise ValueError(f"initial radius must be > 0 rad, got {initial_radius_rad!r}")
+        if not process_rate_rad_s >= 0.0:
+            raise ValueError(f"process rate must be >= 0 rad/s, got {process_rate_rad_s!r}")
+        if criterion not in CRITERIA:
+            raise ValueError(f"Expected criterion one of {CRITERIA}, got {criterion!r}.")
         self.initial_radius_rad = float(initial_radius_rad)
         self.process_rate_rad_s = float(process_rate_rad_s)
+        self.criterion = criterion
         self.reset()
 
     def reset(self) -> None:
         """Back to ``θ̂ = 0``, ``P = r² I``."""
-        self.theta_rad = np.zeros(3)
-        self.shape_rad2 = self.initial_radius_rad**2 * np.eye(3)
+        self.theta_rad: FloatArray = np.zeros(3)
+        self.shape_rad2: FloatArray = self.initial_radius_rad**2 * np.eye(3)
+
+    @property
+    def feasible_set_vertices_rad(self) -> FloatArray:
+        """``(N, 3)`` vertices of the exact feasible set (rad); ``(0, 3)`` without one."""
+        return NO_VERTICES
 
     def linearization_point(self) -> FloatArray:
         """Where the exposure's pairs are linearised (the estimator's own centre)."""
@@ -196,7 +258,6 @@ class Estimator:
         shape = np.asarray(d["shape_rad2"], dtype=np.float64)
         if theta.shape != (3,) or not np.all(np.isfinite(theta)):
             raise ValueError("state theta_rad must be 3 finite numbers")
-        from .ellipsoid import validate_shape_matrix
         self.theta_rad = theta
         self.shape_rad2 = validate_shape_matrix(shape, "shape_rad2")
 
@@ -207,20 +268,20 @@ def _measurements(ctx: ExposureContext, theta_lin: FloatArray) -> PairMeasuremen
         ctx.noise_ref.bound_rad, ctx.noise_other.bound_rad, ctx.pairing)
 
 
+StepResult = tuple[list[float], list[list[float]], str]
+
+
 class SetMembershipEstimator(Estimator):
-    """Common exposure loop of the ``guaranteed`` and ``paper`` observers."""
+    """Common exposure loop of the ellipsoidal observers (``fogel_huang``, ``paper``)."""
 
+    kind = "set"
     guaranteed = True
-
-    def __init__(self, initial_radius_rad: float, process_rate_rad_s: float = 0.0,
-                 criterion: str = "volume") -> None:
-        self.criterion = criterion
-        super().__init__(initial_radius_rad, process_rate_rad_s)
 
     def _delta(self, meas: PairMeasurements, ctx: ExposureContext) -> FloatArray:
         return meas.noise_bound
 
-    def _step(self, theta, p, h, y, delta, mu):  # pragma: no cover - overridden
+    def _step(self, theta: list[float], p: list[list[float]], h: list[float], y: float,
+              delta: float, mu: float) -> StepResult:  # pragma: no cover - overridden
         raise NotImplementedError
 
     #: whether the linearisation remainder is added to δ (needed for the guarantee)
@@ -276,17 +337,16 @@ class SetMembershipEstimator(Estimator):
         self.theta_rad, self.shape_rad2 = np.array(theta), np.array(p)
         report.pairs_used = used
         report.pairs_rejected = meas.count - used
-        self._last_keep = screen.keep
-        self._last_meas = meas
         return report
 
 
-class GuaranteedObserver(SetMembershipEstimator):
+class FogelHuangObserver(SetMembershipEstimator):
     """Minimal-volume (or minimal-trace) outer ellipsoid of E ∩ strip, per scalar."""
 
-    name = "guaranteed"
+    name = "fogel_huang"
 
-    def _step(self, theta, p, h, y, delta, mu):
+    def _step(self, theta: list[float], p: list[list[float]], h: list[float], y: float,
+              delta: float, mu: float) -> StepResult:
         if self.criterion == "volume":
             return obs.guaranteed_step(theta, p, h, y, delta)
         t, q, status = obs.guaranteed_update(np.array(theta), np.array(p), np.array(h), y, delta,
@@ -304,7 +364,8 @@ class PaperObserver(SetMembershipEstimator):
         d = ctx.noise_ref.bound_rad + ctx.noise_other.bound_rad
         return np.full(meas.count, self.delta_factor * d)
 
-    def _step(self, theta, p, h, y, delta, mu):
+    def _step(self, theta: list[float], p: list[list[float]], h: list[float], y: float,
+              delta: float, mu: float) -> StepResult:
         t, q, status = obs.paper_update(np.array(theta), np.array(p), np.array(h), y, delta, mu)
         return t.tolist(), q.tolist(), status
 
@@ -344,20 +405,44 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
 
 
 def _gate(meas: PairMeasurements, theta: FloatArray, p_cov: FloatArray, ctx: ExposureContext,
-          n_sigma: float = 6.0) -> np.ndarray:
+          n_sigma: float = 6.0) -> NDArray[np.bool_]:
     """Pairs whose innovation exceeds ``n_sigma`` of its predicted std, or the worst-case bound
     plus that of the estimate (the point estimators' outlier test)."""
     e = meas.linear_measurement - meas.h @ theta
     spread = np.sqrt(np.einsum("ij,jk,ik->i", meas.h, p_cov, meas.h))
-    return np.abs(e) > meas.noise_bound + n_sigma * spread
+    return np.asarray(np.abs(e) > meas.noise_bound + n_sigma * spread)
+
+
+def random_walk_covariance(cov_rad2: FloatArray, step_rad: float) -> FloatArray:
+    """Predicted covariance ``(√C + s I)²`` ``(3, 3)`` over a step in which θ moves ``<= s``.
+
+    The random walk of the point estimators under a drift bound ``w`` (``s = w Δt``): its
+    process noise ``Q = 2 s √C + s² I`` grows the 1-σ ellipsoid's semi-axes by exactly ``s``
+    (the worst-case motion) per step, so the estimate's memory is set by the data: in steady
+    state ``σ³ ≈ 2 s σ_m²`` per axis (``σ_m`` the one-exposure std), an averaging window of
+    ``σ_m²/σ²`` exposures, and the lag ``w × window`` stays of the order of ``σ``. Sizing ``Q``
+    as ``s² I`` instead (a random step of the worst-case size) makes the window ``σ_m / s``
+    exposures, hundreds of seconds at arcsec-per-orbit rates: the estimate lags the truth by more
+    than its own spread.
+    """
+    if not step_rad > 0.0:
+        return cov_rad2
+    lam, vec = np.linalg.eigh(symmetrize(cov_rad2))
+    root = (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T            # √C
+    grown = root + step_rad * np.eye(3)
+    return symmetrize(grown @ grown)
 
 
 class GlsEstimator(Estimator):
-    """Batch generalised least squares in information form (relinearised each exposure).
+    """Generalised least squares in information form (relinearised each exposure).
 
     ``Λ = P0⁻¹ + Σ_k H̃_kᵀ H̃_k``, ``η = Σ_k H̃_kᵀ ỹ_k``, ``θ̂ = Λ⁻¹ η``, with ``H̃, ỹ`` whitened
     by the exposure's pair-noise covariance (correlated under ``all``; pseudo-inverse, since its
-    rank is at most ``2 (m1 + m2)``).
+    rank is at most ``2 (m1 + m2)``). With a drift bound, :meth:`predict` first replaces
+    ``Λ⁻¹`` by :func:`random_walk_covariance` (then ``η = Λ θ̂``): a random-walk Kalman filter.
+
+    ``update(ctx)`` = :meth:`predict` + its own screening (:func:`_gate`) + :meth:`assimilate`;
+    the hybrid calls :meth:`predict` and :meth:`assimilate` with the pairs its set kept.
     """
 
     name = "gls"
@@ -370,25 +455,19 @@ class GlsEstimator(Estimator):
     @property
     def covariance_rad2(self) -> FloatArray:
         """``Λ⁻¹`` (rad²)."""
-        return np.linalg.inv(self.information)
+        return np.asarray(np.linalg.inv(self.information), dtype=np.float64)
 
-    def update(self, ctx: ExposureContext, keep: np.ndarray | None = None,
-               meas: PairMeasurements | None = None) -> ExposureReport:
-        """One exposure; ``keep``/``meas`` let the hybrid share its screening and pairs."""
-        if self.process_rate_rad_s > 0.0 and ctx.dt_s > 0.0:
-            cov = self.covariance_rad2 + (self.process_rate_rad_s * ctx.dt_s) ** 2 * np.eye(3)
-            self.information = np.linalg.inv(cov)
+    def predict(self, dt_s: float) -> None:
+        """Process model over ``dt_s``: the random walk of :func:`random_walk_covariance`."""
+        if self.process_rate_rad_s > 0.0 and dt_s > 0.0:
+            cov = random_walk_covariance(self.covariance_rad2, self.process_rate_rad_s * dt_s)
+            self.information = symmetrize(np.linalg.inv(cov))
             self.info_vector = self.information @ self.theta_rad
-        if meas is None:
-            meas = _measurements(ctx, self.linearization_point())
-        report = ExposureReport(pairs_total=meas.count)
-        if meas.count == 0:
-            return report
-        if keep is None:
-            screen = screen_pairs(meas, _gate(meas, self.theta_rad, self.covariance_rad2, ctx))
-            keep = screen.keep
-            report.stars_rejected = (len(screen.rejected_ref_stars)
-                                     + len(screen.rejected_other_stars))
+            self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * cov
+
+    def assimilate(self, ctx: ExposureContext, meas: PairMeasurements,
+                   keep: NDArray[np.bool_]) -> int:
+        """Add the information of the pairs ``meas`` where ``keep``; returns their count."""
         sub = meas.subset(keep)
         if sub.count:
             info, vec = _pair_information(ctx, sub)
@@ -396,8 +475,18 @@ class GlsEstimator(Estimator):
             self.info_vector = self.info_vector + vec
             self.theta_rad = np.linalg.solve(self.information, self.info_vector)
         self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
-        report.pairs_used = sub.count
-        report.pairs_rejected = meas.count - sub.count
+        return sub.count
+
+    def update(self, ctx: ExposureContext) -> ExposureReport:
+        self.predict(ctx.dt_s)
+        meas = _measurements(ctx, self.linearization_point())
+        report = ExposureReport(pairs_total=meas.count)
+        if meas.count == 0:
+            return report
+        screen = screen_pairs(meas, _gate(meas, self.theta_rad, self.covariance_rad2, ctx))
+        report.stars_rejected = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
+        report.pairs_used = self.assimilate(ctx, meas, screen.keep)
+        report.pairs_rejected = meas.count - report.pairs_used
         return report
 
     def state_dict(self) -> dict[str, Any]:
@@ -409,7 +498,6 @@ class GlsEstimator(Estimator):
     def load_state_dict(self, d: dict[str, Any]) -> None:
         super().load_state_dict(d)
         info = np.asarray(d["information"], dtype=np.float64)
-        from .ellipsoid import validate_shape_matrix
         self.information = validate_shape_matrix(info, "information")
         self.info_vector = np.asarray(d["info_vector"], dtype=np.float64).reshape(3)
 
@@ -431,8 +519,8 @@ class RlsEstimator(Estimator):
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         if self.process_rate_rad_s > 0.0 and ctx.dt_s > 0.0:
-            self.covariance_rad2 = (self.covariance_rad2
-                                    + (self.process_rate_rad_s * ctx.dt_s) ** 2 * np.eye(3))
+            self.covariance_rad2 = random_walk_covariance(self.covariance_rad2,
+                                                          self.process_rate_rad_s * ctx.dt_s)
         meas = _measurements(ctx, self.theta_rad)
         report = ExposureReport(pairs_total=meas.count)
         if meas.count == 0:
@@ -471,61 +559,299 @@ class RlsEstimator(Estimator):
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
         super().load_state_dict(d)
-        from .ellipsoid import validate_shape_matrix
         self.covariance_rad2 = validate_shape_matrix(np.asarray(d["covariance_rad2"]),
                                                      "covariance_rad2")
 
 
-class HybridEstimator(Estimator):
-    """Guaranteed set + GLS point estimate, published as one ellipsoid.
+@dataclass
+class SetAssimilation:
+    """What :meth:`FeasibleSetFilter.assimilate` did with one exposure's pairs.
 
-    Centre: the GLS estimate ``θ_g`` (fed the pairs the guaranteed screening kept). Shape:
-    ``(1 + d)² P_G`` with ``d`` the Mahalanobis distance of ``θ_g`` from the guaranteed centre in
-    ``P_G`` — by the triangle inequality in the ``P_G`` norm it contains the whole guaranteed set,
-    hence the truth whenever the guaranteed observer does.
+    Attributes:
+        report: the counts (see :class:`ExposureReport`).
+        keep: ``(n,)`` bool, the pairs whose strips were intersected (the point estimate of the
+            hybrid takes the same pairs).
+        changed: whether the polytope changed (so its ellipsoid must be recomputed).
     """
 
-    name = "hybrid"
-    guaranteed = True
+    report: ExposureReport
+    keep: NDArray[np.bool_]
+    changed: bool
 
-    def __init__(self, initial_radius_rad: float, process_rate_rad_s: float = 0.0,
-                 criterion: str = "volume") -> None:
-        self.set_estimator = GuaranteedObserver(initial_radius_rad, process_rate_rad_s, criterion)
-        self.point_estimator = GlsEstimator(initial_radius_rad, process_rate_rad_s)
-        super().__init__(initial_radius_rad, process_rate_rad_s)
+
+def _strip_halfspaces(meas: PairMeasurements, delta: FloatArray, keep: NDArray[np.bool_]
+                      ) -> tuple[FloatArray, FloatArray]:
+    """Rows ``(2k, 3)`` and offsets ``(2k,)`` of ``|y − h θ| <= δ`` for the kept pairs:
+    ``h θ <= y + δ`` and ``−h θ <= −(y − δ)``."""
+    h, y, d = meas.h[keep], meas.linear_measurement[keep], delta[keep]
+    return np.vstack([h, -h]), np.concatenate([y + d, d - y])
+
+
+def _extent(poly: FeasiblePolytope) -> float:
+    """Sum of the set's extents along the axes (rad): the size used to compare candidates."""
+    return float(np.sum(np.ptp(poly.vertices, axis=0)))
+
+
+class FeasibleSetFilter:
+    """The exact recursive feasible set of θ (a :class:`~.polytope.FeasiblePolytope`) of one
+    pair, with the outlier rule of the module doc. A component of ``guaranteed`` and ``hybrid``
+    (not an estimator by itself: it has no centre of its own)."""
+
+    def __init__(self, initial_radius_rad: float, process_rate_rad_s: float = 0.0) -> None:
+        self.initial_radius_rad = float(initial_radius_rad)
+        self.process_rate_rad_s = float(process_rate_rad_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the outer polyhedron of the initial ball ``|θ| <= r``."""
+        self.polytope = FeasiblePolytope.ball(np.zeros(3), self.initial_radius_rad)
+
+    def predict(self, dt_s: float) -> bool:
+        """Drift: widen every facet by ``w Δt``; returns whether the set changed."""
+        if self.process_rate_rad_s > 0.0 and dt_s > 0.0:
+            self.polytope = self.polytope.widened(self.process_rate_rad_s * dt_s)
+            return True
+        return False
+
+    def _inflate(self) -> None:
+        poly = self.polytope
+        self.polytope = poly.widened(poly.radius_about(poly.centroid()))
+
+    def _consistency(self, meas: PairMeasurements) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """``(δ, bad)``: the strips' half-widths with the remainder over the current set, and
+        which strips miss it."""
+        rad = self.polytope.radius_about(meas.theta_lin_rad)
+        delta = meas.noise_bound + LINEARIZATION_CONSTANT * rad * rad
+        lo, hi = self.polytope.support_range(meas.h)
+        y = meas.linear_measurement
+        slack = obs.CONSISTENCY_RTOL * (delta + 0.5 * (hi - lo))
+        return delta, np.asarray((y - delta - hi > slack) | (lo - y - delta > slack))
+
+    def assimilate(self, meas: PairMeasurements) -> SetAssimilation:
+        """Screen the exposure's pairs against the set, then intersect their strips."""
+        report = ExposureReport(pairs_total=meas.count)
+        keep = np.zeros(meas.count, dtype=bool)
+        if meas.count == 0:
+            return SetAssimilation(report, keep, False)
+        start = self.polytope
+        for attempt in range(MAX_INFLATIONS + 1):
+            delta, bad = self._consistency(meas)
+            if attempt == 0:
+                report.inconsistent_pairs = int(np.count_nonzero(bad))
+            if np.count_nonzero(bad) * 2 <= meas.count:
+                screen = screen_pairs(meas, bad)
+                result = self._intersect_rejecting_stars(meas, delta, screen)
+                if result is not None:
+                    self.polytope, keep, stars = result
+                    report.stars_rejected = stars
+                    break
+            if attempt == MAX_INFLATIONS:
+                keep = np.zeros(meas.count, dtype=bool)   # still inconsistent: use nothing
+                break
+            self._inflate()
+            report.inflations += 1
+            report.ellipsoid_consistent = False
+        report.pairs_used = int(np.count_nonzero(keep))
+        report.pairs_rejected = meas.count - report.pairs_used
+        return SetAssimilation(report, keep, self.polytope is not start)
+
+    def _intersect_rejecting_stars(self, meas: PairMeasurements, delta: FloatArray,
+                                   screen: ScreenResult
+                                   ) -> tuple[FeasiblePolytope, NDArray[np.bool_], int] | None:
+        """The set ∩ the kept strips; when that is empty, without the one star whose pairs
+        empty it (module doc). ``None``: no single star explains it (the caller inflates)."""
+        keep = screen.keep.copy()
+        stars = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
+        try:
+            return self.polytope.intersect(*_strip_halfspaces(meas, delta, keep)), keep, stars
+        except EmptySetError:
+            pass
+        best: tuple[float, FeasiblePolytope, NDArray[np.bool_]] | None = None
+        for index in (meas.ref_index, meas.other_index):
+            for star in np.unique(index[keep]).tolist():
+                trial = keep & (index != star)
+                try:
+                    poly = self.polytope.intersect(*_strip_halfspaces(meas, delta, trial))
+                except EmptySetError:
+                    continue
+                size = _extent(poly)
+                if best is None or size < best[0]:
+                    best = (size, poly, trial)
+        if best is None:
+            return None
+        return best[1], best[2], stars + 1
+
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able: the polytope."""
+        return self.polytope.state_dict()
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` (``ValueError`` when it does not fit)."""
+        self.polytope = FeasiblePolytope.from_state_dict(d)
+
+
+class _PolytopeEstimator(Estimator):
+    """Common part of ``guaranteed`` and ``hybrid``: the feasible set, the warm start of the
+    ellipsoid fit, and the Fogel–Huang fallback."""
+
+    kind = "set"
+    guaranteed = True
 
     def reset(self) -> None:
         super().reset()
-        self.set_estimator.reset()
-        self.point_estimator.reset()
+        self.feasible = FeasibleSetFilter(self.initial_radius_rad, self.process_rate_rad_s)
+        self.fit_vertices: FloatArray = NO_VERTICES
+        self.fit_weights: FloatArray = np.zeros(0)
 
-    def update(self, ctx: ExposureContext) -> ExposureReport:
-        report = self.set_estimator.update(ctx)
-        if report.pairs_total:
-            # the GLS takes the pairs the guaranteed screening kept, linearised at the
-            # guaranteed centre (|θ_gls − θ_G| is inside the set, so the difference of the two
-            # linearisations is below ½|Δ|² ≈ 1e-8 rad even at a 60″ semi-axis)
-            self.point_estimator.update(ctx, keep=self.set_estimator._last_keep,
-                                        meas=self.set_estimator._last_meas)
-        self._combine()
+    @property
+    def feasible_set_vertices_rad(self) -> FloatArray:
+        return self.feasible.polytope.vertices
+
+    def _warm_weights(self) -> FloatArray:
+        """The previous fit's dual weights on the vertices that survived (exact rows; new
+        vertices start at 0)."""
+        return _match_weights(self.feasible.polytope.vertices, self.fit_vertices,
+                              self.fit_weights)
+
+    def _keep_weights(self, fit: MveeResult) -> None:
+        self.fit_vertices = self.feasible.polytope.vertices
+        self.fit_weights = fit.weights
+
+    def _fallback(self, ctx: ExposureContext) -> ExposureReport:
+        """Fogel–Huang update of the published ellipsoid for this exposure; the polytope
+        starts again as the tangent polyhedron of the result (it contains the ellipsoid)."""
+        fh = FogelHuangObserver(self.initial_radius_rad, self.process_rate_rad_s,
+                                self.criterion)
+        fh.theta_rad, fh.shape_rad2 = self.theta_rad.copy(), self.shape_rad2.copy()
+        report = fh.update(ctx)
+        report.fallback = True
+        self.theta_rad, self.shape_rad2 = fh.theta_rad, fh.shape_rad2
+        self.feasible.polytope = FeasiblePolytope.around_ellipsoid(fh.theta_rad, fh.shape_rad2)
+        self.fit_vertices, self.fit_weights = NO_VERTICES, np.zeros(0)
         return report
 
-    def _combine(self) -> None:
-        c_g, p_g = self.set_estimator.theta_rad, self.set_estimator.shape_rad2
-        theta = self.point_estimator.theta_rad
-        d = mahalanobis(p_g, c_g, theta)
-        self.theta_rad = theta.copy()
-        self.shape_rad2 = symmetrize((1.0 + d) ** 2 * p_g)
+    def _state_common(self) -> dict[str, Any]:
+        return {"polytope": self.feasible.state_dict(),
+                "fit_weights": self._warm_weights().tolist()}
+
+    def _load_common(self, d: dict[str, Any]) -> None:
+        self.feasible.load_state_dict(d["polytope"])
+        w = np.asarray(d["fit_weights"], dtype=np.float64).reshape(-1)
+        v = self.feasible.polytope.vertices
+        if w.shape != (len(v),) or not np.all(np.isfinite(w)):
+            raise ValueError("state fit_weights must be one finite number per vertex")
+        self.fit_vertices, self.fit_weights = v, w
+
+
+def _row_keys(v: FloatArray) -> NDArray[np.void]:
+    """``(N,)`` the exact bytes of each row of a C-contiguous ``(N, 3)`` array."""
+    a = np.ascontiguousarray(v, dtype=np.float64)
+    return a.view(np.dtype((np.void, 24))).reshape(-1)
+
+
+def _match_weights(v: FloatArray, prev_v: FloatArray, prev_w: FloatArray) -> FloatArray:
+    """``(N,)`` the weight of each row of ``v`` that is exactly a row of ``prev_v``, else 0."""
+    out = np.zeros(len(v))
+    if len(prev_v) == 0 or len(prev_w) != len(prev_v):
+        return out
+    keys, prev = _row_keys(v), _row_keys(prev_v)
+    order = np.argsort(prev, kind="stable")
+    pos = np.clip(np.searchsorted(prev[order], keys), 0, len(prev) - 1)
+    hit = prev[order][pos] == keys
+    out[hit] = prev_w[order][pos[hit]]
+    return out
+
+
+class GuaranteedEstimator(_PolytopeEstimator):
+    """The minimum-volume ellipsoid of the exact feasible set; its centre is the estimate.
+
+    Per exposure: widen the set for drift, linearise at the current centre, screen and
+    intersect the strips (:class:`FeasibleSetFilter`), then the MVEE of the vertices
+    (``mvee.mvee``, warm-started from the previous dual weights; every vertex inside exactly,
+    volume within 1 % of the optimum, certified). The centre of an MVEE is a convex combination
+    of the vertices, so the next linearisation point is inside the set.
+    """
+
+    name = "guaranteed"
+
+    def update(self, ctx: ExposureContext) -> ExposureReport:
+        before = (self.feasible.polytope, self.fit_vertices, self.fit_weights)
+        try:
+            changed = self.feasible.predict(ctx.dt_s)
+            meas = _measurements(ctx, self.linearization_point())
+            step = self.feasible.assimilate(meas)
+            if changed or step.changed:
+                fit = mvee(self.feasible.polytope.vertices, weights=self._warm_weights())
+                self._keep_weights(fit)
+                self.theta_rad, self.shape_rad2 = fit.center, fit.shape
+            return step.report
+        except (EmptySetError, np.linalg.LinAlgError):
+            self.feasible.polytope, self.fit_vertices, self.fit_weights = before
+            return self._fallback(ctx)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"estimator": self.name, "set": self.set_estimator.state_dict(),
-                "point": self.point_estimator.state_dict()}
+        d = super().state_dict()
+        d.update(self._state_common())
+        return d
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
-        self._check_estimator_name(d)
-        self.set_estimator.load_state_dict(d["set"])
-        self.point_estimator.load_state_dict(d["point"])
-        self._combine()
+        super().load_state_dict(d)
+        self._load_common(d)
+
+
+class HybridEstimator(_PolytopeEstimator):
+    """GLS centre, shaped by the exact feasible set: published as one guaranteed ellipsoid.
+
+    Per exposure: the GLS (:class:`GlsEstimator`, random-walk process model under a drift
+    bound) and the feasible set share the pairs, linearised at the GLS estimate: the set
+    screens them, the GLS takes the ones the set kept. Centre: the GLS estimate ``θ_g``.
+    Shape: the smallest ellipsoid centred at ``θ_g`` that contains every vertex of the set
+    (``mvee.mvee_centered``: the MVEE of the symmetric set ``{±(v − θ_g)}``), so it contains
+    the set, hence the truth whenever the bounds hold — wherever the GLS estimate is.
+    """
+
+    name = "hybrid"
+    kind = "both"
+
+    def reset(self) -> None:
+        super().reset()
+        self.point = GlsEstimator(self.initial_radius_rad, self.process_rate_rad_s)
+
+    def update(self, ctx: ExposureContext) -> ExposureReport:
+        before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
+                  self.point.state_dict())
+        try:
+            self.feasible.predict(ctx.dt_s)
+            self.point.predict(ctx.dt_s)
+            meas = _measurements(ctx, self.point.theta_rad)
+            step = self.feasible.assimilate(meas)
+            self.point.assimilate(ctx, meas, step.keep)
+            self._combine()
+            return step.report
+        except (EmptySetError, np.linalg.LinAlgError):
+            self.feasible.polytope, self.fit_vertices, self.fit_weights = before[:3]
+            self.point.load_state_dict(before[3])
+            report = self._fallback(ctx)
+            self.point.update(ctx)
+            self._combine()
+            return report
+
+    def _combine(self) -> None:
+        fit = mvee_centered(self.feasible.polytope.vertices, self.point.theta_rad,
+                            weights=self._warm_weights())
+        self._keep_weights(fit)
+        self.theta_rad, self.shape_rad2 = fit.center, fit.shape
+
+    def state_dict(self) -> dict[str, Any]:
+        d = super().state_dict()
+        d.update(self._state_common())
+        d["point"] = self.point.state_dict()
+        return d
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        super().load_state_dict(d)
+        self._load_common(d)
+        self.point.load_state_dict(d["point"])
 
 
 def _rotvec_error(q_rel_xyzw: FloatArray, q_nom_xyzw: FloatArray) -> FloatArray:
@@ -540,6 +866,7 @@ class NaiveEstimator(Estimator):
     """
 
     name = "naive"
+    uses_pairs = False
 
     def reset(self) -> None:
         super().reset()
@@ -608,6 +935,7 @@ class WahbaEstimator(Estimator):
     """
 
     name = "wahba"
+    uses_pairs = False
 
     def reset(self) -> None:
         super().reset()
@@ -621,7 +949,6 @@ class WahbaEstimator(Estimator):
             return report
         r1 = wahba_attitude(rs.measured_unit, rs.catalog_unit)
         r2 = wahba_attitude(os_.measured_unit, os_.catalog_unit)
-        from .rotations import matrix_to_quat
         th = _rotvec_error(matrix_to_quat(r1.T @ r2), ctx.q_nom_xyzw)
         j1 = attitude_information(rs.measured_unit, tangent_covariances(
             rs.measured_unit, ctx.noise_ref.sigma_rad, ctx.noise_ref.model))
@@ -669,15 +996,17 @@ def crlb_information(ref_unit: FloatArray, cov_ref: FloatArray, other_unit_p1: F
     return symmetrize(j_tt - j_pt @ np.linalg.pinv(j_pp) @ j_pt.T)
 
 
+ESTIMATORS: dict[str, type[Estimator]] = {
+    cls.name: cls for cls in (HybridEstimator, GuaranteedEstimator, FogelHuangObserver,
+                              PaperObserver, PaperTunedObserver, GlsEstimator, RlsEstimator,
+                              NaiveEstimator, WahbaEstimator)
+}
+"""The one registry of estimator names (config validation, engine and benchmark use it)."""
+
+
 def make_estimator(name: str, initial_radius_rad: float, process_rate_rad_s: float = 0.0,
                    criterion: str = "volume") -> Estimator:
-    """Estimator by name (one of :data:`ESTIMATORS`)."""
-    table = {"guaranteed": GuaranteedObserver, "paper": PaperObserver,
-             "paper_tuned": PaperTunedObserver, "hybrid": HybridEstimator, "gls": GlsEstimator,
-             "rls": RlsEstimator, "naive": NaiveEstimator, "wahba": WahbaEstimator}
-    if name not in table:
-        raise ValueError(f"Expected estimator to be one of {ESTIMATORS}, got {name!r}.")
-    cls = table[name]
-    if issubclass(cls, (SetMembershipEstimator, HybridEstimator)):
-        return cls(initial_radius_rad, process_rate_rad_s, criterion)
-    return cls(initial_radius_rad, process_rate_rad_s)
+    """Estimator by name (a key of :data:`ESTIMATORS`)."""
+    if name not in ESTIMATORS:
+        raise ValueError(f"Expected estimator to be one of {tuple(ESTIMATORS)}, got {name!r}.")
+    return ESTIMATORS[name](initial_radius_rad, process_rate_rad_s, criterion)

@@ -146,10 +146,24 @@ class FeasiblePolytope:
 
     # -- updates ----------------------------------------------------------------------------
     def widened(self, distance_rad: float) -> "FeasiblePolytope":
-        """Every offset grown by ``distance`` (outer bound of the set ⊕ ball(distance))."""
+        """Every offset grown by ``distance`` (outer bound of the set ⊕ ball(distance)).
+
+        Fast path: when every vertex is on exactly three facets, each moves to the solution of
+        its three widened planes; if every moved vertex still satisfies every facet, no edge has
+        collapsed, the vertex–facet structure is unchanged and these are the new vertices.
+        Otherwise (or for a degenerate vertex) Qhull enumerates them again.
+        """
         if not distance_rad > 0.0:
             return self
         offsets = self.offsets + distance_rad
+        tol = _tolerance(self.vertices)
+        inc = _incidence(self.normals, self.offsets, self.vertices, tol)
+        if np.all(inc.sum(axis=1) == 3):
+            cols = np.nonzero(inc)[1].reshape(-1, 3)                 # 3 facets per vertex
+            mat = self.normals[cols]                                 # (N, 3, 3)
+            v = np.linalg.solve(mat, offsets[cols][:, :, None])[:, :, 0]
+            if np.all(v @ self.normals.T - offsets <= tol):
+                return FeasiblePolytope(self.normals, offsets, v)
         v = _enumerate(self.normals, offsets, self.centroid())
         return FeasiblePolytope(*_prune(self.normals, offsets, v))
 
@@ -172,7 +186,7 @@ class FeasiblePolytope:
         order = cut[np.argsort(-depth[cut], kind="stable")]      # deepest first
         big_a, big_b, v = self.normals, self.offsets, self.vertices
         for i in order.tolist():
-            big_a, big_b, v = _clip(big_a, big_b, v, a[i], float(beta[i]))
+            big_a, big_b, v = _clip(big_a, big_b, v, a[i], float(beta[i]), tol)
         big_a, big_b, v = _prune(big_a, big_b, v)
         if not _euler_ok(big_a, big_b, v):
             v = _enumerate(big_a, big_b, v.mean(axis=0))
@@ -219,10 +233,10 @@ def _incidence(a: FloatArray, b: FloatArray, v: FloatArray, tol: float) -> NDArr
     return np.abs(v @ a.T - b) <= tol
 
 
-def _clip(a: FloatArray, b: FloatArray, v: FloatArray, n: FloatArray, beta: float
+def _clip(a: FloatArray, b: FloatArray, v: FloatArray, n: FloatArray, beta: float, tol: float
           ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Cut the polytope ``(a, b, v)`` by ``n θ <= beta`` (unit ``n``)."""
-    tol = _tolerance(v)
+    """Cut the polytope ``(a, b, v)`` by ``n θ <= beta`` (unit ``n``; ``tol`` the incidence
+    tolerance of the set before the exposure's cuts, rad)."""
     s = v @ n - beta
     out = s > tol
     if not np.any(out):
@@ -232,9 +246,9 @@ def _clip(a: FloatArray, b: FloatArray, v: FloatArray, n: FloatArray, beta: floa
         raise EmptySetError("a half-space leaves no interior point of the set")
     inc = _incidence(a, b, v, tol)
     ii, oo = np.flatnonzero(inside), np.flatnonzero(out)
-    shared = inc[ii][:, None, :] & inc[oo][None, :, :]            # (n_in, n_out, m)
-    pi, po = np.nonzero(shared.sum(axis=2) >= 2)                  # the edges that cross
-    sh = shared[pi, po]                                           # (k, m)
+    inc_f = inc.astype(np.float32)
+    pi, po = np.nonzero(inc_f[ii] @ inc_f[oo].T >= 2.0)           # the edges that cross
+    sh = inc[ii[pi]] & inc[oo[po]]                                # (k, m) their shared facets
     f1 = np.argmax(sh, axis=1)
     sh2 = sh.copy()
     sh2[np.arange(len(f1)), f1] = False
@@ -250,8 +264,10 @@ def _clip(a: FloatArray, b: FloatArray, v: FloatArray, n: FloatArray, beta: floa
         u, w = v[ii[pi[~good]]], v[oo[po[~good]]]
         su, sw = s[ii[pi[~good]]], s[oo[po[~good]]]
         new[~good] = u + (su / (su - sw))[:, None] * (w - u)
-    kept = v[~out]
-    verts = _dedupe(np.vstack([kept, new]), tol, len(kept))
+    # a new vertex can only coincide with a vertex on the plane or with another new one
+    on = v[~out & ~inside]
+    fresh = _dedupe(np.vstack([on, new]), tol, len(on))[len(on):]
+    verts = np.vstack([v[~out], fresh])
     return np.vstack([a, n[None, :]]), np.append(b, beta), verts
 
 
@@ -259,6 +275,10 @@ def _dedupe(v: FloatArray, tol: float, n_fixed: int) -> FloatArray:
     """Drop rows ``>= n_fixed`` within ``tol`` (max-norm) of an earlier row."""
     if len(v) <= max(n_fixed, 1):
         return v
+    if len(v) > 64 and n_fixed == 0:
+        # many points (Qhull's output): merge those on one cell of a ``tol`` grid
+        _, first = np.unique(np.round(v / max(tol, 1e-300)), axis=0, return_index=True)
+        return v[np.sort(first)]
     close = np.max(np.abs(v[:, None, :] - v[None, n_fixed:, :]), axis=2) <= tol   # (N, k)
     earlier = np.arange(len(v))[:, None] < (n_fixed + np.arange(len(v) - n_fixed))[None, :]
     dup = np.any(close & earlier, axis=0)
@@ -273,22 +293,30 @@ def _prune(a: FloatArray, b: FloatArray, v: FloatArray
     tol = _tolerance(v)
     inc = _incidence(a, b, v, tol)
     keep = inc.sum(axis=0) >= 3
-    # identical planes have identical vertex sets: keep the first of each
-    cols = np.flatnonzero(keep)
-    seen: set[bytes] = set()
-    for j in cols.tolist():
-        key = np.packbits(inc[:, j]).tobytes()
-        if key in seen:
-            keep[j] = False
-        seen.add(key)
+    # identical planes have identical vertex sets: keep the first of each (an exact key per
+    # column, Σ_i inc_ij (i + 1)², equal keys then compared column by column)
+    key = (np.arange(1, len(v) + 1, dtype=np.float64) ** 2) @ inc
+    order = np.argsort(key, kind="stable")
+    same = np.flatnonzero(key[order][1:] == key[order][:-1])
+    for k in same.tolist():
+        j0, j1 = sorted((int(order[k]), int(order[k + 1])))
+        if np.array_equal(inc[:, j0], inc[:, j1]):
+            keep[j1] = False
     # points that are not vertices (a degeneracy) are kept: inside the set, they leave its hull
     # unchanged, and Euler's check sends such a set to Qhull, which returns true vertices only
     return a[keep], b[keep], v
 
 
 def _euler_ok(a: FloatArray, b: FloatArray, v: FloatArray) -> bool:
-    """``V − E + F = 2`` with edges = vertex pairs sharing two facets."""
+    """``V − E + F = 2`` with edges = vertex pairs sharing two facets.
+
+    For a simple polytope (every vertex on exactly 3 facets, the usual case) ``E = 3V/2`` and
+    the test is ``V = 2F − 4``, without forming the edges.
+    """
     inc = _incidence(a, b, v, _tolerance(v)).astype(np.int32)
+    degree = inc.sum(axis=1)
+    if np.all(degree == 3):
+        return bool(len(v) == 2 * len(b) - 4 and np.all(inc.sum(axis=0) >= 3))
     common = inc @ inc.T
     edges = int(np.count_nonzero(np.triu(common >= 2, k=1)))
     return bool(len(v) - edges + len(b) == 2 and np.all(inc.sum(axis=0) >= 3))

@@ -26,7 +26,8 @@ from startracker_align.core.simulator import (
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "config"
 AS = 1.0 / rot.ARCSEC_PER_RAD  # one arcsecond in rad
-SCENARIOS = ("paper", "paper_nobias", "bounded", "catalog", "paper_3trackers")
+SCENARIOS = ("paper", "paper_nobias", "bounded", "catalog", "paper_3trackers", "thermal",
+             "thermal_fast")
 
 
 def _angle_rad(a, b):
@@ -167,6 +168,35 @@ def test_simulated_attitudes_realise_the_true_relative_attitude():
         t1, t2 = s1.truth(k), s2.truth(k)
         r1, r2 = rot.quat_to_matrix(t1["attitude_xyzw"]), rot.quat_to_matrix(t2["attitude_xyzw"])
         np.testing.assert_allclose(r1.T @ r2, r_rel, atol=1e-14)
+
+
+@pytest.mark.parametrize("name", ["thermal", "thermal_fast"])
+def test_time_varying_misalignment_is_realised_by_the_simulated_attitudes(name):
+    scn = load_scenario(name)
+    s1, s2 = TrackerSimulator(scn, "st1"), TrackerSimulator(scn, "st2")
+    spec = scn.tracker("st2")
+    period = spec.misalignment_period_s
+    q_nom = rot.quat_to_matrix(scn.nominal_relative_attitude_xyzw("st1", "st2"))
+    for k in (0, 1, int(period * 2.5), int(period * 7.5)):
+        t_s = s2.stamp_ns(k) / 1e9
+        t1, t2 = s1.truth(k), s2.truth(k)
+        r_rel = rot.quat_to_matrix(t1["attitude_xyzw"]).T @ rot.quat_to_matrix(t2["attitude_xyzw"])
+        theta = scn.true_misalignment_rotvec_rad("st1", "st2", t_s)
+        np.testing.assert_allclose(r_rel, rot.rotvec_to_matrix(theta) @ q_nom, atol=1e-14)
+    # st1 sits at the body axes, so θ(t) is φ(t): the constant part plus a ⊙ sin(2π t / T)
+    quarter = scn.true_misalignment_rotvec_rad("st1", "st2", period / 4)
+    zero = scn.true_misalignment_rotvec_rad("st1", "st2", 0.0)
+    np.testing.assert_allclose((quarter - zero) / AS, [4.0, 3.0, 5.0], atol=1e-3)
+
+
+def test_linear_drift_of_the_misalignment():
+    scn = load_scenario("paper", overrides={
+        "trackers": {"st2": {"misalignment_drift_arcsec_s": [0.01, -0.02, 0.0]}}})
+    d = (scn.true_misalignment_rotvec_rad("st1", "st2", 100.0)
+         - scn.true_misalignment_rotvec_rad("st1", "st2", 0.0))
+    np.testing.assert_allclose(d / AS, [1.0, -2.0, 0.0], atol=1e-4)
+    with pytest.raises(ValueError, match="misalignment_drift_arcsec_s"):
+        load_scenario("paper", overrides={"misalignment_drift_arcsec_s": [200.0, 0.0, 0.0]})
 
 
 def test_every_parameter_is_documented():

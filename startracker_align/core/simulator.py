@@ -29,6 +29,12 @@ key                                  default       unit    meaning, valid range
 ``true_misalignment_rotvec_arcsec``  [0, 0, 0]     arcsec  rotation vector φ in the BODY frame:
                                                            ``R_actual = Exp(φ) R_design``;
                                                            |φ| <= 36000 (10°)
+``misalignment_amplitude_arcsec``    [0, 0, 0]     arcsec  per-axis amplitude ``a`` of a sinusoid
+                                                           added to φ (body frame; the thermal
+                                                           case), each |.| <= 3600
+``misalignment_period_s``            5400.0        s       its period ``T``, [1, 1e7]
+``misalignment_drift_arcsec_s``      [0, 0, 0]     ″/s     per-axis linear drift ``r`` of φ,
+                                                           each |.| <= 100
 ``fov_half_angle_deg``               8.5           deg     half-angle of the circular field,
                                                            (0, 45]
 ``stars_per_frame``                  10            --      paper: exactly this many; catalog: at
@@ -77,8 +83,15 @@ Scenario-wide keys (one spacecraft, one clock): ``rate_hz``, ``seed``, ``profile
 and ``sun_direction_icrf`` must agree between the trackers of one :class:`Scenario`, so that
 exposures of different trackers with the same ``k`` share the stamp and the spacecraft attitude.
 
-Frames. ``v_icrf = R(q_body_in_icrf(t)) R(q_tracker_in_body_actual) v_tracker``, with
-``q_tracker_in_body_actual = Exp(φ) ∘ mounting_xyzw``. The spacecraft attitude is a
+Frames. ``v_icrf = R(q_body_in_icrf(t)) R(q_tracker_in_body_actual(t)) v_tracker``, with
+``q_tracker_in_body_actual(t) = Exp(φ(t)) ∘ mounting_xyzw`` and the misalignment, constant unless
+the time-variation keys are set,
+
+    φ(t) = true_misalignment_rotvec_arcsec + a ⊙ sin(2π t / T) + r t      (arcsec, body frame)
+
+(``t = stamp_ns / 1e9``; ``φ(0)`` is the constant part).
+:meth:`Scenario.true_misalignment_rotvec_rad` and :meth:`Scenario.true_relative_attitude_xyzw`
+take ``t_s`` and give the truth θ_true(t). The spacecraft attitude is a
 deterministic function of the stamp, ``t = stamp_ns / 1e9``:
 inertial ``q(t) = q0``; slew and orbit ``q(t) = q0 ∘ Exp(ω t a)`` (rotation about the body-fixed
 axis ``a`` at rate ω = ``profile_rate_deg_s``, or 2π / ``orbit_period_s`` for orbit).
@@ -301,6 +314,9 @@ class TrackerSpec:
     source: str = "paper"
     mounting_xyzw: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)
     true_misalignment_rotvec_arcsec: tuple[float, ...] = (0.0, 0.0, 0.0)
+    misalignment_amplitude_arcsec: tuple[float, ...] = (0.0, 0.0, 0.0)
+    misalignment_period_s: float = 5400.0
+    misalignment_drift_arcsec_s: tuple[float, ...] = (0.0, 0.0, 0.0)
     fov_half_angle_deg: float = 8.5
     stars_per_frame: int = 10
     magnitude_limit: float = 6.0
@@ -337,6 +353,14 @@ class TrackerSpec:
             "true_misalignment_rotvec_arcsec": _vector(
                 "true_misalignment_rotvec_arcsec", self.true_misalignment_rotvec_arcsec, 3,
                 tracker=t),
+            "misalignment_amplitude_arcsec": _vector(
+                "misalignment_amplitude_arcsec", self.misalignment_amplitude_arcsec, 3,
+                tracker=t, max_abs=3600.0),
+            "misalignment_period_s": _real("misalignment_period_s", self.misalignment_period_s,
+                                           1.0, 1e7, tracker=t),
+            "misalignment_drift_arcsec_s": _vector(
+                "misalignment_drift_arcsec_s", self.misalignment_drift_arcsec_s, 3, tracker=t,
+                max_abs=100.0),
             "fov_half_angle_deg": _real("fov_half_angle_deg", self.fov_half_angle_deg, 0.0, 45.0,
                                         lo_open=True, tracker=t),
             "stars_per_frame": _integer("stars_per_frame", self.stars_per_frame, 1, 1000,
@@ -431,11 +455,33 @@ class TrackerSpec:
         return int(round(1e9 / self.rate_hz))
 
     @property
-    def mounting_actual_xyzw(self) -> FloatArray:
-        """``(4,)`` actual orientation of the tracker in the body: ``Exp(φ) ∘ mounting_xyzw``."""
-        phi_rad = rot.arcsec_to_rad(self.true_misalignment_rotvec_arcsec)
+    def misalignment_varies(self) -> bool:
+        """Whether φ depends on time (a sinusoid or a drift is set)."""
+        return bool(any(self.misalignment_amplitude_arcsec)
+                    or any(self.misalignment_drift_arcsec_s))
+
+    def misalignment_rotvec_arcsec(self, t_s: float = 0.0) -> FloatArray:
+        """``(3,)`` φ(t) = φ0 + a ⊙ sin(2π t / T) + r t (arcsec, body frame)."""
+        phi = np.asarray(self.true_misalignment_rotvec_arcsec, dtype=np.float64)
+        if not self.misalignment_varies:
+            return phi
+        t = float(t_s)
+        phase = 2.0 * math.pi * t / self.misalignment_period_s
+        return (phi + np.asarray(self.misalignment_amplitude_arcsec) * math.sin(phase)
+                + np.asarray(self.misalignment_drift_arcsec_s) * t)
+
+    def mounting_actual_at(self, t_s: float) -> FloatArray:
+        """``(4,)`` actual orientation of the tracker in the body at ``t_s``:
+        ``Exp(φ(t)) ∘ mounting_xyzw``."""
+        phi_rad = rot.arcsec_to_rad(self.misalignment_rotvec_arcsec(t_s))
         q = rot.quat_multiply(rot.rotvec_to_quat(phi_rad), np.asarray(self.mounting_xyzw))
         return rot.quat_canonical(q / np.linalg.norm(q))
+
+    @property
+    def mounting_actual_xyzw(self) -> FloatArray:
+        """``(4,)`` actual orientation of the tracker in the body at t = 0:
+        ``Exp(φ(0)) ∘ mounting_xyzw``."""
+        return self.mounting_actual_at(0.0)
 
     @property
     def mounting_design_xyzw(self) -> FloatArray:
@@ -545,10 +591,11 @@ class Scenario:
         """``(4,)`` orientation of the body in ``icrf`` at ``t_s`` (see module function)."""
         return spacecraft_attitude_xyzw(self.trackers[0], t_s)
 
-    def true_relative_attitude_xyzw(self, ref: str, name: str) -> FloatArray:
-        """``(4,)`` true orientation of ``name`` in ``ref`` (actual mountings), canonical."""
-        q_ref = self.tracker(ref).mounting_actual_xyzw
-        q_name = self.tracker(name).mounting_actual_xyzw
+    def true_relative_attitude_xyzw(self, ref: str, name: str, t_s: float = 0.0) -> FloatArray:
+        """``(4,)`` true orientation of ``name`` in ``ref`` (actual mountings at ``t_s``),
+        canonical."""
+        q_ref = self.tracker(ref).mounting_actual_at(t_s)
+        q_name = self.tracker(name).mounting_actual_at(t_s)
         return rot.quat_canonical(rot.quat_multiply(rot.quat_conjugate(q_ref), q_name))
 
     def nominal_relative_attitude_xyzw(self, ref: str, name: str) -> FloatArray:
@@ -557,9 +604,10 @@ class Scenario:
         q_name = self.tracker(name).mounting_design_xyzw
         return rot.quat_canonical(rot.quat_multiply(rot.quat_conjugate(q_ref), q_name))
 
-    def true_misalignment_rotvec_rad(self, ref: str, name: str) -> FloatArray:
-        """``(3,)`` θ (rad, ``ref`` frame) with ``R(q_rel_true) = Exp(θ) R(q_nom)``."""
-        q_rel = self.true_relative_attitude_xyzw(ref, name)
+    def true_misalignment_rotvec_rad(self, ref: str, name: str, t_s: float = 0.0
+                                     ) -> FloatArray:
+        """``(3,)`` θ_true(t) (rad, ``ref`` frame) with ``R(q_rel_true(t)) = Exp(θ) R(q_nom)``."""
+        q_rel = self.true_relative_attitude_xyzw(ref, name, t_s)
         q_nom = self.nominal_relative_attitude_xyzw(ref, name)
         return rot.quat_to_rotvec(rot.quat_multiply(q_rel, rot.quat_conjugate(q_nom)))
 
@@ -828,7 +876,7 @@ class TrackerSimulator:
         self._l_q0 = _left_product_matrix(self._q0)
         self._l_mount = _left_product_matrix(self._q_mount)
         self._q_body_static: FloatArray | None = None
-        if self._omega == 0.0:
+        if self._omega == 0.0 and not spec.misalignment_varies:
             q_body = rot.quat_canonical(self._q0)
             q_true = rot.quat_canonical(rot.quat_multiply(q_body, self._q_mount))
             self._q_body_static = q_body
@@ -860,8 +908,12 @@ class TrackerSimulator:
         t_s = stamp_ns / 1e9
         turn, q_e = rot.rotvec_to_quat(np.stack([self._axis * (self._omega * t_s), e_rad]))
         q_body = self._l_q0 @ turn                                   # q0 ∘ Exp(ω t a)
+        q_mount, l_mount = self._q_mount, self._l_mount
+        if self.spec.misalignment_varies:                            # Exp(φ(t)) ∘ mounting
+            q_mount = self.spec.mounting_actual_at(t_s)
+            l_mount = _left_product_matrix(q_mount)
         # [q_body ∘ q_mount = q_true, q_body ∘ (q_mount ∘ E) = q_reported]
-        q_true, q_rep = rot.quat_multiply(q_body, np.stack([self._q_mount, self._l_mount @ q_e]))
+        q_true, q_rep = rot.quat_multiply(q_body, np.stack([q_mount, l_mount @ q_e]))
         q_body, q_true, q_rep = rot.quat_canonical(np.stack([q_body, q_true, q_rep]))
         return q_body, q_true, rot.quat_to_matrix(q_true), q_rep
 

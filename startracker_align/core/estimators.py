@@ -708,10 +708,27 @@ class _PolytopeEstimator(Estimator):
         return self.feasible.polytope.vertices
 
     def _warm_weights(self) -> FloatArray:
-        """The previous fit's dual weights on the vertices that survived (exact rows; new
-        vertices start at 0)."""
-        return _match_weights(self.feasible.polytope.vertices, self.fit_vertices,
-                              self.fit_weights)
+        """Warm start of the ellipsoid fit: the previous fit's dual weights on the vertices that
+        survived (exact rows; new vertices start at 0); when too little of that weight survives,
+        weights ``∝ m_i⁸`` from the vertices' Mahalanobis² ``m_i`` in the published ellipsoid
+        (the points on its boundary carry the optimum)."""
+        v = self.feasible.polytope.vertices
+        w = _match_weights(v, self.fit_vertices, self.fit_weights)
+        if np.sum(w) >= 0.5:
+            return w
+        d = v - self.theta_rad
+        m = np.einsum("ij,ij->i", d, np.linalg.solve(self.shape_rad2, d.T).T)
+        return np.asarray(m**8, dtype=np.float64)
+
+    def _predict_set(self, dt_s: float) -> bool:
+        """Widen the set for drift; the fit's vertices follow when the widening kept the
+        vertex order (its fast path moves each vertex along, same rows)."""
+        old = self.feasible.polytope
+        changed = self.feasible.predict(dt_s)
+        new = self.feasible.polytope
+        if changed and new.normals is old.normals and self.fit_vertices is old.vertices:
+            self.fit_vertices = new.vertices
+        return changed
 
     def _keep_weights(self, fit: MveeResult) -> None:
         self.fit_vertices = self.feasible.polytope.vertices
@@ -777,7 +794,7 @@ class GuaranteedEstimator(_PolytopeEstimator):
     def update(self, ctx: ExposureContext) -> ExposureReport:
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights)
         try:
-            changed = self.feasible.predict(ctx.dt_s)
+            changed = self._predict_set(ctx.dt_s)
             meas = _measurements(ctx, self.linearization_point())
             step = self.feasible.assimilate(meas)
             if changed or step.changed:
@@ -821,7 +838,7 @@ class HybridEstimator(_PolytopeEstimator):
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
                   self.point.state_dict())
         try:
-            self.feasible.predict(ctx.dt_s)
+            self._predict_set(ctx.dt_s)
             self.point.predict(ctx.dt_s)
             meas = _measurements(ctx, self.point.theta_rad)
             step = self.feasible.assimilate(meas)

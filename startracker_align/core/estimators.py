@@ -572,11 +572,16 @@ class SetAssimilation:
         keep: ``(n,)`` bool, the pairs whose strips were intersected (the point estimate of the
             hybrid takes the same pairs).
         changed: whether the polytope changed (so its ellipsoid must be recomputed).
+        halfspace_rows: ``(2k, 3)`` the rows ``a`` of the half-spaces ``a θ <= b`` intersected
+            (the kept pairs' strips; empty when none).
+        halfspace_offsets: ``(2k,)`` their ``b`` (rad).
     """
 
     report: ExposureReport
     keep: NDArray[np.bool_]
     changed: bool
+    halfspace_rows: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    halfspace_offsets: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
 def _strip_halfspaces(meas: PairMeasurements, delta: FloatArray, keep: NDArray[np.bool_]
@@ -634,6 +639,7 @@ class FeasibleSetFilter:
         if meas.count == 0:
             return SetAssimilation(report, keep, False)
         start = self.polytope
+        delta = meas.noise_bound
         for attempt in range(MAX_INFLATIONS + 1):
             delta, bad = self._consistency(meas)
             if attempt == 0:
@@ -653,7 +659,8 @@ class FeasibleSetFilter:
             report.ellipsoid_consistent = False
         report.pairs_used = int(np.count_nonzero(keep))
         report.pairs_rejected = meas.count - report.pairs_used
-        return SetAssimilation(report, keep, self.polytope is not start)
+        rows, offsets = _strip_halfspaces(meas, delta, keep)
+        return SetAssimilation(report, keep, self.polytope is not start, rows, offsets)
 
     def _intersect_rejecting_stars(self, meas: PairMeasurements, delta: FloatArray,
                                    screen: ScreenResult

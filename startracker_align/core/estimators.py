@@ -738,7 +738,15 @@ class _PolytopeEstimator(Estimator):
         return changed
 
     def _keep_weights(self, fit: MveeResult) -> None:
-        self.fit_vertices = self.feasible.polytope.vertices
+        """Check the fit holds every vertex (else ``LinAlgError``: the caller falls back) and
+        keep its weights for the next warm start."""
+        v = self.feasible.polytope.vertices
+        d = v - fit.center
+        np.linalg.cholesky(fit.shape)                    # raises LinAlgError when not SPD
+        m = np.einsum("ij,ij->i", d, np.linalg.solve(fit.shape, d.T).T)
+        if not np.all(np.isfinite(m)) or float(np.max(m)) > 1.0:
+            raise np.linalg.LinAlgError("the ellipsoid fit misses a vertex of the set")
+        self.fit_vertices = v
         self.fit_weights = fit.weights
 
     def _fallback(self, ctx: ExposureContext) -> ExposureReport:
@@ -857,7 +865,11 @@ class HybridEstimator(_PolytopeEstimator):
             self.point.load_state_dict(before[3])
             report = self._fallback(ctx)
             self.point.update(ctx)
-            self._combine()
+            fh_theta, fh_shape = self.theta_rad, self.shape_rad2
+            try:
+                self._combine()
+            except np.linalg.LinAlgError:      # publish the Fogel–Huang ellipsoid itself
+                self.theta_rad, self.shape_rad2 = fh_theta, fh_shape
             return report
 
     def _combine(self) -> None:

@@ -68,13 +68,16 @@ def _initial_weights(q: FloatArray, weights: FloatArray | None) -> FloatArray:
     if len(w) != n or not np.all(np.isfinite(w)) or np.any(w < 0.0) or not np.sum(w) > 0.0:
         return uniform
     u = w / float(np.sum(w))
-    # zero weights are fine (a toward step adds weight to any point), a singular X(u) is not:
-    # it needs at least n weighted points
-    if np.count_nonzero(u > 1e-12) < q.shape[1]:
+    # zero weights are fine (a toward step adds weight to any point), a singular X(u) is not
+    # (weighted points in a plane): then half the weight goes to the uniform start
+    lam = np.linalg.eigvalsh((q * u[:, None]).T @ q)
+    if not lam[0] > WARM_START_MIN_CONDITION * lam[-1]:
         u = 0.5 * u + 0.5 * uniform
     return np.asarray(u, dtype=np.float64)
 
 
+WARM_START_MIN_CONDITION: float = 1e-8
+"""Smallest ``λ_min / λ_max`` of ``X(u)`` accepted from a warm start."""
 RESYNC_PERIOD: int = 32
 """Iterations between two full recomputations of ``X⁻¹`` and κ (rank-one updates between)."""
 
@@ -135,6 +138,16 @@ def _khachiyan(q: FloatArray, u: FloatArray, kappa_target: float, volume_rtol: f
     return u, MAX_ITERATIONS
 
 
+def _certified(q: FloatArray, u: FloatArray, kappa_target: float) -> bool:
+    """Whether ``X(u)`` is well conditioned and ``max κ <= kappa_target`` on fresh values."""
+    x = (q * u[:, None]).T @ q
+    lam = np.linalg.eigvalsh(x)
+    if not lam[0] > 1e-12 * lam[-1]:
+        return False
+    kappa = np.einsum("ij,ij->i", q @ np.linalg.inv(x), q)
+    return bool(np.max(kappa) <= kappa_target * (1.0 + 1e-9))
+
+
 def mvee(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
          weights: FloatArray | None = None) -> MveeResult:
     """Minimum-volume enclosing ellipsoid of ``points`` ``(N, 3)`` (N >= 4, full rank), rad.
@@ -155,6 +168,8 @@ def mvee(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
     # κ_i = 1 + m_i with m_i the Mahalanobis² in S; the certificate is max m <= 3 (1 + ρ)^{2/3}
     m_target = DIM * (1.0 + volume_rtol) ** (2.0 / DIM)
     u, it = _khachiyan(q, _initial_weights(q, weights), 1.0 + m_target, volume_rtol)
+    if weights is not None and not _certified(q, u, 1.0 + m_target):
+        return mvee(points, volume_rtol, None)                      # distrust the warm start
     c = u @ x
     d = x - c
     s = symmetrize((d * u[:, None]).T @ d)                         # S = Σ u (x − c)(x − c)ᵀ
@@ -178,6 +193,8 @@ def mvee_centered(points: FloatArray, center: FloatArray, volume_rtol: float = V
     x = x / scale
     m_target = DIM * (1.0 + volume_rtol) ** (2.0 / DIM)
     u, it = _khachiyan(x, _initial_weights(x, weights), m_target, volume_rtol)
+    if weights is not None and not _certified(x, u, m_target):
+        return mvee_centered(points, center, volume_rtol, None)     # distrust the warm start
     mm = symmetrize((x * u[:, None]).T @ x)                         # M = Σ u x xᵀ
     m = np.einsum("ij,ij->i", x, np.linalg.solve(mm, x.T).T)
     m_max = float(np.max(m))

@@ -276,7 +276,7 @@ def test_the_hybrid_estimate_covariance_is_its_gls_covariance_and_others_read_p_
             est.update(ExposureContext(s1.exposure(k), s2.exposure(k), q_nom, nm, nm, "all", 0.1))
         cov = estimate_covariance_rad2(est)
         if name == "hybrid":
-            np.testing.assert_allclose(cov, est.point_estimator.covariance_rad2, rtol=1e-12)
+            np.testing.assert_allclose(cov, est.point.covariance_rad2, rtol=1e-12)
             p_as_cov = est.shape_rad2 / COVARIANCE_ELLIPSOID_SCALE
             assert not np.allclose(cov, p_as_cov, rtol=0.1, atol=0)
         else:

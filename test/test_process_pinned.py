@@ -1,10 +1,13 @@
 """``startracker-align process`` output pinned bit for bit on a small bag.
 
 A restructuring must not change what ``process`` computes: the JSON result of a small simulated
-bag (paper scenario, 3 s at 10 Hz) is compared, every float by its ``repr``, with the result
-that release 0.1.0 (commit 5b30178) wrote, stored in ``test/data/process_pinned.json``. A change
-of the estimators that is meant to change the numbers regenerates the file with
-``python test/test_process_pinned.py --regenerate`` and says why in its commit.
+bag (paper scenario, 3 s at 10 Hz) is compared, every float by its ``repr``, with a stored result,
+``test/data/process_pinned.json``. A change of the estimators that is meant to change the numbers
+regenerates the file with ``python test/test_process_pinned.py --regenerate`` and says why in its
+commit. History: written by release 0.1.0 (commit 5b30178); the whole redesign (issue 8) kept it
+bit for bit; regenerated when the exact feasible set (issue 10) changed the hybrid (its GLS
+centre now screened by the set, its ellipsoid shaped by the set's vertices) and the result gained
+``feasible_set_vertices_rad`` — ``gls/all`` stayed bit-identical to 0.1.0 throughout.
 """
 
 from __future__ import annotations

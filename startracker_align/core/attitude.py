@@ -86,9 +86,6 @@ from .rotations import (UNIT_QUAT_TOLERANCE, left_jacobian, matrix_to_quat, quat
                         quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_matrix, skew)
 from .types import FloatArray, TrackerExposure
 
-COVARIANCE_ELLIPSOID_SCALE: float = 14.156
-"""χ²₃ quantile at 0.9973: a 3-σ ellipsoid ``P`` holds the covariance ``P / this`` (the same value
-as ``estimators.COVARIANCE_ELLIPSOID_SCALE``)."""
 MIN_SPREAD: float = 1e-12
 """Smallest eigenvalue of ``Σ_i (I − b_i b_iᵀ)`` (the used stars, unweighted) below which the
 stars count as parallel (two stars ~1.4e-6 rad apart): the attitude is then not determined."""
@@ -368,15 +365,11 @@ def _sym(x: FloatArray) -> FloatArray:
 def estimate_covariance_rad2(estimator: Any) -> FloatArray:
     """``(3, 3)`` covariance of an estimator's θ̂ (rad²), by the rule of the module doc.
 
-    ``estimator`` is one of ``core.estimators``: read through public attributes only —
-    ``point_estimator.covariance_rad2`` (hybrid: its published centre is the GLS one), else
-    ``shape_rad2 / COVARIANCE_ELLIPSOID_SCALE``.
+    ``estimator`` is one of ``core.estimators``; its ``estimate_covariance_rad2`` (part of the one
+    estimator interface): ``shape_rad2 / estimators.COVARIANCE_ELLIPSOID_SCALE``, or for the
+    hybrid the covariance of its GLS centre.
     """
-    point = getattr(estimator, "point_estimator", None)
-    cov = getattr(point, "covariance_rad2", None) if point is not None else None
-    if cov is None:
-        cov = np.asarray(estimator.shape_rad2, dtype=np.float64) / COVARIANCE_ELLIPSOID_SCALE
-    return _sym(np.asarray(cov, dtype=np.float64))
+    return _sym(np.asarray(estimator.estimate_covariance_rad2, dtype=np.float64))
 
 
 def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],

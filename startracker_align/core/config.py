@@ -19,13 +19,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .estimators import ESTIMATORS
+from .estimators import CRITERIA, ESTIMATORS
 from .measurement import PAIRING_MODES
 from .names import validate_tracker_name
 from .parameters import (ParameterSpec, VectorRule, check_known, parameter, specs_of)
 
 NOISE_MODELS = ("isotropic", "polar_angles")
-CRITERIA = ("volume", "trace")
 
 
 @dataclass(frozen=True)
@@ -76,7 +75,7 @@ class AlignmentConfig:
         low_open=True)
     pairing: str = parameter(
         "all", "all: every cross pair; paper: l-th with l-th", choices=PAIRING_MODES)
-    estimator: str = parameter("hybrid", "estimator published", choices=ESTIMATORS)
+    estimator: str = parameter("hybrid", "estimator published", choices=tuple(ESTIMATORS))
     ellipsoid_criterion: str = parameter(
         "volume", "guaranteed observer: minimal-volume or minimal-trace outer ellipsoid",
         choices=CRITERIA)

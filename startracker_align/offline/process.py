@@ -171,7 +171,8 @@ def result_json(result: OfflineResult) -> dict[str, Any]:
     """The contract's offline result (``docs/interfaces.md``), plus provenance and counters.
 
     ``{"trackers": {<name>: {"reference", "frames", "pairs_used", "relative_attitude_xyzw",
-    "misalignment_xyzw", "misalignment_rotvec_rad", "ellipsoid_rad2", "stamp_ns",
+    "misalignment_xyzw", "misalignment_rotvec_rad", "ellipsoid_rad2",
+    "feasible_set_vertices_rad" ((N, 3), rad; empty for a point estimator), "stamp_ns",
     "semi_axes_arcsec"}}, "bag", "estimator", "drop_counters"}``; ``pairs_used`` is the total
     over all exposures, ``stamp_ns`` that of the last exposure used.
     """
@@ -186,6 +187,7 @@ def result_json(result: OfflineResult) -> dict[str, Any]:
             'misalignment_xyzw': _floats(u.misalignment_xyzw),
             'misalignment_rotvec_rad': _floats(u.misalignment_rotvec_rad),
             'ellipsoid_rad2': _floats(u.ellipsoid_rad2),
+            'feasible_set_vertices_rad': _floats(u.feasible_set_vertices_rad),
             'stamp_ns': int(u.stamp_ns),
             'semi_axes_arcsec': _floats(u.semi_axes_arcsec),
         }

@@ -29,6 +29,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import GLOBAL_PARAMETERS, TRACKER_PARAMETERS, AlignmentConfig
@@ -36,8 +37,10 @@ from startracker_align.core.engine import AlignmentEngine, load_state_file
 from startracker_align.core.simulator import (SIMULATOR_NODE_PARAMETERS, TrackerSimulator,
                                               TrackerSpec, load_scenario,
                                               tracker_params_from_ros_yaml)
+from startracker_align.core.rotations import ARCSEC_PER_RAD
 from startracker_align.core.types import StarFrame
-from msg_adapters import (AdapterError, attitude_covariance_to_numpy, numpy_to_quaternion_stamped,
+from msg_adapters import (AdapterError, attitude_covariance_to_numpy, feasible_set_to_numpy,
+                          marker_array_to_numpy, numpy_to_quaternion_stamped,
                           pointcloud2_to_stars, quaternion_stamped_to_numpy,
                           star_cloud_stamp_ns, stars_to_pointcloud2)
 from startracker_align.nodes.alignment_node import (NODE_PARAMETERS, OUTPUT_QOS, AlignmentNode,
@@ -435,6 +438,51 @@ def test_fused_attitude_published_by_the_contract(make_harness: Callable[..., Ha
         assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
     assert [pub.qos_profile for pub in h.node._attitude_outputs] == [OUTPUT_QOS, OUTPUT_QOS]
     assert OUTPUT_QOS.depth == 10
+
+
+def test_feasible_set_and_markers_published_with_each_update(
+        make_harness: Callable[..., Harness]) -> None:
+    """Contract v2: ``/alignment/st2/feasible_set`` (the update's vertices, x y z float64, frame
+    st1, the exposure's stamp) and ``/alignment/st2/markers`` (ids 0 ellipsoid, 1 hull,
+    2 estimate; namespace st2, frame st1; 1 m per arcsec) with every misalignment update,
+    equal to what an EngineFeed run computes from the same messages."""
+    h = make_harness(AlignmentNode, paper_overrides())
+    clouds: dict[int, PointCloud2] = {}
+    markers: dict[int, MarkerArray] = {}
+    misalignments: dict[int, QuaternionStamped] = {}
+    h.helper.create_subscription(PointCloud2, '/alignment/st2/feasible_set',
+                                 partial(_keep, clouds), RELIABLE_10)
+    h.helper.create_subscription(MarkerArray, '/alignment/st2/markers',
+                                 partial(_keep, markers), RELIABLE_10)
+    h.helper.create_subscription(QuaternionStamped, '/alignment/st2/misalignment',
+                                 partial(_keep, misalignments), RELIABLE_10)
+    feed = Feeder(h)
+    first = feed.k + 1
+    feed.exposures(2)
+    h.spin_until(lambda: len(clouds) == len(markers) == len(misalignments) == 2,
+                 'two feasible sets and marker arrays')
+    offline = EngineFeed(AlignmentEngine(h.node.cfg))
+    updates = []
+    for k in range(first, first + 2):
+        for t in ('st1', 'st2'):
+            exp = feed.sims[t].exposure(k)
+            offline.attitude(t, numpy_to_quaternion_stamped(exp.stamp_ns, exp.attitude_xyzw,
+                                                            'icrf'))
+            updates += offline.stars(t, stars_to_pointcloud2(exp.stamp_ns, t, exp.stars)).updates
+    assert sorted(clouds) == sorted(markers) == sorted(misalignments)
+    for seq, update in zip(sorted(clouds), updates, strict=True):
+        stamp_ns, vertices = feasible_set_to_numpy(clouds[seq], expected_frame_id='st1')
+        assert stamp_ns == update.stamp_ns
+        assert vertices.shape[0] >= 4
+        assert vertices.tobytes() == update.feasible_set_vertices_rad.tobytes()
+        drawn = marker_array_to_numpy(markers[seq])
+        assert drawn['ns'] == 'st2' and drawn['frame_id'] == 'st1'
+        np.testing.assert_array_equal(drawn['center_m'],
+                                      update.misalignment_rotvec_rad * ARCSEC_PER_RAD)
+        assert drawn['hull_triangles_m'].shape[0] >= 4
+        # every vertex (arcsec = m) is a corner of the drawn hull
+        corners = drawn['hull_triangles_m'].reshape(-1, 3)
+        assert np.isin(np.round(vertices * ARCSEC_PER_RAD, 9), np.round(corners, 9)).all()
 
 
 def test_non_finite_fused_attitude_not_published_and_counted(

@@ -34,9 +34,12 @@ counted as ``unmatched_exposure``).
 Outputs (docs/interfaces.md), per aligned tracker, QoS :data:`OUTPUT_QOS` (RELIABLE, depth 10):
 ``/alignment/<name>/relative_attitude`` and ``/alignment/<name>/misalignment``
 (``QuaternionStamped``, frame ``<ref>``), ``/alignment/<name>/ellipsoid`` (``Float64MultiArray``,
-P 3 x 3 row-major, rad²). The three outputs of one update are published together, back to back,
-the two quaternions stamped with the stamp of the exposure used. The ellipsoid has no header:
-each of the three publishers publishes nothing but these updates, so the outputs of one update
+P 3 x 3 row-major, rad²), ``/alignment/<name>/feasible_set`` (``PointCloud2`` of the exact
+feasible set's vertices, x y z float64 rad, frame ``<ref>``; empty for a point estimator) and
+``/alignment/<name>/markers`` (``MarkerArray``: ellipsoid, hull, estimate at 1 m per arcsec,
+``core/markers.py``). The five outputs of one update are published together, back to back, all
+but the ellipsoid stamped with the stamp of the exposure used. The ellipsoid has no header:
+each of the five publishers publishes nothing but these updates, so the outputs of one update
 carry equal publication sequence numbers (rmw message info), which is how a subscriber pairs an
 ellipsoid with its stamp. An update whose outputs are not finite (or that the
 adapters refuse) is not published at all and is counted (``non_finite_output`` /
@@ -107,6 +110,7 @@ from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import (GLOBAL_PARAMETERS, NODE_ONLY_PARAMETERS,
@@ -114,11 +118,14 @@ from startracker_align.core.config import (GLOBAL_PARAMETERS, NODE_ONLY_PARAMETE
 from startracker_align.core.parameters import ParameterSpec, parameters_text
 from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateError,
                                            load_state_file, save_state_file)
+from startracker_align.core.markers import (ESTIMATE_DIAMETER_ARCSEC, ellipsoid_marker_geometry,
+                                            hull_triangles_arcsec)
 from startracker_align.core.reasons import DropReason
 from startracker_align.core.rotations import ARCSEC_PER_RAD
 from msg_adapters import (AdapterError, make_diagnostic_array,
                           numpy_to_attitude_covariance, numpy_to_diagnostic_status,
-                          numpy_to_ellipsoid, numpy_to_quaternion_stamped)
+                          numpy_to_ellipsoid, numpy_to_feasible_set, numpy_to_marker_array,
+                          numpy_to_quaternion_stamped)
 from msg_adapters.diagnostics import OK, WARN
 from startracker_align.nodes._main import run_node
 from startracker_align.nodes._ros_params import (declare_spec, merged_values, read_parameter,
@@ -239,7 +246,7 @@ class AlignmentNode(Node):
         self._state.at_start = self._state.summary
 
         ref = self.cfg.reference_tracker
-        self._outputs: dict[str, tuple[Any, Any, Any]] = {}
+        self._outputs: dict[str, tuple[Any, ...]] = {}
         for name in self.cfg.trackers:
             self._outputs[name] = (
                 self.create_publisher(QuaternionStamped, f'/alignment/{name}/relative_attitude',
@@ -248,6 +255,9 @@ class AlignmentNode(Node):
                                       OUTPUT_QOS),
                 self.create_publisher(Float64MultiArray, f'/alignment/{name}/ellipsoid',
                                       OUTPUT_QOS),
+                self.create_publisher(PointCloud2, f'/alignment/{name}/feasible_set',
+                                      OUTPUT_QOS),
+                self.create_publisher(MarkerArray, f'/alignment/{name}/markers', OUTPUT_QOS),
             )
         self._attitude_outputs = (
             self.create_publisher(QuaternionStamped, '/alignment/attitude', OUTPUT_QOS),
@@ -425,11 +435,13 @@ class AlignmentNode(Node):
             self._save_if_due(self._now_ns())
 
     def _publish_update(self, update: PairUpdate) -> bool:
-        """Publish the three outputs of ``update`` together; ``False`` if refused or limited."""
+        """Publish the five outputs of ``update`` together (relative attitude, misalignment,
+        ellipsoid, feasible set, markers; one stamp); ``False`` if refused or limited."""
         name, ref = update.tracker, update.reference
         status = self._pairs[name]
         arrays = (update.relative_attitude_xyzw, update.misalignment_xyzw,
-                  update.misalignment_rotvec_rad, update.ellipsoid_rad2)
+                  update.misalignment_rotvec_rad, update.ellipsoid_rad2,
+                  update.feasible_set_vertices_rad)
         if not all(np.all(np.isfinite(a)) for a in arrays):
             self.engine.reject(name, DropReason.NON_FINITE_OUTPUT)
             self.get_logger().error(f'{ref}-{name}: non-finite estimate at stamp '
@@ -440,7 +452,14 @@ class AlignmentNode(Node):
             msgs = (numpy_to_quaternion_stamped(update.stamp_ns, update.relative_attitude_xyzw,
                                                 ref),
                     numpy_to_quaternion_stamped(update.stamp_ns, update.misalignment_xyzw, ref),
-                    numpy_to_ellipsoid(update.ellipsoid_rad2))
+                    numpy_to_ellipsoid(update.ellipsoid_rad2),
+                    numpy_to_feasible_set(update.stamp_ns, ref, update.feasible_set_vertices_rad),
+                    numpy_to_marker_array(
+                        update.stamp_ns, ref, name,
+                        *ellipsoid_marker_geometry(update.misalignment_rotvec_rad,
+                                                   update.ellipsoid_rad2),
+                        hull_triangles_arcsec(update.feasible_set_vertices_rad),
+                        ESTIMATE_DIAMETER_ARCSEC))
         except AdapterError as exc:
             self.engine.reject(name, DropReason.INVALID_OUTPUT)
             self.get_logger().error(f'{ref}-{name}: estimate at stamp {update.stamp_ns} not '

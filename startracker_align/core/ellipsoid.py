@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 from .types import FloatArray
@@ -75,19 +77,22 @@ class Ellipsoid:
 
     def semi_axes(self) -> FloatArray:
         """``(3,)`` semi-axis lengths (rad), ascending."""
-        return np.sqrt(np.clip(np.linalg.eigvalsh(self.shape), 0.0, None))
+        axes: FloatArray = np.sqrt(np.clip(np.linalg.eigvalsh(self.shape), 0.0, None))
+        return axes
 
 
 def semi_axes_rad(p: FloatArray) -> FloatArray:
     """``(3,)`` ascending semi-axes (rad) of shape matrix ``P``."""
-    return np.sqrt(np.clip(np.linalg.eigvalsh(symmetrize(np.asarray(p, dtype=np.float64))),
-                           0.0, None))
+    lam = np.linalg.eigvalsh(symmetrize(np.asarray(p, dtype=np.float64)))
+    axes: FloatArray = np.sqrt(np.clip(lam, 0.0, None))
+    return axes
 
 
 def mahalanobis(p: FloatArray, center: FloatArray, x: FloatArray) -> float:
     """``sqrt((x − c)ᵀ P⁻¹ (x − c))``."""
     d = np.asarray(x, dtype=np.float64) - np.asarray(center, dtype=np.float64)
-    return float(np.sqrt(max(d @ np.linalg.solve(p, d), 0.0)))
+    q = float(d @ np.linalg.solve(p, d))
+    return math.sqrt(max(q, 0.0))
 
 
 def minkowski_sum_ball(p: FloatArray, radius_rad: float) -> FloatArray:

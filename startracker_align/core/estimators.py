@@ -470,7 +470,7 @@ class GlsEstimator(Estimator):
         """Process model over ``dt_s``: the random walk of :func:`random_walk_covariance`."""
         if self.process_rate_rad_s > 0.0 and dt_s > 0.0:
             cov = random_walk_covariance(self.covariance_rad2, self.process_rate_rad_s * dt_s)
-            self.information = symmetrize(np.linalg.inv(cov))
+            self.information = symmetrize(np.asarray(np.linalg.inv(cov), dtype=np.float64))
             self.info_vector = self.information @ self.theta_rad
             self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * cov
 
@@ -482,7 +482,8 @@ class GlsEstimator(Estimator):
             info, vec = _pair_information(ctx, sub)
             self.information = symmetrize(self.information + info)
             self.info_vector = self.info_vector + vec
-            self.theta_rad = np.linalg.solve(self.information, self.info_vector)
+            self.theta_rad = np.asarray(np.linalg.solve(self.information, self.info_vector),
+                                        dtype=np.float64)
         self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
         return sub.count
 
@@ -963,7 +964,8 @@ def attitude_information(unit_tracker: FloatArray, cov_tracker: FloatArray) -> F
         return np.zeros((3, 3))
     a = skew(b)                                               # (m, 3, 3)
     pinv = np.linalg.pinv(cov_tracker, rcond=1e-9, hermitian=True)
-    return np.einsum("mji,mjk,mkl->il", a, pinv, a)
+    info: FloatArray = np.einsum("mji,mjk,mkl->il", a, pinv, a)
+    return info
 
 
 def wahba_attitude(measured: FloatArray, catalog: FloatArray,
@@ -973,7 +975,8 @@ def wahba_attitude(measured: FloatArray, catalog: FloatArray,
     b = (catalog * w[:, None]).T @ measured
     u, _, vt = np.linalg.svd(b)
     d = np.sign(np.linalg.det(u) * np.linalg.det(vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+    a_mat: FloatArray = u @ np.diag([1.0, 1.0, d]) @ vt
+    return a_mat
 
 
 class WahbaEstimator(Estimator):
@@ -1009,8 +1012,10 @@ class WahbaEstimator(Estimator):
         info = np.linalg.inv(symmetrize(cov))
         self.information = symmetrize(self.information + info)
         self.info_vector = self.info_vector + info @ th
-        self.theta_rad = np.linalg.solve(self.information, self.info_vector)
-        self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * np.linalg.inv(self.information)
+        self.theta_rad = np.asarray(np.linalg.solve(self.information, self.info_vector),
+                                    dtype=np.float64)
+        self.shape_rad2 = np.asarray(COVARIANCE_ELLIPSOID_SCALE * np.linalg.inv(self.information),
+                                     dtype=np.float64)
         report.pairs_used = 0
         return report
 

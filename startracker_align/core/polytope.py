@@ -68,7 +68,8 @@ DETERMINANT_MIN: float = 1e-9
 
 def _ball_normals() -> FloatArray:
     d = np.array([v for v in itertools.product((-1.0, 0.0, 1.0), repeat=3) if any(v)])
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    normals: FloatArray = d / np.linalg.norm(d, axis=1, keepdims=True)
+    return normals
 
 
 BALL_NORMALS: FloatArray = _ball_normals()
@@ -161,7 +162,7 @@ class FeasiblePolytope:
         if np.all(inc.sum(axis=1) == 3):
             cols = np.nonzero(inc)[1].reshape(-1, 3)                 # 3 facets per vertex
             mat = self.normals[cols]                                 # (N, 3, 3)
-            v = np.linalg.solve(mat, offsets[cols][:, :, None])[:, :, 0]
+            v = np.asarray(np.linalg.solve(mat, offsets[cols][:, :, None])[:, :, 0], np.float64)
             if np.all(v @ self.normals.T - offsets <= tol):
                 return FeasiblePolytope(self.normals, offsets, v)
         v = _enumerate(self.normals, offsets, self.centroid())

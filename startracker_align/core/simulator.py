@@ -459,7 +459,7 @@ def scenario_from_tracker_params(params_list: Sequence[Mapping[str, Any]],
     return Scenario(name=name, trackers=tuple(TrackerSpec.from_params(p) for p in params_list))
 
 
-def tracker_params_from_ros_yaml(path: str | os.PathLike) -> list[dict[str, Any]]:
+def tracker_params_from_ros_yaml(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """The ``ros__parameters`` dictionaries of a ROS 2 parameter file, in file order.
 
     ``{"/**": {"ros__parameters": {...}}}`` yields one dictionary; a file with several node

@@ -42,7 +42,7 @@ setup(
     maintainer_email='startracker-align@example.org',
     description='Misalignment estimation between spacecraft star trackers from star pairs.',
     license='Apache-2.0',
-    extras_require={'test': ['pytest']},
+    extras_require={'test': ['pytest'], 'cluster': ['distributed']},
     entry_points={
         'console_scripts': [
             'star_tracker_sim = startracker_align.nodes.star_tracker_sim:main',

@@ -7,6 +7,9 @@ Subcommands::
     startracker-align process BAG --params FILE --output OUT.json [--history OUT.csv]
                               [--attitude OUT.csv] [--plot OUT.png]
                               [--decoder builtin|rclpy|rosbags]
+    startracker-align process BAG [BAG ...] --params FILE --output-dir DIR [--history]
+                              [--attitude] [--plot] [--jobs N | --scheduler ADDRESS]
+                              [--decoder builtin|rclpy|rosbags]
     startracker-align bench [...]          (forwarded to startracker_align.benchmarks)
 
 ``simulate`` writes the bag the ``star_tracker_sim`` nodes would produce, straight from the
@@ -15,7 +18,10 @@ alignment over a bag through the same message -> engine path as ``alignment_node
 (:class:`startracker_align.feed.EngineFeed`) and writes the contract's JSON result, optionally
 the per-update history, the fused attitude of every exposure (``--attitude``, the values
 ``alignment_node`` publishes on ``/alignment/attitude`` and ``/alignment/attitude_covariance``)
-and a convergence figure.
+and a convergence figure. With ``--output-dir`` it processes several bags, each exactly as
+the single-bag form would (the same files byte for byte), named after the bag in DIR, in
+parallel on local processes (``--jobs``) or a dask.distributed cluster (``--scheduler``); a bag
+that fails is reported in one line and the others go on (exit code 2 if any failed).
 
 Bad input (missing or unreadable bag or parameter file, wrong topic types, missing topics, one
 tracker only, truncated / corrupt / empty bag, unknown storage, ...) ends with one line
@@ -29,7 +35,6 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 import contextlib
-import json
 import os
 from pathlib import Path
 import shutil
@@ -82,17 +87,43 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument('--tracker-params', type=Path, nargs='+', default=None, metavar='YAML',
                      help='star_tracker_sim parameter files, one tracker each')
 
-    r = sub.add_parser('process', help='estimate the misalignment from a bag')
-    r.add_argument('bag', type=Path, metavar='BAG')
+    r = sub.add_parser(
+        'process', help='estimate the misalignment from one bag or many',
+        description='One bag: process BAG --output OUT.json [--history OUT.csv] [--attitude '
+                    'OUT.csv] [--plot OUT.png]. Many bags: process BAG [BAG ...] --output-dir '
+                    'DIR [--history] [--attitude] [--plot] [--jobs N | --scheduler ADDRESS]; '
+                    'each bag gives the files of the one-bag form, byte for byte, named after '
+                    'the bag (its directory name, or its .mcap/.db3 file name without the '
+                    'suffix): DIR/<bag>.json, DIR/<bag>.history.csv, DIR/<bag>.attitude.csv, '
+                    'DIR/<bag>.png. A bag that fails is reported in one line on stderr and the '
+                    'others go on; a summary table follows on stdout; exit code 0 if all bags '
+                    'succeeded, 2 otherwise.')
+    r.add_argument('bag', type=Path, nargs='+', metavar='BAG')
     r.add_argument('--params', type=Path, required=True, help='alignment parameter YAML')
-    r.add_argument('--output', type=Path, required=True, metavar='OUT.json')
-    r.add_argument('--history', type=Path, default=None, metavar='OUT.csv',
-                   help='per-exposure θ̂ (rad) and ellipsoid semi-axes (arcsec)')
-    r.add_argument('--attitude', type=Path, default=None, metavar='OUT.csv',
+    where = r.add_mutually_exclusive_group()
+    where.add_argument('--output', type=Path, default=None, metavar='OUT.json',
+                       help='result of the one BAG')
+    where.add_argument('--output-dir', type=Path, default=None, metavar='DIR',
+                       help='results of every BAG, DIR/<bag>.json (DIR is created if missing)')
+    r.add_argument('--history', type=Path, nargs='?', const=True, default=None, metavar='OUT.csv',
+                   help='per-exposure θ̂ (rad) and ellipsoid semi-axes (arcsec); with '
+                        '--output-dir no file name: DIR/<bag>.history.csv')
+    r.add_argument('--attitude', type=Path, nargs='?', const=True, default=None,
+                   metavar='OUT.csv',
                    help='fused attitude of the reference per exposure: q (x y z w, icrf) and '
-                        'its covariance (upper triangle, rad²); needs fused_attitude: true')
-    r.add_argument('--plot', type=Path, default=None, metavar='OUT.png',
-                   help='convergence figure')
+                        'its covariance (upper triangle, rad²); needs fused_attitude: true; '
+                        'with --output-dir no file name: DIR/<bag>.attitude.csv')
+    r.add_argument('--plot', type=Path, nargs='?', const=True, default=None, metavar='OUT.png',
+                   help='convergence figure; with --output-dir no file name: DIR/<bag>.png')
+    run = r.add_mutually_exclusive_group()
+    run.add_argument('--jobs', type=_positive_int, default=1, metavar='N',
+                     help='with --output-dir: bags processed at once, each in a local worker '
+                          'process (default 1: one after the other in this process)')
+    run.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                     help='with --output-dir: run the bags on the dask.distributed scheduler '
+                          'at ADDRESS (e.g. tcp://host:8786; needs the optional extra: pip '
+                          'install .[cluster]); its workers must see the bags and DIR at the '
+                          'same absolute paths')
     r.add_argument('--decoder', choices=('builtin', 'rclpy', 'rosbags'), default='builtin',
                    help="CDR decoder: builtin (default; this package's reader of the tracker "
                         'messages, rclpy for anything else), rclpy, or the pure-Python rosbags '
@@ -135,6 +166,16 @@ def _load_scenario(args: argparse.Namespace) -> Any:
         raise
     except (ValueError, KeyError, TypeError, OSError) as exc:
         raise CliError(f'scenario: {one_line(exc)}') from None
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected an integer, got {text!r}') from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'expected an integer >= 1, got {text!r}')
+    return value
 
 
 def _progress_bar(total: int, unit: str) -> Any:
@@ -210,17 +251,33 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_process(args: argparse.Namespace) -> int:
-    """``process``: bag -> JSON (+ CSV history, + PNG plot), all renamed into place at the end."""
+    """``process``: one bag (``--output``) or many (``--output-dir``)."""
+    if args.output_dir is not None:
+        return _process_many(args)
+    if args.output is None:
+        raise CliError('--output OUT.json (one bag) or --output-dir DIR (one or more bags) is '
+                       'required')
+    if len(args.bag) != 1:
+        raise CliError(f'--output takes one bag, got {len(args.bag)}: use --output-dir DIR for '
+                       'several')
+    if args.jobs != 1 or args.scheduler is not None:
+        raise CliError('--jobs and --scheduler need --output-dir')
+    for option in ('history', 'attitude', 'plot'):
+        if getattr(args, option) is True:
+            raise CliError(f'--{option} needs a file name with --output')
+    return _process_one(args, args.bag[0])
+
+
+def _process_one(args: argparse.Namespace, bag: Path) -> int:
+    """``process BAG --output OUT.json ...``: bag -> JSON (+ CSV history, + PNG plot), all
+    renamed into place at the end."""
     from startracker_align.bags import BagError
     from startracker_align.offline.process import (
         ProcessError,
-        plot_convergence,
         process_bag,
         result_json,
-        write_attitude_csv,
-        write_history_csv,
+        write_outputs,
     )
-    from startracker_align.core.atomic import atomic_path
 
     cfg = _load_config(args.params)
     optional = (args.history, args.attitude, args.plot)
@@ -235,26 +292,13 @@ def cmd_process(args: argparse.Namespace) -> int:
             raise CliError(f'output path is a directory: {path}')
     try:
         with _progress_bar(0, 'msg') as bar:
-            result = process_bag(args.bag, cfg, args.decoder,
+            result = process_bag(bag, cfg, args.decoder,
                                  progress=lambda done, total: _advance(bar, done, total))
     except (BagError, ProcessError) as exc:
         raise CliError(str(exc)) from None
 
     try:
-        # every output renamed into place only once all are written (ExitStack exits in order)
-        with contextlib.ExitStack() as stack:
-            temps = {path: stack.enter_context(atomic_path(path)) for path in outputs}
-            with open(temps[args.output], 'w', encoding='utf-8') as f:
-                json.dump(result_json(result), f, indent=2, allow_nan=False)
-                f.write('\n')
-            if args.history is not None:
-                with open(temps[args.history], 'w', encoding='utf-8', newline='') as f:
-                    write_history_csv(result.history, f)
-            if args.attitude is not None:
-                with open(temps[args.attitude], 'w', encoding='utf-8', newline='') as f:
-                    write_attitude_csv(result.attitudes, f)
-            if args.plot is not None:
-                plot_convergence(result, temps[args.plot])
+        write_outputs(result, args.output, args.history, args.attitude, args.plot)
     except OSError as exc:
         raise CliError(f'cannot write output: {one_line(exc)}') from None
     from startracker_align.core.rotations import ARCSEC_PER_RAD
@@ -266,13 +310,71 @@ def cmd_process(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _process_many(args: argparse.Namespace) -> int:
+    """``process BAG [BAG ...] --output-dir DIR ...``: every bag on its own (serially, on
+    local worker processes or on a dask cluster), one progress bar, a summary table; exit 2 if
+    any bag failed."""
+    from startracker_align.offline import many
+
+    if args.output is not None:
+        raise CliError('--output and --output-dir exclude each other')
+    for option in ('history', 'attitude', 'plot'):
+        value = getattr(args, option)
+        if value is not None and value is not True:
+            raise CliError(f'--{option} takes no file name with --output-dir (got {value}): '
+                           f'the files are named after the bags in the directory')
+    cfg = _load_config(args.params)
+    if args.attitude is not None and not cfg.fused_attitude:
+        raise CliError(f'--attitude needs fused_attitude: true (it is false in {args.params})')
+    out_dir: Path = args.output_dir
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CliError(f'output directory is not a directory: {out_dir}')
+    _check_output_dir(out_dir, 'output')
+    try:
+        jobs = many.make_jobs(args.bag, cfg, args.decoder, out_dir, history=bool(args.history),
+                              attitude=bool(args.attitude), plot=bool(args.plot))
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    for job in jobs:
+        for path in job.outputs.paths():
+            if Path(path).is_dir():
+                raise CliError(f'output path is a directory: {path}')
+    created = not out_dir.exists()
+    try:
+        out_dir.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise CliError(f'cannot create output directory {out_dir}: {one_line(exc)}') from None
+
+    with _progress_bar(len(jobs), 'bag') as bar:
+        def on_done(outcome: many.BagOutcome) -> None:
+            if not outcome.ok:
+                bar.write(many.failure_line(outcome), file=sys.stderr)
+            bar.update(1)
+
+        try:
+            if args.scheduler is not None:
+                outcomes = many.run_dask(jobs, args.scheduler, on_done)
+            elif args.jobs == 1:
+                outcomes = many.run_serial(jobs, on_done)
+            else:
+                outcomes = many.run_local(jobs, args.jobs, on_done)
+        except many.SchedulerError as exc:
+            if created:  # leave nothing behind when no bag could start
+                with contextlib.suppress(OSError):
+                    out_dir.rmdir()
+            raise CliError(str(exc)) from None
+    print(many.summary_table(outcomes))
+    return EXIT_OK if all(o.ok for o in outcomes) else EXIT_BAD_INPUT
+
+
 # --------------------------------------------------------------------------------------------
 # entry point
 # --------------------------------------------------------------------------------------------
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``startracker-align``; returns the exit code (0 ok, 2 bad input)."""
+    """Run ``startracker-align``; returns the exit code (0 ok, 2 bad input, or any bag of
+    ``process --output-dir`` failed)."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     if args_list and args_list[0] == 'bench':
         from startracker_align.benchmarks import accuracy as bench

@@ -3,16 +3,21 @@
 :func:`process_bag` (bag -> :class:`OfflineResult`) feeds every tracker message through
 :class:`startracker_align.feed.EngineFeed`, the node's own glue; :func:`result_json`,
 :func:`write_history_csv`, :func:`write_attitude_csv` and :func:`plot_convergence` write the
-contract's offline outputs.
+contract's offline outputs; :func:`write_outputs` writes them all atomically (the single-bag
+``process`` command and every bag of ``process --output-dir`` go through it, so their files are
+the same byte for byte).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 import io
+import json
 import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,6 +30,7 @@ from startracker_align.bags import (
     message_decoder,
     open_bag,
 )
+from startracker_align.core.atomic import atomic_path
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
@@ -273,3 +279,42 @@ def plot_convergence(result: OfflineResult, path: str | os.PathLike[str]) -> Non
     fig.tight_layout()
     fig.savefig(os.fspath(path), format='png', dpi=100)
     plt.close(fig)
+
+
+def write_outputs(
+    result: OfflineResult,
+    output: str | os.PathLike[str],
+    history: str | os.PathLike[str] | None = None,
+    attitude: str | os.PathLike[str] | None = None,
+    plot: str | os.PathLike[str] | None = None,
+) -> None:
+    """Write the JSON result and the optional CSV histories and figure, all or none.
+
+    Each file is written to a temporary sibling; all are renamed into place only once every one
+    is complete (the ExitStack leaves the :func:`atomic_path` contexts in order), so a failure
+    leaves nothing new at any of the paths.
+
+    Args:
+        result: what :func:`process_bag` found.
+        output: the JSON result (:func:`result_json`).
+        history: the per-update CSV (:func:`write_history_csv`), or None.
+        attitude: the fused-attitude CSV (:func:`write_attitude_csv`), or None.
+        plot: the convergence PNG (:func:`plot_convergence`), or None.
+
+    Raises:
+        OSError: a file cannot be written or renamed.
+    """
+    paths = [Path(output)] + [Path(p) for p in (history, attitude, plot) if p is not None]
+    with contextlib.ExitStack() as stack:
+        temps = {path: stack.enter_context(atomic_path(path)) for path in paths}
+        with open(temps[Path(output)], 'w', encoding='utf-8') as f:
+            json.dump(result_json(result), f, indent=2, allow_nan=False)
+            f.write('\n')
+        if history is not None:
+            with open(temps[Path(history)], 'w', encoding='utf-8', newline='') as f:
+                write_history_csv(result.history, f)
+        if attitude is not None:
+            with open(temps[Path(attitude)], 'w', encoding='utf-8', newline='') as f:
+                write_attitude_csv(result.attitudes, f)
+        if plot is not None:
+            plot_convergence(result, temps[Path(plot)])

@@ -71,6 +71,14 @@ def exposures_in(out: Path) -> int:
     return total
 
 
+def cpu_jiffies() -> tuple[int, int]:
+    """(busy, total) jiffies of the whole machine so far (``/proc/stat``, all cores)."""
+    with open('/proc/stat', encoding='ascii') as f:
+        values = [int(v) for v in f.readline().split()[1:]]
+    idle = values[3] + values[4]  # idle + iowait
+    return sum(values) - idle, sum(values)
+
+
 def same_files(a: Path, b: Path) -> bool:
     names = sorted(p.name for p in a.iterdir())
     return names == sorted(p.name for p in b.iterdir()) and all(
@@ -102,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
                                      for n in args.dask]:
             out = work / f'out_{len(rows)}'
             load_before = os.getloadavg()[0]
+            busy0, total0 = cpu_jiffies()
             if option[0] == 'dask':
                 from distributed import LocalCluster
 
@@ -111,19 +120,21 @@ def main(argv: list[str] | None = None) -> int:
                     wall_s = run_process(bags, out, ['--scheduler', cluster.scheduler_address])
             else:
                 wall_s = run_process(bags, out, option)
+            busy1, total1 = cpu_jiffies()
+            busy = (busy1 - busy0) / max(1, total1 - total0)
             exposures = exposures_in(out)
             first = first or out
-            rows.append((label, wall_s, exposures, same_files(first, out), load_before))
+            rows.append((label, wall_s, exposures, same_files(first, out), load_before, busy))
         base_s = rows[0][1]
-        print(f'\nmachine: {os.cpu_count()} cores (shared: other processes ran too; load '
-              'average before each run in the last column)\n')
+        print(f'\nmachine: {os.cpu_count()} cores, shared (load average before each run, and '
+              'how busy all cores were during it, whoever used them)\n')
         print('| run | wall s | bags/s | exposures/s | speed-up vs first | files = first run '
-              '| load avg |')
-        print('|---|---|---|---|---|---|---|')
-        for label, wall_s, exposures, same, load in rows:
+              '| load avg | machine busy |')
+        print('|---|---|---|---|---|---|---|---|')
+        for label, wall_s, exposures, same, load, busy in rows:
             print(f'| {label} | {wall_s:.1f} | {len(bags) / wall_s:.2f} | '
                   f'{exposures / wall_s:.0f} | {base_s / wall_s:.2f}× | '
-                  f'{"yes" if same else "NO"} | {load:.1f} |')
+                  f'{"yes" if same else "NO"} | {load:.1f} | {100 * busy:.0f} % |')
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)

@@ -19,6 +19,7 @@ import pytest
 pytest.importorskip('rclpy')
 
 from startracker_align import cli  # noqa: E402
+from startracker_align.core.config import AlignmentConfig  # noqa: E402
 from startracker_align.core.simulator import load_scenario  # noqa: E402
 from startracker_align.offline import many  # noqa: E402
 from startracker_align.offline.simulate import write_scenario_bag  # noqa: E402
@@ -165,6 +166,32 @@ def test_scheduler_local_cluster_gives_the_same_files(
     assert line.startswith(f'startracker-align process: error: {work / "corrupt"}: cannot read')
     assert_same_files(out, reference, good)
     assert res.stdout.strip().splitlines()[-1] == '4 bags: 3 processed, 1 failed'
+
+
+def die_on_killer(job: many.BagJob) -> many.BagOutcome:
+    """Run in a worker process: end that process on a bag named ``killer*`` (as a crash in a C
+    extension or the OOM killer would), process any other bag normally."""
+    if Path(job.bag).name.startswith('killer'):
+        os._exit(70)
+    return many.process_one(job)
+
+
+def test_a_worker_that_dies_fails_its_bag_only(tmp_path: Path, work: Path,
+                                               reference: Path) -> None:
+    good = [name for name, *_ in GOOD_BAGS]
+    (tmp_path / 'killer').symlink_to(work / good[0])
+    out = tmp_path / 'out'
+    out.mkdir()
+    bags = [work / good[0], tmp_path / 'killer', work / good[1], work / good[2]]
+    cfg = AlignmentConfig.from_yaml(work / 'params.yaml')
+    jobs = many.make_jobs(bags, cfg, 'builtin', out, history=True, attitude=True, plot=True)
+    done: list[many.BagOutcome] = []
+    outcomes = many.run_local(jobs, 2, done.append, work=die_on_killer)
+    assert [o.bag for o in outcomes] == [str(b) for b in bags]  # job order
+    assert sorted(o.bag for o in done) == sorted(str(b) for b in bags)  # each reported once
+    assert [o.ok for o in outcomes] == [True, False, True, True]
+    assert 'worker process died while processing this bag, twice' in outcomes[1].error
+    assert_same_files(out, reference, good)
 
 
 def test_scheduler_without_distributed_is_one_clear_line(

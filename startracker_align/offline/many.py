@@ -25,8 +25,10 @@ the storage file's name without ``.mcap`` / ``.db3``.
 
 from __future__ import annotations
 
+import collections
 from collections.abc import Callable, Sequence
 import concurrent.futures
+import concurrent.futures.process
 from dataclasses import dataclass
 import multiprocessing
 import os
@@ -218,36 +220,69 @@ def run_serial(jobs: Sequence[BagJob], on_done: Callback | None = None) -> list[
     return outcomes
 
 
-def run_local(jobs: Sequence[BagJob], n_jobs: int,
-              on_done: Callback | None = None) -> list[BagOutcome]:
+def run_local(jobs: Sequence[BagJob], n_jobs: int, on_done: Callback | None = None,
+              work: Callable[[BagJob], BagOutcome] = process_one) -> list[BagOutcome]:
     """Run the jobs on ``n_jobs`` local worker processes (:data:`START_METHOD`); outcomes in job
     order, ``on_done`` called in completion order.
 
-    A worker process that dies (killed, out of memory, a crash in a C extension) fails the bags
-    it left unfinished -- the pool cannot tell which one killed it -- with a one-line reason.
+    At most ``n_jobs`` bags are handed to the pool at a time, so when a worker process dies
+    (killed, out of memory, a crash in a C extension) the suspects are the bags in flight: each
+    is run again alone in a fresh one-worker pool -- a bag that kills that worker too fails
+    with a one-line reason, the others get their normal outcome -- and the remaining bags go
+    on in a new pool. ``work`` is what each worker runs on a job (a module-level function;
+    tests pass one that kills its worker on some bag).
     """
     if n_jobs < 1:
         raise ValueError(f'n_jobs must be >= 1, got {n_jobs}')
     outcomes: list[BagOutcome | None] = [None] * len(jobs)
+
+    def finish(i: int, outcome: BagOutcome) -> None:
+        outcomes[i] = outcome
+        if on_done is not None:
+            on_done(outcome)
+
+    todo = collections.deque(range(len(jobs)))
+    while todo:
+        for i in _run_pool(jobs, todo, max(1, min(n_jobs, len(todo))), finish, work):
+            if _run_pool(jobs, collections.deque([i]), 1, finish, work):
+                finish(i, BagOutcome(bag=jobs[i].bag, error='the worker process died while '
+                                     'processing this bag, twice (killed, out of memory or a '
+                                     'crash)'))
+    return [o for o in outcomes if o is not None]
+
+
+def _run_pool(jobs: Sequence[BagJob], todo: collections.deque[int], workers: int,
+              finish: Callable[[int, BagOutcome], None],
+              work: Callable[[BagJob], BagOutcome]) -> list[int]:
+    """Feed the jobs ``todo`` (taken from its left) to one pool of ``workers`` processes,
+    at most ``workers`` at a time; return the jobs in flight when the pool broke ([] if it
+    did not)."""
     context = multiprocessing.get_context(START_METHOD)
-    workers = max(1, min(n_jobs, len(jobs)))
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
-        futures = {pool.submit(process_one, job): i for i, job in enumerate(jobs)}
+        in_flight: dict[concurrent.futures.Future[BagOutcome], int] = {}
         try:
-            for future in concurrent.futures.as_completed(futures):
-                i = futures[future]
-                try:
-                    outcome = future.result()
-                except Exception as exc:  # the worker died: BrokenProcessPool
-                    outcome = BagOutcome(bag=jobs[i].bag, error='worker process ended: '
-                                         f'{type(exc).__name__}: {one_line(exc)}')
-                outcomes[i] = outcome
-                if on_done is not None:
-                    on_done(outcome)
+            while todo or in_flight:
+                while todo and len(in_flight) < workers:
+                    i = todo.popleft()
+                    in_flight[pool.submit(work, jobs[i])] = i
+                done, _ = concurrent.futures.wait(
+                    in_flight, return_when=concurrent.futures.FIRST_COMPLETED)
+                broken = []
+                for future in done:
+                    i = in_flight.pop(future)
+                    try:
+                        finish(i, future.result())
+                    except concurrent.futures.process.BrokenProcessPool:
+                        broken.append(i)
+                    except Exception as exc:  # the outcome did not come back (pickling, ...)
+                        finish(i, BagOutcome(bag=jobs[i].bag, error='worker process: '
+                                             f'{type(exc).__name__}: {one_line(exc)}'))
+                if broken:
+                    return sorted(broken + list(in_flight.values()))
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
-    return [o for o in outcomes if o is not None]
+    return []
 
 
 def run_dask(jobs: Sequence[BagJob], address: str,

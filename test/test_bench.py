@@ -20,3 +20,17 @@ def test_bench_subset_writes_rows_and_figure(tmp_path):
     assert [r for r in rows if r["estimator"] == "gls"][0]["containment_fraction"] is None
     assert 0.5 < g["floor_arcsec"] < 2.0  # the paper's biases: about 1″
     assert (out / "convergence.png").stat().st_size > 10_000
+
+
+def test_noise_model_benchmark_shows_polar_angles_fit_the_paper_trackers() -> None:
+    """The paper's trackers err in two polar angles: assuming ``polar_angles`` weights the pairs
+    right (smaller error without biases, consistent covariance) where ``isotropic`` does not."""
+    from startracker_align.benchmarks import noise_models
+
+    rows = {(r['scenario'], r['estimator'], r['assumed']): r
+            for r in noise_models.run(seeds=1, n=60)}
+    polar = rows[('paper_nobias', 'gls', 'polar_angles')]
+    iso = rows[('paper_nobias', 'gls', 'isotropic')]
+    assert polar['error_mean_arcsec'] < 0.5 * iso['error_mean_arcsec']
+    assert 0.2 < polar['nees_mean'] < 15.0
+    assert '| paper_nobias | gls | polar_angles |' in noise_models.table(list(rows.values()))

@@ -81,23 +81,21 @@ from typing import Any, Mapping, Protocol, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from .measurement import tangent_covariances
-from .rotations import (UNIT_QUAT_TOLERANCE, left_jacobian, matrix_to_quat, quat_conjugate,
-                        quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_matrix, skew)
-from .types import FloatArray, TrackerExposure
+from .measurement import NOISE_MODELS, tangent_covariances
+from .rotations import (left_jacobian, matrix_to_quat, quat_conjugate,
+                        quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_matrix, skew,
+                        validate_unit_quat)
+from .types import UNIT_VECTOR_TOLERANCE, FloatArray, TrackerExposure
 
 MIN_SPREAD: float = 1e-12
 """Smallest eigenvalue of ``Σ_i (I − b_i b_iᵀ)`` (the used stars, unweighted) below which the
 stars count as parallel (two stars ~1.4e-6 rad apart): the attitude is then not determined."""
-UNIT_TOLERANCE: float = 1e-6
-"""Star vectors whose norm differs from 1 by more than this are refused (the contract's)."""
 OUTLIER_GATE_SIGMA: float = 6.0
 """Standard deviations beyond the star bound at which :func:`fuse_exposure` rejects a star."""
 MAX_ITERATIONS: int = 20
 """Gauss–Newton iterations of the alignment-aware refinement (2 to 4 are typical)."""
 CONVERGED_RAD: float = 1e-13
 """Refinement step below which the iteration stops (rad)."""
-NOISE_MODELS: tuple[str, ...] = ("isotropic", "polar_angles")
 
 
 @dataclass(frozen=True)
@@ -216,8 +214,10 @@ def _check_tracker(t: TrackerStars) -> tuple[FloatArray, FloatArray, NDArray[np.
     v = np.concatenate([b, r])
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{where}: a star vector has a non-finite component")
-    if v.size and float(np.max(np.abs(np.einsum("ij,ij->i", v, v) - 1.0))) > 2 * UNIT_TOLERANCE:
-        raise ValueError(f"{where}: star vectors must be unit to within {UNIT_TOLERANCE:g}")
+    if v.size and float(np.max(np.abs(np.einsum("ij,ij->i", v, v) - 1.0))) > \
+            2 * UNIT_VECTOR_TOLERANCE:
+        raise ValueError(f"{where}: star vectors must be unit to within "
+                         f"{UNIT_VECTOR_TOLERANCE:g}")
     m = b.shape[0]
     if t.keep is None:
         keep = np.ones(m, dtype=bool)
@@ -232,11 +232,10 @@ def _check_tracker(t: TrackerStars) -> tuple[FloatArray, FloatArray, NDArray[np.
     if t.noise_model not in NOISE_MODELS:
         raise ValueError(f"{where}: expected noise_model in {NOISE_MODELS}, got "
                          f"{t.noise_model!r}")
-    q = np.asarray(t.q_rel_xyzw, dtype=np.float64)
-    if q.shape != (4,) or not np.all(np.isfinite(q)) or \
-            abs(float(np.linalg.norm(q)) - 1.0) > UNIT_QUAT_TOLERANCE:
-        raise ValueError(f"{where}: q_rel_xyzw must be a finite unit quaternion (4,), got "
-                         f"{q.tolist()}")
+    try:
+        q = validate_unit_quat(t.q_rel_xyzw, "q_rel_xyzw")
+    except ValueError as exc:
+        raise ValueError(f"{where}: q_rel_xyzw must be a finite unit quaternion: {exc}") from None
     c = np.asarray(t.alignment_covariance_rad2, dtype=np.float64)
     if c.shape != (3, 3) or not np.all(np.isfinite(c)):
         raise ValueError(f"{where}: alignment_covariance_rad2 must be a finite (3, 3) matrix, "

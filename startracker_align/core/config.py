@@ -20,11 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from .estimators import CRITERIA, ESTIMATORS
-from .measurement import PAIRING_MODES
+from .measurement import NOISE_MODELS, PAIRING_MODES
 from .names import validate_tracker_name
 from .parameters import (ParameterSpec, VectorRule, check_known, parameter, specs_of)
-
-NOISE_MODELS = ("isotropic", "polar_angles")
 
 
 @dataclass(frozen=True)

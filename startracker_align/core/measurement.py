@@ -205,6 +205,11 @@ def measured_dot(ref: StarFrame, other: StarFrame, q_nom_xyzw: FloatArray,
     return dots
 
 
+NOISE_MODELS: tuple[str, ...] = ("isotropic", "polar_angles")
+"""The star-error models an estimator can assume (:func:`tangent_factors`): the one list, used
+by the parameter table and the fused attitude."""
+
+
 def tangent_factors(unit: FloatArray, sigma_rad: float, model: str) -> FloatArray:
     """Square-root factors ``L`` ``(m, 3, 2)`` of the star direction errors: ``Σ = L Lᵀ`` (rad²).
 

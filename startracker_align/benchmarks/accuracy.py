@@ -52,6 +52,7 @@ import numpy as np
 from collections import deque
 
 from startracker_align.benchmarks.common import assumed_noise
+from startracker_align.benchmarks.common import cell as _fmt
 from startracker_align.benchmarks.update_cost import scalar_update_cost_us
 from startracker_align.core.ellipsoid import mahalanobis, semi_axes_rad
 from startracker_align.core.estimators import (ESTIMATORS, Estimator, ExposureContext,
@@ -284,14 +285,6 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                            volume_ratio_mvee=float(np.max([r["volume_ratio_mvee"]
                                                            for r in rs])))
     return out
-
-
-def _fmt(v: Any, spec: str = ".2f") -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        return format(v, spec)
-    return str(v)
 
 
 def table(summary: list[dict[str, Any]]) -> str:

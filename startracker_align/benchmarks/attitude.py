@@ -50,6 +50,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from startracker_align.benchmarks.common import assumed_noise
+from startracker_align.benchmarks.common import cell as _f
 from startracker_align.core.attitude import (AttitudeSolution, FusedAttitude, TrackerStars,
                                              estimate_covariance_rad2, fuse_attitude,
                                              rotvec_error_rad)
@@ -259,12 +260,6 @@ def run(scenarios: Sequence[str], seeds: int, n: int, after: int, estimator: str
                     out["floor"] = error_stats(ef)
             rows.append(out)
     return rows, curves
-
-
-def _f(v: Any, spec: str = ".2f") -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "–"
-    return format(v, spec) if isinstance(v, float) else str(v)
 
 
 def table(rows: Sequence[Mapping[str, Any]]) -> str:

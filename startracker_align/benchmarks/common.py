@@ -1,6 +1,10 @@
-"""What every benchmark shares: the noise model an estimator is given for a simulated tracker."""
+"""What every benchmark shares: the noise model an estimator is given for a simulated tracker,
+and the rendering of a table cell."""
 
 from __future__ import annotations
+
+import math
+from typing import Any
 
 from startracker_align.core.estimators import NoiseModel
 from startracker_align.core.rotations import arcsec_to_rad
@@ -25,3 +29,10 @@ def assumed_noise(spec: TrackerSpec) -> NoiseModel:
         return NoiseModel(float(arcsec_to_rad(5.0 * s)), float(arcsec_to_rad(s)), "isotropic")
     b = spec.noise_bound_arcsec
     return NoiseModel(float(arcsec_to_rad(b)), float(arcsec_to_rad(b / 2.0)), "isotropic")
+
+
+def cell(v: Any, spec: str = ".2f") -> str:
+    """A Markdown table cell: ``–`` for a missing value (None or NaN), floats by ``spec``."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return format(v, spec) if isinstance(v, float) else str(v)

@@ -85,7 +85,8 @@ def config_path(name: str) -> Path:
 
 
 def node_command(executable: str) -> list[str]:
-    """The command that runs node ``executable`` (``star_tracker_sim``, ``alignment_node``).
+    """The command that runs ``executable`` (``star_tracker_sim``, ``alignment_node``,
+    ``bag_record``, ``bag_replay``).
 
     The console script installed next to this interpreter (the same code ``ros2 run`` runs)
     when there is one, else ``<python> -m startracker_align.nodes.<executable>``.
@@ -128,12 +129,12 @@ class NodeProcess:
 
 
 def start_node(label: str, executable: str, ros_args: Sequence[str], env: dict[str, str],
-               log_dir: Path) -> NodeProcess:
-    """Start ``executable`` with ``--ros-args *ros_args``; stdout and stderr to a log file."""
+               log_dir: Path, args: Sequence[str] = ()) -> NodeProcess:
+    """Start ``executable *args --ros-args *ros_args``; stdout and stderr to a log file."""
     log_dir.mkdir(parents=True, exist_ok=True)
     log_path = log_dir / f'{label}.log'
     log = open(log_path, 'wb')  # noqa: SIM115 - closed in stop_nodes
-    command = [*node_command(executable), '--ros-args', *ros_args]
+    command = [*node_command(executable), *args, '--ros-args', *ros_args]
     process = subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT,
                                stdin=subprocess.DEVNULL)
     return NodeProcess(label, command, process, log_path, log)

@@ -5,7 +5,8 @@
 * ``ROS_AUTOMATIC_DISCOVERY_RANGE`` defaults to ``LOCALHOST`` and ``ROS_DOMAIN_ID`` to a random
   id in 1..100 (``make test`` picks one per run); tests that start several ROS processes ask for
   their own id with the ``ros_domain_id`` / ``private_ros_env`` fixtures (ids 101..232, handed
-  out in turn from a random start, so no two of the first 132 such tests share one).
+  out in turn from a random start, so no two of the first 132 such tests share one;
+  ``STARTRACKER_ALIGN_TEST_DOMAINS=first-last`` sets another range).
 * ``ROS_PYTHON_CHECK_FIELDS=1``: rclpy message classes check every field's type on assignment
   (off by default in Jazzy), so a wrongly typed message fails where it is built, not at publish.
 * Hypothesis keeps no example database, and its other caches live in the system temp
@@ -28,8 +29,17 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
+
+def _domain_ids(text: str) -> range:
+    """``"101-232"`` -> ``range(101, 233)``."""
+    first, _, last = text.partition('-')
+    return range(int(first), int(last or first) + 1)
+
+
 #: Domain ids handed to individual tests; the session-wide default lies in 1..100.
-PRIVATE_DOMAIN_IDS = range(101, 233)  # Fast DDS port arithmetic allows ids up to 232
+#: ``STARTRACKER_ALIGN_TEST_DOMAINS=63-69`` narrows them (several test runs side by side).
+PRIVATE_DOMAIN_IDS = _domain_ids(  # Fast DDS port arithmetic allows ids up to 232
+    os.environ.get('STARTRACKER_ALIGN_TEST_DOMAINS', '101-232'))
 
 
 def _prepend_path(var: str, entry: str) -> None:

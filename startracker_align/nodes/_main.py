@@ -1,54 +1,176 @@
-"""The ``main()`` of every node of this package, in the ros2/demos shape, written once."""
+"""The ``main()`` of all four executables, written once: init, spin, stop on a signal, tear down.
+
+Why the signals are ours. With rclpy's default set-up (``rclpy.init()`` installs its handlers)
+a SIGINT does two things at once: Python's handler raises ``KeyboardInterrupt`` at whatever
+bytecode the main thread runs -- inside rclpy's conversion of an incoming message (surfacing as
+pybind11's "Unable to convert call argument" ``RuntimeError``), inside a state save's fsync, a
+log call or ``destroy_node`` in a ``finally`` -- and rclpy's own handler shuts the context down
+from another thread a moment later, so a shutdown save or log may find the context gone. Under
+``ros2 launch`` the terminal's SIGINT and the one launch forwards arrive close together, and the
+second one lands in the teardown of the first.
+
+So here, by construction:
+
+1. SIGINT and SIGTERM handlers that only note the signal (:class:`StopRequest`) are installed
+   before ``rclpy.init``, which is told to install none of its own
+   (``SignalHandlerOptions.NO``): a signal never raises, and never shuts the context down.
+2. The executor is spun one callback at a time with a timeout (:data:`SPIN_TIMEOUT_S`), and the
+   loop ends between two callbacks once a signal was noted (or the node says it is finished,
+   or the context was shut down by someone else: ``ExternalShutdownException``). A Python
+   signal handler runs in the main thread between bytecodes, so a signal that arrives while the
+   executor waits in C is noted when the wait returns: the shutdown starts at most
+   ``SPIN_TIMEOUT_S`` (+ the running callback) after the signal.
+3. Teardown runs with SIGINT and SIGTERM ignored (``SIG_IGN``, left in place until the process
+   exits: a signal during interpreter finalisation cannot kill it either): the node's
+   ``finish`` hook (the alignment node's final state save, the recorder closing its bag), then
+   the executor and the node are destroyed once each, the final line is logged (after
+   ``destroy_node``, so it never goes to ``/rosout``), and the context is shut down
+   (``try_shutdown``) last.
+
+A second SIGINT, a SIGTERM after a SIGINT or a SIGINT during a periodic save therefore change
+nothing: exit code 0. A node that does not stop is ended by SIGKILL (what ``ros2 launch`` sends
+after its SIGTERM timeout). A signal that arrives before :func:`run_node` starts (while Python
+imports the modules) still meets Python's default handler.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+import signal
+from types import FrameType
+from typing import TypeVar
 
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.logging import get_logger, LoggingSeverity
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+#: The signals that stop an executable (``ros2 launch`` sends SIGINT, then SIGTERM, then SIGKILL).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: Longest wait of one ``spin_once``: bounds the time from a signal to the start of shutdown, s.
+SPIN_TIMEOUT_S = 0.1
+
+N = TypeVar('N', bound=Node)
 
 
-def run_node(make_node: Callable[[], Node], name: str, args: list[str] | None = None,
-             before_destroy: Callable[[Node], tuple[bool, str]] | None = None) -> int:
-    """Init, build the node, spin until SIGINT, (``before_destroy``), destroy, shut down.
+class StopRequest:
+    """SIGINT / SIGTERM noted as a request to stop, nothing else (see the module docstring)."""
 
-    Returns 0 on a normal shutdown, 1 when the parameters are invalid or ``before_destroy``
-    reports a failure (reason logged).
+    def __init__(self) -> None:
+        self.signum: int | None = None
 
-    SIGINT: rclpy's handler shuts the context down and raises ``KeyboardInterrupt``. When the
-    signal lands while Python runs a ``__del__`` (the executor wraps every callback in a task,
-    collected all the time) the interpreter swallows that exception, and the spin loop fails on
-    the next wait set of the shut-down context instead: an exception with the context no
-    longer ok is that same shutdown, not a fault.
-    """
-    rclpy.init(args=args)
-    node = None
-    code = 0
+    @property
+    def requested(self) -> bool:
+        """``True`` once a stop signal arrived."""
+        return self.signum is not None
+
+    def install(self) -> None:
+        """Replace the handlers of :data:`STOP_SIGNALS` (main thread only, as any handler)."""
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, self._note)
+
+    def _note(self, signum: int, frame: FrameType | None) -> None:
+        # Runs between two bytecodes of the main thread, wherever it is: it must not raise.
+        if self.signum is None:
+            self.signum = signum
+
+    @staticmethod
+    def ignore_further() -> None:
+        """Ignore :data:`STOP_SIGNALS` from now on, until the process exits."""
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, signal.SIG_IGN)
+
+
+@dataclass(frozen=True)
+class Failure:
+    """An exception an executable reports in one FATAL line (no traceback) and exits ``code``."""
+
+    error: type[Exception]
+    code: int
+    what: str
+
+
+#: Refusals of the parameter checks while the node is built: exit 1.
+PARAMETER_FAILURES = (Failure(ParameterException, 1, 'invalid parameters'),
+                      Failure(ValueError, 1, 'invalid parameters'))
+
+
+def _known_failure(exc: Exception, failures: Sequence[Failure]) -> Failure | None:
+    return next((f for f in failures if isinstance(exc, f.error)), None)
+
+
+def spin_until_stopped(executor: SingleThreadedExecutor, stop: StopRequest,
+                       finished: Callable[[], int | None]) -> int:
+    """Run callbacks until a stop signal, ``finished()`` returning an exit code, or an external
+    shutdown of the context. Returns the exit code (0 for a signal or an external shutdown)."""
     try:
-        try:
-            node = make_node()
-        except (ValueError, ParameterException) as exc:
-            get_logger(name).fatal(f'invalid parameters: {exc}')
-            code = 1
-        else:
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop.requested:
+            code = finished()
+            if code is not None:
+                return code
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+    except ExternalShutdownException:
         pass
-    except Exception:
-        if rclpy.ok():
+    return 0
+
+
+def run_node(make_node: Callable[[], N], name: str, args: list[str] | None = None, *,
+             finish: Callable[[N], tuple[bool, str]] | None = None,
+             finished: Callable[[N], int | None] | None = None,
+             failures: Sequence[Failure] = PARAMETER_FAILURES) -> int:
+    """Init, build the node, spin until SIGINT/SIGTERM, ``finish``, destroy, shut down.
+
+    Args:
+        make_node: builds the node (after ``rclpy.init``).
+        name: logger name of the lines logged outside the node (the node's name).
+        args: command line (``None``: ``sys.argv``), ROS arguments included.
+        finish: called once after spinning, before the node is destroyed, with signals ignored:
+            ``(ok, line)``; the line is logged (INFO, or ERROR and exit 1 when not ok).
+        finished: called between callbacks; an exit code ends the run as a signal would
+            (``bag_replay``: playback over), ``None`` goes on.
+        failures: exceptions reported in one FATAL line with their exit code, raised while the
+            node is built or by ``finished``; any other exception is a bug and propagates
+            (traceback), after the teardown.
+
+    Returns:
+        0 after a stop signal or ``finished`` returning 0; otherwise the code of the failure.
+    """
+    stop = StopRequest()
+    stop.install()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    executor: SingleThreadedExecutor | None = None
+    node: N | None = None
+    code = 0
+    lines: list[tuple[LoggingSeverity, str]] = []
+    try:
+        node = make_node()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        built = node
+        code = spin_until_stopped(executor, stop,
+                                  (lambda: finished(built)) if finished else (lambda: None))
+    except Exception as exc:
+        failure = _known_failure(exc, failures)
+        if failure is None:
             raise
+        lines.append((LoggingSeverity.FATAL, f'{failure.what}: {exc}'))
+        code = failure.code
     finally:
+        StopRequest.ignore_further()
+        if node is not None and finish is not None:
+            ok, line = finish(node)
+            if line:
+                lines.append((LoggingSeverity.INFO if ok else LoggingSeverity.ERROR, line))
+            if not ok and code == 0:
+                code = 1
+        if executor is not None:
+            executor.shutdown(timeout_sec=0)
         if node is not None:
-            if before_destroy is not None:
-                ok, what = before_destroy(node)
-                if not ok:
-                    get_logger(name).error(what)
-                    code = 1
-                elif what:
-                    get_logger(name).info(what)
             node.destroy_node()
+        for severity, line in lines:
+            get_logger(name).log(line, severity)
         rclpy.try_shutdown()
     return code

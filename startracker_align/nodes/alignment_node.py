@@ -69,8 +69,9 @@ Persistence (``state_file`` non-empty): the state is loaded at start-up (a missi
 first start; a corrupt or mismatched one is ignored with a WARN and reported in the
 diagnostics, and estimation starts from q_nom; a loaded one is echoed in the diagnostics as
 ``state_loaded.*``), saved atomically after updates at most every ``state_save_period_s``, and
-saved on shutdown (SIGINT). After a hard kill (SIGKILL, power loss) the node resumes from the
-last save: at most ``state_save_period_s`` of updates are lost, never the file itself.
+saved on shutdown (SIGINT or SIGTERM, any number of them: ``nodes/_main.py``). After a hard
+kill (SIGKILL, power loss) the node resumes from the last save: at most
+``state_save_period_s`` of updates are lost, never the file itself.
 """
 
 from __future__ import annotations
@@ -653,8 +654,8 @@ class AlignmentNode(Node):
                                     throttle_duration_sec=LOG_THROTTLE_S)
 
     def save_state_on_shutdown(self) -> tuple[bool, str]:
-        """Save unsaved updates (shutdown path): ``(ok, what happened)``, for the caller to log
-        once the node is destroyed (its logger's /rosout publisher is gone after SIGINT)."""
+        """Save unsaved updates (shutdown path): ``(ok, what happened)``, for ``run_node`` to
+        log once the node is destroyed (a teardown line goes to the console, not /rosout)."""
         if not (self.cfg.state_file and self._state.dirty):
             return True, ''
         try:
@@ -704,13 +705,14 @@ class AlignmentNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point (demo shape, ``_main.run_node``): spin until SIGINT, save the state, destroy.
+    """Entry point (``_main.run_node``): spin until SIGINT/SIGTERM, save the state (further
+    signals ignored), destroy.
 
     Returns 0 on a normal shutdown, 1 when the parameters are invalid or the final save failed
     (reason logged).
     """
     return run_node(AlignmentNode, NODE_NAME, args,
-                    before_destroy=lambda node: node.save_state_on_shutdown())
+                    finish=lambda node: node.save_state_on_shutdown())
 
 
 if __name__ == '__main__':

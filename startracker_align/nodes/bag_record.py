@@ -20,8 +20,9 @@ The log time of a message is its receive time (``received_timestamp`` of the mes
 system clock, ns). Each subscription adopts the publishers' reliability and durability (best
 effort if any publisher is best effort, transient local only if all are), as ``ros2 bag record``
 does; the publishers' offered QoS profiles and type hash go into the bag's metadata. On
-SIGINT/SIGTERM the executor stops between two callbacks, the bag is closed and
-``metadata.yaml`` written: every message received is in the bag. A process killed outright
+SIGINT/SIGTERM (any number of them, ``nodes/_main.py``) the executor stops between two
+callbacks, the bag is closed with further signals ignored and ``metadata.yaml`` written: every
+message received is in the bag. A process killed outright
 (SIGKILL, power loss) leaves the storage file being written without its index (MCAP) or
 uncommitted (sqlite3: the rosbags writer commits when the file is closed); split files
 (``--max-bag-size`` / ``--max-bag-duration``) bound what such a crash can lose.
@@ -33,13 +34,9 @@ import argparse
 from collections.abc import Iterable, Sequence
 from datetime import datetime
 import re
-import signal
 import sys
 from typing import Any
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
@@ -54,6 +51,7 @@ from startracker_align.bags import (
     qos_to_rosbags,
 )
 from startracker_align.nodes._argtypes import positive_float, positive_int
+from startracker_align.nodes._main import Failure, run_node
 
 #: Depth of each recording subscription: room for bursts while the bag is being written.
 SUBSCRIPTION_DEPTH = 1000
@@ -147,6 +145,11 @@ class BagRecord(Node):
         self._progress_timer = self.create_timer(args.progress_period_s, self.report_progress)
 
     @property
+    def failed(self) -> bool:
+        """``True`` once a write failed: recording stops."""
+        return self._failed
+
+    @property
     def writer(self) -> BagWriter:
         """The bag being written."""
         return self._writer
@@ -209,9 +212,8 @@ class BagRecord(Node):
             try:
                 self._writer.write(topic, data, log_time_ns)
             except BagError as exc:
-                self._failed = True
+                self._failed = True  # run_node stops before the next callback: exit 1
                 self.get_logger().error(f'stopping: {exc}')
-                raise SystemExit(1) from None
 
         return on_message
 
@@ -267,59 +269,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _note_signals() -> dict[int, Any]:
-    """Make SIGINT/SIGTERM stop the recorder only between callbacks, never inside a write.
-
-    Python's handlers are replaced by ones that do nothing; rclpy's handlers, installed by
-    ``rclpy.init`` on top and chaining to these, shut the context down, so ``spin`` ends with
-    ``ExternalShutdownException`` once the running callback has returned -- instead of a
-    ``KeyboardInterrupt`` raised at an arbitrary bytecode, possibly halfway through writing a
-    message. Returns the previous handlers (restored by :func:`main`).
-    """
-    previous = {}
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        previous[signum] = signal.signal(signum, lambda number, frame: None)
-    return previous
+def finish_recording(node: BagRecord) -> tuple[bool, str]:
+    """``run_node``'s ``finish``: close the bag (``metadata.yaml``), the final line."""
+    try:
+        return True, node.close()
+    except (BagError, OSError) as exc:
+        return False, f'bag {node.writer.path} not closed cleanly: {exc}'
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point (demo shape): init, spin until SIGINT/SIGTERM, close the bag, shut down."""
+    """Entry point (``_main.run_node``): record until SIGINT/SIGTERM (or a write error: exit 1),
+    close the bag with signals ignored, shut down. Exit 2 for a bag that cannot be created."""
     argv = sys.argv if args is None else ['bag_record', *args]
     ns = build_parser().parse_args(remove_ros_args(argv)[1:])
     if ns.all and ns.topics:
         build_parser().error('give topics or --all, not both')
     ns.output = ns.output or default_bag_name()
-    previous_handlers = _note_signals()
-    rclpy.init(args=argv)
-    node = None
-    code = 0
-    try:
-        node = BagRecord(ns)
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except BagError as exc:
-        print(f'bag_record: error: {exc}', file=sys.stderr)
-        code = 2
-    except Exception:
-        # A signal that shuts the context down between the spin loop's ok() check and its
-        # next wait set makes rclpy raise RCLError ("context is not valid"): with the context
-        # no longer ok that is the requested shutdown, not a fault (as in nodes/_main.py).
-        if rclpy.ok():
-            raise
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    finally:
-        if node is not None:
-            summary = node.close()
-            node.destroy_node()
-            # After destroy_node: the context may be shut down already (signal), and a node
-            # logger would try to publish to /rosout through it.
-            get_logger('bag_record').info(summary)
-        rclpy.try_shutdown()
-        for signum, handler in previous_handlers.items():
-            signal.signal(signum, handler)
-    return code
+    return run_node(lambda: BagRecord(ns), 'bag_record', argv,
+                    finish=finish_recording,
+                    finished=lambda node: 1 if node.failed else None,
+                    failures=(Failure(BagError, 2, 'error'),))
 
 
 if __name__ == '__main__':

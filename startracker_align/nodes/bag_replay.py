@@ -26,9 +26,6 @@ import threading
 import time
 from typing import Any
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
@@ -36,6 +33,7 @@ from rclpy.utilities import remove_ros_args
 
 from startracker_align.bags import BagError, BagReader, message_class, open_bag
 from startracker_align.nodes._argtypes import non_negative_float, positive_float
+from startracker_align.nodes._main import Failure, run_node
 
 _NS_PER_S = 1_000_000_000
 #: Longest single sleep while waiting for a message's time: keeps SIGINT responsive.
@@ -222,6 +220,18 @@ class BagReplay(Node):
             f'bag time {bag_time_s:.1f} / {duration_s:.1f} s'
         )
 
+    def outcome(self) -> int | None:
+        """``run_node``'s ``finished``: ``None`` while playing, 0 once playback is over.
+
+        Raises:
+            BaseException: the error that ended playback (:class:`BagError`: exit 2).
+        """
+        if not self.done.done():
+            return None
+        if self._error is not None:
+            raise self._error
+        return 0
+
     def summary(self) -> str:
         """Final line: messages published."""
         return f'done: published {self._published} of {self._total} messages'
@@ -289,38 +299,22 @@ def split_remap_options(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     return rest, remaps
 
 
+def finish_playback(node: BagReplay) -> tuple[bool, str]:
+    """``run_node``'s ``finish``: stop the playback thread, close the bag; the final line."""
+    node.stop()
+    return True, node.summary()
+
+
 def main(args: list[str] | None = None) -> int:
-    """Entry point (demo shape): init, spin until playback ends or SIGINT, shut down."""
+    """Entry point (``_main.run_node``): play until the bag ends or SIGINT/SIGTERM, stop the
+    playback thread and close the bag with signals ignored, shut down. Exit 2 for a bag or a
+    selection that cannot be played."""
     argv, remaps = split_remap_options(sys.argv if args is None else ['bag_replay', *args])
     ns = build_parser().parse_args(remove_ros_args(argv)[1:] + remaps)
-    rclpy.init(args=argv)
-    node = None
-    code = 0
-    try:
-        node = BagReplay(ns)
-        rclpy.spin_until_future_complete(node, node.done)
-        if node.error is not None:
-            raise node.error
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except BagError as exc:
-        print(f'bag_replay: error: {exc}', file=sys.stderr)
-        code = 2
-    except Exception:
-        # A signal that shuts the context down between the spin loop's ok() check and its
-        # next wait set makes rclpy raise RCLError ("context is not valid"): with the context
-        # no longer ok that is the requested shutdown, not a fault (as in nodes/_main.py).
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.stop()
-            node.destroy_node()
-            # After destroy_node: a node logger would publish to /rosout through a context
-            # that a signal may have shut down already.
-            get_logger('bag_replay').info(node.summary())
-        rclpy.try_shutdown()
-    return code
+    return run_node(lambda: BagReplay(ns), 'bag_replay', argv,
+                    finish=finish_playback,
+                    finished=BagReplay.outcome,
+                    failures=(Failure(BagError, 2, 'error'),))
 
 
 if __name__ == '__main__':

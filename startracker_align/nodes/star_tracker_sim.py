@@ -182,7 +182,7 @@ class StarTrackerSim(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point (demo shape, ``_main.run_node``): spin until SIGINT, destroy, shut down.
+    """Entry point (``_main.run_node``): spin until SIGINT/SIGTERM, destroy, shut down.
 
     Returns 0 on a normal shutdown, 1 when the parameters are invalid (reason logged).
     """

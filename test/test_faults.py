@@ -91,16 +91,26 @@ class Rig:
                                               partial(self._keep, name, kind), qos)
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics, 50)
 
+    def _published_before_reset(self, info: dict) -> bool:
+        # The source timestamp is the publisher's system clock at publication (same machine
+        # as this process): a message published before reset_outputs() -- by a node stopped
+        # before it, but still queued in this reader when the executor next runs -- is older.
+        return int(info['source_timestamp']) < self._since_ns
+
     def _keep(self, name: str, kind: str, msg: Any, info: dict) -> None:
         # looked up at call time: reset_outputs() starts a new record (a restarted node
         # numbers its publications from 1 again)
-        getattr(self.outputs[name], kind)[info['publication_sequence_number']] = msg
+        if not self._published_before_reset(info):
+            getattr(self.outputs[name], kind)[info['publication_sequence_number']] = msg
 
-    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        self.diagnostics.append(diagnostic_array_to_dicts(msg))
+    def _on_diagnostics(self, msg: DiagnosticArray, info: dict) -> None:
+        if not self._published_before_reset(info):
+            self.diagnostics.append(diagnostic_array_to_dicts(msg))
 
     def reset_outputs(self) -> None:
-        """Forget every output and diagnostics array received so far."""
+        """Forget every output and diagnostics array received so far, and ignore those still
+        in flight that were published before now."""
+        self._since_ns = time.time_ns()
         self.outputs = {n: PairOutputs() for n in self.cfg.trackers}
         self.diagnostics = []
 

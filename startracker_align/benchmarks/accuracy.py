@@ -333,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenarios", nargs="+", default=None, choices=SCENARIOS)
     ap.add_argument("--estimators", nargs="+", default=None, choices=ESTIMATORS)
     ap.add_argument("--bags", action="store_true", help="also the bag throughput benchmark")
+    ap.add_argument("--check", action="store_true",
+                    help="exit 1 when a target row FAILs (n/a rows do not count)")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.exposures < 2:
         ap.error("--seeds >= 1 and --exposures >= 2")
@@ -345,8 +347,11 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(rows)
     print(table(summary))
     print()
+    failed = []
     for name, ok in targets(summary):
         print(f"{'PASS' if ok else ('n/a ' if ok is None else 'FAIL')}  {name}")
+        if ok is False:
+            failed.append(name)
     cost = scalar_update_cost_us()
     print()
     print("per-scalar-update cost: " + ", ".join(f"{k} {v:.1f} µs" for k, v in cost.items()))
@@ -361,9 +366,14 @@ def main(argv: list[str] | None = None) -> int:
              f"{scen[0]} scenario, pairing all, seed 0: misalignment error vs exposure")
     if args.bags:
         from . import throughput  # noqa: PLC0415  (optional part, needs rclpy)
-        throughput.main([])
+        if throughput.main(["--check"] if args.check else []):
+            failed.append("bag throughput (listed above)")
     print(f"\n{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {json_path}, "
           f"{args.out / 'convergence.png'}", file=sys.stderr)
+    if args.check and failed:
+        print(f"bench --check: {len(failed)} target(s) FAIL: " + "; ".join(failed),
+              file=sys.stderr)
+        return 1
     return 0
 
 

@@ -402,6 +402,25 @@ def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], No
     return results
 
 
+def checks(results: dict[str, Any]) -> list[tuple[str, bool]]:
+    """The PASS/FAIL rows printed under the tables: the decoders and the staged pass agree."""
+    out = [('built-in reader and rclpy give the identical estimate',
+            bool(results['decoders_identical']))]
+    out += [(f"staged engine pass ({s['pairing']}/{s['estimator']}) ends at the end-to-end "
+             'estimate', bool(s['engine_matches_process'])) for s in results['stages']]
+    return out
+
+
+def failed_targets(results: dict[str, Any]) -> list[str]:
+    """Every FAIL of the report: a ``process`` row under pairing ``all`` short of the 2-min
+    target (``TARGET_EXPOSURES_PER_S``) and every failed check."""
+    failed = [f"process {r['pairing']}/{r['estimator']}/{r['decoder']} 2-min target "
+              f"({r['exposures_per_s']:.0f} exposures/s < {TARGET_EXPOSURES_PER_S:.0f})"
+              for r in results['process']
+              if r['pairing'] == 'all' and r['exposures_per_s'] < TARGET_EXPOSURES_PER_S]
+    return failed + [what for what, ok in checks(results) if not ok]
+
+
 def report(results: dict[str, Any], pinning: str) -> str:
     """The markdown tables of :func:`run`'s results."""
     n = results['exposures']
@@ -440,11 +459,7 @@ def report(results: dict[str, Any], pinning: str) -> str:
     lines.append(f"deserialise with rclpy instead of the built-in reader: "
                  f"{results['decode_rclpy_us']:.0f} µs/exposure; bag read alone (open "
                  f'included): {reads}.')
-    checks = [('built-in reader and rclpy give the identical estimate',
-               results['decoders_identical'])]
-    checks += [(f"staged engine pass ({s['pairing']}/{s['estimator']}) ends at the end-to-end "
-                'estimate', s['engine_matches_process']) for s in results['stages']]
-    for what, ok in checks:
+    for what, ok in checks(results):
         lines.append(f"{'PASS' if ok else 'FAIL'}  {what}")
     cost = results['scalar_update_us']
     costs = ', '.join(f'{k} {v:.2f} µs' for k, v in cost.items())
@@ -471,6 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--profile-top', type=int, default=20, metavar='K',
                    help='functions listed from the profile (default 20)')
     p.add_argument('--no-pin', action='store_true', help='do not pin to one CPU core')
+    p.add_argument('--check', action='store_true', help='exit 1 when a target row FAILs')
     return p
 
 
@@ -499,6 +515,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f'\nbag benchmark in {time.perf_counter() - t0:.1f} s; wrote '
           f"{args.out / 'bench_bags.json'}, {args.out / 'bench_bags_profile.txt'}",
           file=sys.stderr)
+    failed = failed_targets(results)
+    if args.check and failed:
+        print(f'bench --bags --check: {len(failed)} target(s) FAIL: ' + '; '.join(failed),
+              file=sys.stderr)
+        return 1
     return 0
 
 

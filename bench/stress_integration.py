@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 import os
+import signal
 from pathlib import Path
 import subprocess
 import sys
@@ -83,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # Started in the background by a non-interactive shell, this process (and so every child)
+    # would inherit SIGINT ignored; the nodes must meet SIGINT as from a terminal or launch.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env['PYTHONPATH'] = os.pathsep.join(

@@ -130,10 +130,11 @@ def run_node(make_node: Callable[[], N], name: str, args: list[str] | None = Non
         finish: called once after spinning, before the node is destroyed, with signals ignored:
             ``(ok, line)``; the line is logged (INFO, or ERROR and exit 1 when not ok).
         finished: called between callbacks; an exit code ends the run as a signal would
-            (``bag_replay``: playback over), ``None`` goes on.
-        failures: exceptions reported in one FATAL line with their exit code, raised while the
-            node is built or by ``finished``; any other exception is a bug and propagates
-            (traceback), after the teardown.
+            (``bag_replay``: playback over, or its error reported), ``None`` goes on.
+        failures: exceptions of ``make_node`` reported in one FATAL line with their exit
+            code (a refused parameter, a bag that cannot be opened). Any other exception, and
+            any exception raised by a callback or ``finished``, is a bug: it propagates
+            (traceback) after the teardown.
 
     Returns:
         0 after a stop signal or ``finished`` returning 0; otherwise the code of the failure.
@@ -146,18 +147,20 @@ def run_node(make_node: Callable[[], N], name: str, args: list[str] | None = Non
     code = 0
     lines: list[tuple[LoggingSeverity, str]] = []
     try:
-        node = make_node()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        built = node
-        code = spin_until_stopped(executor, stop,
-                                  (lambda: finished(built)) if finished else (lambda: None))
-    except Exception as exc:
-        failure = _known_failure(exc, failures)
-        if failure is None:
-            raise
-        lines.append((LoggingSeverity.FATAL, f'{failure.what}: {exc}'))
-        code = failure.code
+        try:
+            node = make_node()
+        except Exception as exc:
+            failure = _known_failure(exc, failures)
+            if failure is None:
+                raise
+            lines.append((LoggingSeverity.FATAL, f'{failure.what}: {exc}'))
+            code = failure.code
+        else:
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            built = node
+            code = spin_until_stopped(executor, stop,
+                                      (lambda: finished(built)) if finished else (lambda: None))
     finally:
         StopRequest.ignore_further()
         if node is not None and finish is not None:

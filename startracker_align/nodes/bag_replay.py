@@ -221,13 +221,17 @@ class BagReplay(Node):
         )
 
     def outcome(self) -> int | None:
-        """``run_node``'s ``finished``: ``None`` while playing, 0 once playback is over.
+        """``run_node``'s ``finished``: ``None`` while playing, 0 once playback is over, 2
+        when a :class:`BagError` ended it (logged, FATAL).
 
         Raises:
-            BaseException: the error that ended playback (:class:`BagError`: exit 2).
+            BaseException: any other error that ended playback (a bug: traceback).
         """
         if not self.done.done():
             return None
+        if isinstance(self._error, BagError):
+            self.get_logger().fatal(f'error: {self._error}')
+            return 2
         if self._error is not None:
             raise self._error
         return 0

@@ -32,23 +32,33 @@ help:
 
 venv: $(VENV_STAMP)
 
+# Progress: one line per step with the elapsed time; while the dependencies install, one line
+# per package pip collects (the first build downloads about 600 MB: see README, "Set-up").
 $(VENV_STAMP): $(VENV_INPUTS)
 	@set -euo pipefail; \
 	start=$$(date +%s); \
+	step() { printf '[%4d s] %s\n' $$(( $$(date +%s) - start )) "$$*"; }; \
 	if [ ! -x "$(VENV_PY)" ]; then \
 	  command -v "$(PYTHON)" >/dev/null || { echo "error: $(PYTHON) not found (CPython 3.11 is required: the ROS Jazzy wheels are built for it)" >&2; exit 1; }; \
-	  echo "creating $(VENV) with $$($(PYTHON) -c 'import sys; print(sys.executable, sys.version.split()[0])')"; \
+	  step "creating $(VENV) with $$($(PYTHON) -c 'import sys; print(sys.executable, sys.version.split()[0])')"; \
 	  "$(PYTHON)" -m venv "$(VENV)"; \
 	fi; \
 	"$(VENV_PY)" -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "error: $(VENV) is Python %d.%d, need 3.11: remove $(VENV) and run make with PYTHON=<a CPython 3.11>" % sys.version_info[:2])'; \
+	step "installing setuptools, wheel"; \
 	$(PIP) install --quiet -c constraints.txt setuptools wheel; \
-	$(PIP) install --quiet -c constraints.txt -r requirements-dev.txt; \
+	step "installing the pinned dependencies (requirements-dev.txt; a first build downloads about 600 MB)"; \
+	$(PIP) install --progress-bar off -c constraints.txt -r requirements-dev.txt \
+	  | while IFS= read -r line; do \
+	      case "$$line" in Collecting*) step "  pip: $$line";; esac; \
+	    done; \
+	step "installing startracker_align (editable) and its share/ tree"; \
 	$(PIP) install --quiet -c constraints.txt --no-deps --no-build-isolation --use-pep517 -e .; \
 	rm -rf "$(VENV)/share/startracker_align"; \
 	"$(VENV_PY)" -W ignore setup.py --quiet install_data --install-dir "$(VENV)"; \
+	step "checking the installed set (pip check)"; \
 	"$(VENV_PY)" -m pip check; \
 	touch "$@"; \
-	echo "$(VENV) ready in $$(( $$(date +%s) - start )) s"
+	step "$(VENV) ready ($$(du -sh "$(VENV)" | cut -f1))"
 
 test: venv
 	@domain=$$(( RANDOM % 100 + 1 )); \

@@ -49,7 +49,10 @@ $(VENV_STAMP): $(VENV_INPUTS)
 	step "installing the pinned dependencies (requirements-dev.txt; a first build downloads about 600 MB)"; \
 	$(PIP) install --progress-bar off -c constraints.txt -r requirements-dev.txt \
 	  | while IFS= read -r line; do \
-	      case "$$line" in Collecting*) step "  pip: $$line";; esac; \
+	      case "$$line" in \
+	        Collecting*) step "  pip: $${line%% (from *}";; \
+	        Installing\ collected*) step "  pip: unpacking and installing the collected packages (the longest step, about 100 s)";; \
+	      esac; \
 	    done; \
 	step "installing startracker_align (editable) and its share/ tree"; \
 	$(PIP) install --quiet -c constraints.txt --no-deps --no-build-isolation --use-pep517 -e .; \

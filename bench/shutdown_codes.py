@@ -9,7 +9,9 @@ Usage (from the repository root, after ``make venv``)::
 For ``star_tracker_sim``, ``alignment_node`` (fed by two simulators, state file on),
 ``bag_record`` (recording a simulator) and ``bag_replay`` (playing a 60 s bag), each started as
 ``ros2 run`` starts it (:func:`startracker_align.demo.node_command`), busy for
-``--busy-s`` seconds, then sent: SIGINT; SIGTERM; SIGINT and a second SIGINT 20 ms later (as
+``--busy-s`` seconds after its ready line (:data:`READY`: a signal before ``run_node`` has
+installed its handlers, while Python still imports the modules, meets Python's defaults), then
+sent: SIGINT; SIGTERM; SIGINT and a second SIGINT 20 ms later (as
 under ``ros2 launch``); for ``alignment_node`` also 25 SIGINTs 2 ms apart while it saves its
 state after every update. Prints one row per executable and case: the exit codes seen (with
 how often) and how many runs printed a ``Traceback``. ``test/test_shutdown.py`` asserts the
@@ -44,6 +46,11 @@ CASES: dict[str, tuple[tuple[signal.Signals, ...], float]] = {
     '25 SIGINTs 2 ms apart, saving every update': ((signal.SIGINT,) * 25, 0.002),
 }
 EXECUTABLES = ('star_tracker_sim', 'alignment_node', 'bag_record', 'bag_replay')
+#: The log line after which an executable runs (its signal handlers installed), and how long
+#: to wait for it (start-up under load); the signals come ``--busy-s`` after it.
+READY = {'star_tracker_sim': ' ready: ', 'alignment_node': 'alignment_node ready',
+         'bag_record': 'recording to ', 'bag_replay': ' -> '}
+READY_TIMEOUT_S = 30.0
 
 
 def _sim(tracker: str, env: dict[str, str], logs: Path) -> NodeProcess:
@@ -90,6 +97,10 @@ def one_run(executable: str, case: str, env: dict[str, str], work: Path, busy_s:
         else:
             target = start_node('bag_replay', 'bag_replay', [], env, logs,
                                 args=[str(_replay_bag(work / 'to_replay'))])
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while READY[executable] not in target.log_text() and time.monotonic() < deadline \
+                and target.process.poll() is None:
+            time.sleep(0.1)
         time.sleep(busy_s)
         for k, sig in enumerate(signals):
             if k:
@@ -105,8 +116,9 @@ def one_run(executable: str, case: str, env: dict[str, str], work: Path, busy_s:
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--repeat', type=int, default=3, help='runs per case (default 3)')
-    p.add_argument('--busy-s', type=float, default=4.0,
-                   help='time from start to the first signal (default 4 s)')
+    p.add_argument('--busy-s', type=float, default=2.0,
+                   help='time from the ready line to the first signal (default 2 s)')
+    p.add_argument('--executables', nargs='+', default=list(EXECUTABLES), choices=EXECUTABLES)
     p.add_argument('--domain', type=int, default=None, help='ROS_DOMAIN_ID (default random)')
     args = p.parse_args(argv)
     # Started in the background by a non-interactive shell, this process (and so every child)
@@ -114,11 +126,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     domain = args.domain if args.domain is not None else random.randint(101, 232)
     env = child_environment(domain, dict(os.environ))
-    print(f'ROS_DOMAIN_ID={domain}, {args.repeat} run(s) per case, first signal after '
-          f'{args.busy_s:g} s', file=sys.stderr)
+    print(f'ROS_DOMAIN_ID={domain}, {args.repeat} run(s) per case, first signal '
+          f'{args.busy_s:g} s after the ready line', file=sys.stderr)
     print('| executable | case | exit codes (runs) | runs with a traceback |')
     print('|---|---|---|---|')
-    for executable in EXECUTABLES:
+    for executable in args.executables:
         for case in CASES:
             if case.startswith('25 SIGINTs') and executable != 'alignment_node':
                 continue

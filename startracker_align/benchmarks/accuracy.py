@@ -564,6 +564,8 @@ def main(argv: list[str] | None = None) -> int:
                          "thermal_fast at 10 Hz; auto = quick with --quick, none with "
                          "--scenarios, else full")
     ap.add_argument("--drift-seeds", type=int, default=2)
+    ap.add_argument("--check", action="store_true",
+                    help="exit 1 when a target row FAILs (n/a rows do not count)")
     args = ap.parse_args(argv)
     if args.seeds < 1 or args.exposures < 2:
         ap.error("--seeds >= 1 and --exposures >= 2")
@@ -576,8 +578,11 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarize(rows)
     print(table(summary))
     print()
+    failed = []
     for name, ok in targets(summary):
         print(f"{'PASS' if ok else ('n/a ' if ok is None else 'FAIL')}  {name}")
+        if ok is False:
+            failed.append(name)
     print()
     print(tightness_table(summary))
     drift = args.drift
@@ -596,6 +601,8 @@ def main(argv: list[str] | None = None) -> int:
         print()
         for name, ok in drift_targets(drift_rows):
             print(f"{'PASS' if ok else ('n/a ' if ok is None else 'FAIL')}  {name}")
+            if ok is False:
+                failed.append(name)
     cost = scalar_update_cost_us()
     print()
     print("per-scalar-update cost: " + ", ".join(f"{k} {v:.1f} µs" for k, v in cost.items()))
@@ -612,7 +619,8 @@ def main(argv: list[str] | None = None) -> int:
              f"{scen[0]} scenario, pairing all, seed 0: misalignment error vs exposure")
     if args.bags:
         from . import throughput  # noqa: PLC0415  (optional part, needs rclpy)
-        throughput.main([])
+        if throughput.main(["--check"] if args.check else []):
+            failed.append("bag throughput (listed above)")
     if args.attitude:
         from . import attitude  # noqa: PLC0415
         print()
@@ -621,6 +629,10 @@ def main(argv: list[str] | None = None) -> int:
                       + ["--out", str(args.out)])
     print(f"\n{len(rows)} runs in {time.perf_counter() - t0:.1f} s; wrote {json_path}, "
           f"{args.out / 'convergence.png'}", file=sys.stderr)
+    if args.check and failed:
+        print(f"bench --check: {len(failed)} target(s) FAIL: " + "; ".join(failed),
+              file=sys.stderr)
+        return 1
     return 0
 
 

@@ -151,7 +151,7 @@ class StarTrackerSim(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point (demo shape, ``_main.run_node``): spin until SIGINT, destroy, shut down.
+    """Entry point (``_main.run_node``): spin until SIGINT/SIGTERM, destroy, shut down.
 
     Returns 0 on a normal shutdown, 2 when the parameters are invalid (one FATAL line).
     ``--help``: prints :func:`help_text` and returns 0 without starting ROS.

@@ -226,6 +226,18 @@ class _StateStatus:
     failures: list[str] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class _ReportDelta:
+    """What happened to one pair since its last diagnostic report."""
+
+    drops: dict[str, int]
+    ref_drops: dict[str, int]
+    total: int
+    new_drops: int
+    new_gaps: int
+    inconsistent: int
+
+
 class AlignmentNode(Node):
     """Subscribes to the trackers, feeds the engine, publishes estimates and diagnostics."""
 
@@ -538,47 +550,68 @@ class AlignmentNode(Node):
         row-major, 9).
         """
         ref = self.cfg.reference_tracker
-        aligner = self.engine.pairs[name]
-        status = self._pairs[name]
+        delta = self._since_last_report(name)
         now_ns = self._now_ns()
-        timeout_s = self._tracker_timeout_ns() * 1e-9
-        current = aligner.output(aligner.last_stamp_ns or 0)
+        ages = {t: self._silence_s(t, now_ns) for t in (ref, name)}
+        silent = {t: self._is_silent(t, now_ns) for t in (ref, name)}
+        problems = self._problems(name, delta, ages, silent)
+        if problems:
+            level, message = WARN, '; '.join(problems)
+        elif self.engine.pairs[name].frames == 0:
+            level, message = OK, 'waiting for matched exposures'
+        else:
+            level, message = OK, 'ok'
+        values = self._estimate_values(name, delta)
+        values.update(self._link_values(name, ages, silent))
+        values.update(self._state_values(name))
+        pair = f'{ref}-{name}'
+        return numpy_to_diagnostic_status(pair, level, message, pair, values)
+
+    def _since_last_report(self, name: str) -> _ReportDelta:
+        """Drops, gaps and inconsistent updates of pair ``name`` since the last report (and
+        resets those counts)."""
+        ref = self.cfg.reference_tracker
+        status = self._pairs[name]
         drops, ref_drops = self._drops(name), self._drops(ref)
         total = sum(drops.values()) + sum(ref_drops.values())
         new_drops = total - status.drops_reported
         status.drops_reported = total
         inconsistent = status.inconsistent_since_report
         status.inconsistent_since_report = 0
-        link, ref_link = self._links[name], self._links[ref]
-        gaps = link.gaps + ref_link.gaps + status.update_gaps
+        gaps = self._links[name].gaps + self._links[ref].gaps + status.update_gaps
         new_gaps = gaps - status.gaps_reported
         status.gaps_reported = gaps
-        ages = {t: self._silence_s(t, now_ns) for t in (ref, name)}
-        silent = {t: self._is_silent(t, now_ns) for t in (ref, name)}
-        problems = []
-        for t in (name, ref):
-            if silent[t]:
-                problems.append(f'{t} silent: {self._silence_text(t, ages[t])}')
-        if new_drops > 0:
-            problems.append(f'{new_drops} dropped since the last report')
-        if new_gaps > 0:
+        return _ReportDelta(drops, ref_drops, total, new_drops, new_gaps, inconsistent)
+
+    def _problems(self, name: str, delta: _ReportDelta, ages: dict[str, float],
+                  silent: dict[str, bool]) -> list[str]:
+        """What makes this report a WARN (empty: OK)."""
+        ref = self.cfg.reference_tracker
+        status, link, ref_link = self._pairs[name], self._links[name], self._links[ref]
+        problems = [f'{t} silent: {self._silence_text(t, ages[t])}'
+                    for t in (name, ref) if silent[t]]
+        if delta.new_drops > 0:
+            problems.append(f'{delta.new_drops} dropped since the last report')
+        if delta.new_gaps > 0:
             problems.append(
-                f'{new_gaps} gap(s) since the last report (last silence {name} '
+                f'{delta.new_gaps} gap(s) since the last report (last silence {name} '
                 f'{link.last_gap_s:.1f} s, {ref} {ref_link.last_gap_s:.1f} s; last update gap '
                 f'{status.last_update_gap_s:.1f} s)')
-        if inconsistent:
-            problems.append(f'ellipsoid inconsistent in {inconsistent} update(s), inflated')
+        if delta.inconsistent:
+            problems.append(f'ellipsoid inconsistent in {delta.inconsistent} update(s), '
+                            'inflated')
         if self._state.warn_pending:
             problems.append(f'state file {self._state.at_start}')
-        if problems:
-            level, message = WARN, '; '.join(problems)
-        elif aligner.frames == 0:
-            level, message = OK, 'waiting for matched exposures'
-        else:
-            level, message = OK, 'ok'
+        return problems
+
+    def _estimate_values(self, name: str, delta: _ReportDelta) -> dict[str, object]:
+        """The estimate and drop values of the report (see :meth:`pair_status`)."""
+        aligner = self.engine.pairs[name]
+        status = self._pairs[name]
+        current = aligner.output(aligner.last_stamp_ns or 0)
         last = status.last_update
         values: dict[str, object] = {
-            'reference': ref,
+            'reference': self.cfg.reference_tracker,
             'estimator': self.cfg.estimator,
             'frames': aligner.frames,
             'pairs_used': aligner.total_pairs_used,
@@ -593,13 +626,18 @@ class AlignmentNode(Node):
             'guaranteed': bool(current.guaranteed),
             'last_stamp_ns': int(aligner.last_stamp_ns or 0),
             'published': status.published,
-            'drops_total': total,
-            'drops_since_last_report': max(new_drops, 0),
+            'drops_total': delta.total,
+            'drops_since_last_report': max(delta.new_drops, 0),
         }
-        values.update({f'drops.{k}': v for k, v in drops.items()})
-        values.update({f'reference_drops.{k}': v for k, v in ref_drops.items()})
-        values['tracker_timeout_s'] = timeout_s
-        for prefix, t in (('', name), ('reference_', ref)):
+        values.update({f'drops.{k}': v for k, v in delta.drops.items()})
+        values.update({f'reference_drops.{k}': v for k, v in delta.ref_drops.items()})
+        return values
+
+    def _link_values(self, name: str, ages: dict[str, float],
+                     silent: dict[str, bool]) -> dict[str, object]:
+        """Link health of both trackers and the pair's update gaps (see :meth:`pair_status`)."""
+        values: dict[str, object] = {'tracker_timeout_s': self._tracker_timeout_ns() * 1e-9}
+        for prefix, t in (('', name), ('reference_', self.cfg.reference_tracker)):
             lk = self._links[t]
             values.update({
                 f'{prefix}last_message_age_s': ages[t],
@@ -609,10 +647,14 @@ class AlignmentNode(Node):
                 f'{prefix}last_silent_gap_s': lk.last_gap_s,
                 f'{prefix}longest_silent_gap_s': lk.longest_gap_s,
             })
-        values['update_gaps'] = status.update_gaps
-        values['last_update_gap_s'] = status.last_update_gap_s
-        values['state'] = self._state.summary
-        values['state_at_start'] = self._state.at_start
+        values['update_gaps'] = self._pairs[name].update_gaps
+        values['last_update_gap_s'] = self._pairs[name].last_update_gap_s
+        return values
+
+    def _state_values(self, name: str) -> dict[str, object]:
+        """The state file's status, and what was loaded at start-up (see :meth:`pair_status`)."""
+        values: dict[str, object] = {'state': self._state.summary,
+                                     'state_at_start': self._state.at_start}
         loaded = self._loaded.get(name)
         if loaded is not None:
             values['state_loaded.frames'] = loaded.frames
@@ -621,8 +663,7 @@ class AlignmentNode(Node):
                 float(x) for x in loaded.misalignment_rotvec_rad]
             values['state_loaded.ellipsoid_rad2'] = [
                 float(x) for x in np.asarray(loaded.ellipsoid_rad2).ravel()]
-        pair = f'{ref}-{name}'
-        return numpy_to_diagnostic_status(pair, level, message, pair, values)
+        return values
 
     def _silence_s(self, tracker: str, now_ns: int) -> float:
         """Seconds since the last message of ``tracker`` (since start-up if none yet)."""

@@ -256,7 +256,7 @@ class AttitudeTrack:
             self.off_grid += 1
             return
         exps = {n: sim.exposure_and_truth(k) for n, sim in self.sims.items()}
-        q_true = exps[ref][1]['attitude_xyzw']
+        q_true = exps[ref][1].attitude_xyzw
         errors = np.full((3, 3), np.nan)
         errors[0] = rotvec_error_rad(exps[ref][0].attitude_xyzw, q_true)
         stars = [self._stars(n, exps[n][0].stars, self.q_nom.get(n)) for n in exps]

@@ -112,8 +112,8 @@ def test_fused_with_the_true_alignment_beats_the_reference_alone_about_its_bores
         s1 = TrackerStars("st1", e1.stars.measured_unit, e1.stars.catalog_unit, SIGMA_RAD)
         s2 = TrackerStars("st2", e2.stars.measured_unit, e2.stars.catalog_unit, SIGMA_RAD,
                           "isotropic", q_rel)
-        single = rotvec_error_rad(fuse_attitude([s1]).q_ref_in_icrf_xyzw, t1["attitude_xyzw"])
-        fused = rotvec_error_rad(fuse_attitude([s1, s2]).q_ref_in_icrf_xyzw, t1["attitude_xyzw"])
+        single = rotvec_error_rad(fuse_attitude([s1]).q_ref_in_icrf_xyzw, t1.attitude_xyzw)
+        fused = rotvec_error_rad(fuse_attitude([s1, s2]).q_ref_in_icrf_xyzw, t1.attitude_xyzw)
         roll_single.append(single[2])
         roll_fused.append(fused[2])
         cross_single.append(np.hypot(single[0], single[1]))

@@ -163,10 +163,10 @@ def test_attitude_track_compares_with_the_simulators_truth(tmp_path: Path) -> No
     for i, k in enumerate(range(k0, k0 + 5)):
         exp, truth = ref.exposure_and_truth(k)
         assert track.samples[i][1] == exp.stamp_ns
-        np.testing.assert_allclose(own[i], truth['attitude_error_rotvec_rad'], rtol=0,
+        np.testing.assert_allclose(own[i], truth.attitude_error_rotvec_rad, rtol=0,
                                    atol=1e-12)
     q_last = fused.q_ref_in_icrf_xyzw
-    truth_last = ref.truth(k0 + 4)['attitude_xyzw']
+    truth_last = ref.truth(k0 + 4).attitude_xyzw
     np.testing.assert_array_equal(live[-1], rotvec_error_rad(q_last, truth_last))
     arcsec = 180 / np.pi * 3600
     assert np.all(np.linalg.norm(nom, axis=1) * arcsec > 30.0)  # q_nom: ~86″ off

@@ -28,7 +28,7 @@ def _run(estimator, misid_rate, seed):
     est = make_estimator(estimator, math.radians(0.5))
     inside, rejected, misid = True, 0, 0
     for k in range(N):
-        misid += sum(s.truth(k)["misidentified_index"] >= 0 for s in (s1, s2))
+        misid += sum(s.truth(k).misidentified_index >= 0 for s in (s1, s2))
         ctx = ExposureContext(s1.exposure(k), s2.exposure(k), q_nom, noise[0], noise[1], "all")
         rep = est.update(ctx)
         rejected += rep.stars_rejected

@@ -5,6 +5,7 @@ from __future__ import annotations
 import zlib
 from importlib import resources
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -37,10 +38,10 @@ def _angle_rad(a, b):
 
 def _polar_errors(measured, truth):
     """First-order (δβ, δα) of measured vectors against the true polar angles (rad)."""
-    a, b = truth["azimuth_rad"], truth["off_axis_rad"]
+    a, b = truth.azimuth_rad, truth.off_axis_rad
     e_beta = np.stack([np.cos(a) * np.cos(b), np.sin(a) * np.cos(b), -np.sin(b)], -1)
     e_alpha_unit = np.stack([-np.sin(a), np.cos(a), np.zeros_like(a)], -1)
-    d = measured - truth["true_tracker_unit"]
+    d = measured - truth.true_tracker_unit
     return np.sum(d * e_beta, -1), np.sum(d * e_alpha_unit, -1) / np.sin(b)
 
 
@@ -166,7 +167,7 @@ def test_simulated_attitudes_realise_the_true_relative_attitude():
     r_rel = rot.quat_to_matrix(scn.true_relative_attitude_xyzw("st1", "st2"))
     for k in (0, 17, 54_000):
         t1, t2 = s1.truth(k), s2.truth(k)
-        r1, r2 = rot.quat_to_matrix(t1["attitude_xyzw"]), rot.quat_to_matrix(t2["attitude_xyzw"])
+        r1, r2 = rot.quat_to_matrix(t1.attitude_xyzw), rot.quat_to_matrix(t2.attitude_xyzw)
         np.testing.assert_allclose(r1.T @ r2, r_rel, atol=1e-14)
 
 
@@ -180,7 +181,7 @@ def test_time_varying_misalignment_is_realised_by_the_simulated_attitudes(name):
     for k in (0, 1, int(period * 2.5), int(period * 7.5)):
         t_s = s2.stamp_ns(k) / 1e9
         t1, t2 = s1.truth(k), s2.truth(k)
-        r_rel = rot.quat_to_matrix(t1["attitude_xyzw"]).T @ rot.quat_to_matrix(t2["attitude_xyzw"])
+        r_rel = rot.quat_to_matrix(t1.attitude_xyzw).T @ rot.quat_to_matrix(t2.attitude_xyzw)
         theta = scn.true_misalignment_rotvec_rad("st1", "st2", t_s)
         np.testing.assert_allclose(r_rel, rot.rotvec_to_matrix(theta) @ q_nom, atol=1e-14)
     # st1 sits at the body axes, so θ(t) is φ(t): the constant part plus a ⊙ sin(2π t / T)
@@ -246,11 +247,11 @@ def test_seeding_follows_the_documented_stream():
     xi = rng.random((2, 10))
     fov = np.radians(8.5)
     truth = TrackerSimulator(spec).truth(k)
-    assert truth["attitude_error_rotvec_rad"].tobytes() == e_ref.tobytes()
-    np.testing.assert_allclose(truth["azimuth_rad"], np.pi - 2 * np.pi * xi[0], atol=1e-15)
-    np.testing.assert_allclose(truth["off_axis_rad"], fov - 2 * fov * xi[1], atol=1e-15)
-    assert load_scenario("paper", {"seed": 2}).simulator("st2").truth(k)[
-        "attitude_error_rotvec_rad"].tobytes() != e_ref.tobytes()
+    assert truth.attitude_error_rotvec_rad.tobytes() == e_ref.tobytes()
+    np.testing.assert_allclose(truth.azimuth_rad, np.pi - 2 * np.pi * xi[0], atol=1e-15)
+    np.testing.assert_allclose(truth.off_axis_rad, fov - 2 * fov * xi[1], atol=1e-15)
+    other = load_scenario("paper", {"seed": 2}).simulator("st2").truth(k)
+    assert other.attitude_error_rotvec_rad.tobytes() != e_ref.tobytes()
 
 
 def test_stamps_lie_on_the_common_grid():
@@ -275,7 +276,7 @@ def test_trackers_share_the_spacecraft_attitude(profile):
     scn = load_scenario("paper_3trackers", over)
     sims = [TrackerSimulator(scn, n) for n in scn.tracker_names]
     for k in (0, 3, 2500):
-        bodies = [s.truth(k)["body_attitude_xyzw"] for s in sims]
+        bodies = [s.truth(k).body_attitude_xyzw for s in sims]
         for b in bodies[1:]:
             assert b.tobytes() == bodies[0].tobytes()
         ref = spacecraft_attitude_xyzw(scn.tracker("st1"), k * 0.1)
@@ -283,7 +284,7 @@ def test_trackers_share_the_spacecraft_attitude(profile):
         np.testing.assert_allclose(scn.spacecraft_attitude_xyzw(k * 0.1), ref, atol=0)
         for s in sims:  # tracker attitude = body ∘ actual mounting
             q = rot.quat_multiply(bodies[0], s.spec.mounting_actual_xyzw)
-            assert rot.angle_between_quats_rad(q, s.truth(k)["attitude_xyzw"]) < 1e-15
+            assert rot.angle_between_quats_rad(q, s.truth(k).attitude_xyzw) < 1e-15
     q0 = np.asarray(scn.tracker("st1").profile_initial_xyzw)
     turned = rot.angle_between_quats_rad(q0, spacecraft_attitude_xyzw(scn.tracker("st1"), 20.0))
     expected = {"inertial": 0.0, "slew": np.radians(30.0), "orbit": 2 * np.pi * 20.0 / 600.0}
@@ -297,12 +298,12 @@ def test_true_vectors_match_catalogue_vectors_through_true_attitude(scenario):
         s = TrackerSimulator(scn, name)
         for k in (0, 1, 4321):
             exp, truth = s.exposure_and_truth(k)
-            r_true = rot.quat_to_matrix(truth["attitude_xyzw"])
-            np.testing.assert_allclose(truth["true_tracker_unit"] @ r_true.T,
+            r_true = rot.quat_to_matrix(truth.attitude_xyzw)
+            np.testing.assert_allclose(truth.true_tracker_unit @ r_true.T,
                                        exp.stars.catalog_unit, atol=1e-12)
-            np.testing.assert_allclose(truth["true_catalog_unit"], exp.stars.catalog_unit,
+            np.testing.assert_allclose(truth.true_catalog_unit, exp.stars.catalog_unit,
                                        atol=0)
-            assert truth["misidentified_index"] == -1 and not truth["blinded"]
+            assert truth.misidentified_index == -1 and not truth.blinded
 
 
 @pytest.mark.parametrize("source", ["paper", "catalog"])
@@ -321,8 +322,8 @@ def test_exposure_is_valid_for_the_contract(source):
             nonzero = st.star_id[st.star_id != 0]
             assert len(set(nonzero.tolist())) == nonzero.size  # a non-zero id at most once
             # the reported attitude is the true one times Exp(e)
-            q_ref = rot.quat_multiply(truth["attitude_xyzw"],
-                                      rot.rotvec_to_quat(truth["attitude_error_rotvec_rad"]))
+            q_ref = rot.quat_multiply(truth.attitude_xyzw,
+                                      rot.rotvec_to_quat(truth.attitude_error_rotvec_rad))
             assert rot.angle_between_quats_rad(q_ref, q) < 1e-15
 
 
@@ -333,8 +334,8 @@ def test_paper_stars_fill_the_field_and_are_not_catalogue_stars():
         for exp, truth in _exposures(TrackerSimulator(scn, name), range(300)):
             assert exp.stars.count == m
             assert np.all(exp.stars.star_id == 0) and np.all(np.isnan(exp.stars.magnitude))
-            offs.append(truth["off_axis_rad"])
-            azs.append(truth["azimuth_rad"])
+            offs.append(truth.off_axis_rad)
+            azs.append(truth.azimuth_rad)
         off_deg, az = np.degrees(np.concatenate(offs)), np.concatenate(azs)
         # beta uniform in [-8.5, 8.5] deg, alpha uniform in [-pi, pi]
         assert np.all(np.abs(off_deg) <= 8.5) and off_deg.min() < -8.3 and off_deg.max() > 8.3
@@ -353,8 +354,8 @@ def _collect(sim, n):
     for exp, truth in _exposures(sim, range(n)):
         meas.append(exp.stars.measured_unit)
         truths.append(truth)
-    keys = ("true_tracker_unit", "azimuth_rad", "off_axis_rad")
-    merged = {k: np.concatenate([t[k] for t in truths]) for k in keys}
+    merged = SimpleNamespace(**{k: np.concatenate([getattr(t, k) for t in truths]) for k in
+                                ("true_tracker_unit", "azimuth_rad", "off_axis_rad")})
     return np.concatenate(meas), merged, truths
 
 
@@ -369,7 +370,7 @@ def test_polar_angle_noise_statistics(source):
     # delta-beta = delta-beta0 + k f2: mean 1", sigma 0.5"
     assert np.mean(d_beta) / AS == pytest.approx(1.0, abs=5 * se + 1e-4)
     assert np.std(d_beta) / AS == pytest.approx(0.5, rel=0.03)
-    far = np.abs(truth["off_axis_rad"]) > np.radians(1.0)  # 1/sin(beta) amplifies rounding
+    far = np.abs(truth.off_axis_rad) > np.radians(1.0)  # 1/sin(beta) amplifies rounding
     assert np.mean(d_alpha[far]) / AS == pytest.approx(1.0, abs=5 * 0.5 / np.sqrt(far.sum()))
     assert np.std(d_alpha[far]) / AS == pytest.approx(0.5, rel=0.03)
 
@@ -378,14 +379,14 @@ def test_isotropic_noise_statistics():
     scn = load_scenario("paper", {"noise_model": "isotropic", "noise_sigma_arcsec": 2.0})
     meas, truth, _ = _collect(TrackerSimulator(scn, "st2"), 1500)
     d_beta, d_alpha = _polar_errors(meas, truth)
-    d_alpha_tangent = d_alpha * np.sin(truth["off_axis_rad"])
+    d_alpha_tangent = d_alpha * np.sin(truth.off_axis_rad)
     se = 2.0 / np.sqrt(d_beta.size)
     for comp in (d_beta, d_alpha_tangent):  # no bias, 2" per tangent axis
         assert np.mean(comp) / AS == pytest.approx(0.0, abs=5 * se)
         assert np.std(comp) / AS == pytest.approx(2.0, rel=0.03)
     assert abs(np.corrcoef(d_beta, d_alpha_tangent)[0, 1]) < 0.05
     # the angular error is Rayleigh: mean square = 2 sigma^2
-    ang = _angle_rad(meas, truth["true_tracker_unit"]) / AS
+    ang = _angle_rad(meas, truth.true_tracker_unit) / AS
     assert np.mean(ang**2) == pytest.approx(8.0, rel=0.05)
 
 
@@ -393,8 +394,8 @@ def test_isotropic_noise_statistics():
 def test_bounded_noise_never_exceeds_its_bound(source):
     scn = load_scenario("bounded", {"source": source})
     meas, truth, _ = _collect(TrackerSimulator(scn, "st2"), 1500)
-    ang = _angle_rad(meas, truth["true_tracker_unit"]) / AS
-    chord = np.linalg.norm(meas - truth["true_tracker_unit"], axis=1) / AS
+    ang = _angle_rad(meas, truth.true_tracker_unit) / AS
+    chord = np.linalg.norm(meas - truth.true_tracker_unit, axis=1) / AS
     assert ang.max() <= 3.0 * 0.999 + 1e-9 and chord.max() <= ang.max() + 1e-9
     assert ang.max() > 0.99 * 3.0 * 0.999  # the bound is actually approached
     # uniform in the disk: P(r < R/2) = 1/4
@@ -406,9 +407,9 @@ def test_attitude_error_statistics():
     spec = scn.tracker("st2")
     e = []
     for exp, truth in _exposures(TrackerSimulator(spec), range(3000)):
-        q_err = rot.quat_multiply(rot.quat_conjugate(truth["attitude_xyzw"]), exp.attitude_xyzw)
+        q_err = rot.quat_multiply(rot.quat_conjugate(truth.attitude_xyzw), exp.attitude_xyzw)
         e_meas = rot.quat_to_rotvec(q_err)
-        np.testing.assert_allclose(e_meas, truth["attitude_error_rotvec_rad"], atol=1e-14)
+        np.testing.assert_allclose(e_meas, truth.attitude_error_rotvec_rad, atol=1e-14)
         e.append(e_meas / AS)
     e = np.array(e)
     sig = np.array([45.0, 45.0, 6.0])
@@ -424,8 +425,8 @@ def test_zero_noise_measures_the_true_vectors():
     for model in ("polar_angles", "isotropic"):
         scn = load_scenario("paper", {**over, "noise_model": model})
         exp, truth = TrackerSimulator(scn, "st2").exposure_and_truth(3)
-        np.testing.assert_allclose(exp.stars.measured_unit, truth["true_tracker_unit"], atol=1e-15)
-        assert rot.angle_between_quats_rad(exp.attitude_xyzw, truth["attitude_xyzw"]) < 1e-15
+        np.testing.assert_allclose(exp.stars.measured_unit, truth.true_tracker_unit, atol=1e-15)
+        assert rot.angle_between_quats_rad(exp.attitude_xyzw, truth.attitude_xyzw) < 1e-15
 
 
 # ---------------------------------------------------------------------------------------------
@@ -444,16 +445,16 @@ def test_catalog_mode_returns_real_stars_inside_the_field():
             st = exp.stars
             counts.append(st.count)
             assert 1 <= st.count <= 10
-            boresight = rot.quat_to_matrix(truth["attitude_xyzw"])[:, 2]
+            boresight = rot.quat_to_matrix(truth.attitude_xyzw)[:, 2]
             want = cat.cone(boresight, fov, 6.0)[:10]  # the 10 brightest in the field
             np.testing.assert_array_equal(st.star_id, cat.hr[want])
             np.testing.assert_array_equal(st.magnitude, cat.vmag[want])
             np.testing.assert_array_equal(st.catalog_unit, cat.unit_icrf[want])
             assert np.all(st.magnitude <= 6.0) and np.all(np.diff(st.magnitude) >= 0)
             assert np.all(_angle_rad(st.catalog_unit, boresight) <= fov)
-            assert np.all(truth["off_axis_rad"] <= fov)
+            assert np.all(truth.off_axis_rad <= fov)
             # measured vectors are within a few sigma of the true ones
-            assert np.all(_angle_rad(st.measured_unit, truth["true_tracker_unit"]) < 5 * AS)
+            assert np.all(_angle_rad(st.measured_unit, truth.true_tracker_unit) < 5 * AS)
     assert np.mean(counts) > 9
 
 
@@ -472,7 +473,7 @@ def test_misidentification_rate_and_content(source):
         # the misidentification draws come last: nothing else changes
         assert exp.stars.measured_unit.tobytes() == clean.stars.measured_unit.tobytes()
         assert exp.attitude_xyzw.tobytes() == clean.attitude_xyzw.tobytes()
-        j = truth["misidentified_index"]
+        j = truth.misidentified_index
         rows = np.arange(exp.stars.count) != j
         np.testing.assert_array_equal(exp.stars.catalog_unit[rows], clean.stars.catalog_unit[rows])
         if j < 0:
@@ -480,22 +481,22 @@ def test_misidentification_rate_and_content(source):
             continue
         hits += 1
         wrong = exp.stars.catalog_unit[j]
-        assert _angle_rad(wrong, truth["true_catalog_unit"][j]) > 1e-6
-        boresight = rot.quat_to_matrix(truth["attitude_xyzw"])[:, 2]
+        assert _angle_rad(wrong, truth.true_catalog_unit[j]) > 1e-6
+        boresight = rot.quat_to_matrix(truth.attitude_xyzw)[:, 2]
         if source == "paper":
             assert exp.stars.star_id[j] == 0
             assert _angle_rad(wrong, boresight) <= fov + 1e-12
         else:
             hr = int(exp.stars.star_id[j])
             i = cat.index_of_hr(hr)
-            assert hr != int(truth["true_star_id"][j]) and hr not in truth["true_star_id"]
+            assert hr != int(truth.true_star_id[j]) and hr not in truth.true_star_id
             np.testing.assert_array_equal(wrong, cat.unit_icrf[i])
             assert exp.stars.magnitude[j] == cat.vmag[i] and cat.vmag[i] <= 6.0
             assert _angle_rad(wrong, boresight) <= 2 * fov + 1e-12
     se = np.sqrt(rate * (1 - rate) / n)
     assert hits / n == pytest.approx(rate, abs=4 * se)
     always = load_scenario("paper", {"source": source, "misid_rate_per_exposure": 1.0})
-    assert all(TrackerSimulator(always, "st1").truth(k)["misidentified_index"] >= 0
+    assert all(TrackerSimulator(always, "st1").truth(k).misidentified_index >= 0
                for k in range(20))
 
 
@@ -506,9 +507,9 @@ def test_sun_exclusion_blinds_the_tracker_looking_at_the_sun(source):
                                   "sun_exclusion_deg": 30.0})
     e1, t1 = TrackerSimulator(scn, "st1").exposure_and_truth(4)
     e2, t2 = TrackerSimulator(scn, "st2").exposure_and_truth(4)
-    assert t1["blinded"] and e1.stars.count == 0 and e1.stars.measured_unit.shape == (0, 3)
+    assert t1.blinded and e1.stars.count == 0 and e1.stars.measured_unit.shape == (0, 3)
     assert e1.stamp_ns == 400_000_000 and abs(np.linalg.norm(e1.attitude_xyzw) - 1) < 1e-15
-    assert not t2["blinded"] and e2.stars.count > 0
+    assert not t2.blinded and e2.stars.count > 0
     # the Sun 40 deg from the boresight is outside a 30 deg exclusion
     off = load_scenario("paper", {"source": source, "sun_exclusion_deg": 30.0,
                                   "sun_direction_icrf": [0.0, np.sin(np.radians(40.0)),

@@ -156,9 +156,9 @@ def run_scenario(scn: Scenario, n: int, estimator: str = "hybrid",
         for name, sim in sims.items():
             exp, truth = sim.exposure_and_truth(k)
             exps[name] = exp
-            errors[f"own {name}"][k] = truth["attitude_error_rotvec_rad"]
+            errors[f"own {name}"][k] = truth.attitude_error_rotvec_rad
             if name == REF:
-                q_true = truth["attitude_xyzw"]
+                q_true = truth.attitude_xyzw
             engine.add_attitude(name, exp.stamp_ns, exp.attitude_xyzw)
             engine.add_stars(name, exp.stamp_ns, exp.stars)
         stamps[k] = exps[REF].stamp_ns * 1e-9

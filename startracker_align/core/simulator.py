@@ -94,9 +94,7 @@ from startracker_align.core.catalog import load_catalog
 from startracker_align.core.names import validate_tracker_name
 from startracker_align.core.parameters import (ParameterSpec, VectorRule, check_known,
                                                is_ros_parameter, parameter, specs_of)
-from startracker_align.core.types import StarFrame, TrackerExposure
-
-FloatArray = NDArray[np.float64]
+from startracker_align.core.types import FloatArray, StarFrame, TrackerExposure
 
 SOURCES: tuple[str, ...] = ("paper", "catalog")
 NOISE_MODELS: tuple[str, ...] = ("polar_angles", "isotropic", "bounded_uniform")
@@ -667,6 +665,53 @@ def _tangent_step(v: FloatArray, d1: FloatArray, d2: FloatArray) -> FloatArray:
                      cos_a * z - k * (d1 * rho)], axis=-1)
 
 
+@dataclass(frozen=True)
+class ExposureTruth:
+    """Ground truth of one simulated exposure.
+
+    Attributes:
+        stamp_ns: the exposure's stamp.
+        body_attitude_xyzw: ``(4,)`` body in ``icrf``.
+        attitude_xyzw: ``(4,)`` TRUE tracker in ``icrf`` (actual mounting).
+        attitude_error_rotvec_rad: ``(3,)`` e with Q̂_IP = Q_IP ∘ Exp(e).
+        true_tracker_unit: ``(m, 3)`` noise-free star vectors, tracker frame.
+        true_catalog_unit: ``(m, 3)`` their true catalogue vectors (``icrf``, before any
+            misidentification).
+        true_star_id: ``(m,)`` uint32.
+        azimuth_rad, off_axis_rad: ``(m,)`` the true polar angles α, β the noise was applied to
+            (paper mode: the drawn, signed β in [-fov, fov]).
+        misidentified_index: row of the misidentified star, -1 if none.
+        blinded: the Sun in the exclusion cone (no star).
+    """
+
+    stamp_ns: int
+    body_attitude_xyzw: FloatArray
+    attitude_xyzw: FloatArray
+    attitude_error_rotvec_rad: FloatArray
+    true_tracker_unit: FloatArray
+    true_catalog_unit: FloatArray
+    true_star_id: NDArray[np.uint32]
+    azimuth_rad: FloatArray
+    off_axis_rad: FloatArray
+    misidentified_index: int
+    blinded: bool
+
+
+@dataclass(frozen=True)
+class _TrueStars:
+    """The stars in the field before any noise (internal to :class:`TrackerSimulator`)."""
+
+    alpha: Any                          # (m,) true azimuths, rad
+    beta: Any                           # (m,) true off-boresight angles, rad
+    true_tracker: FloatArray | None     # (m, 3) tracker frame (catalog source), else None
+    true_icrf: FloatArray | None        # (m, 3) icrf (catalog source), else None
+    star_id: NDArray[np.uint32]
+    magnitude: NDArray[np.float32]
+    sky_index: NDArray[np.int64]        # rows of the bundled catalogue (catalog source)
+    boresight_icrf: FloatArray
+    blinded: bool
+
+
 class TrackerSimulator:
     """Simulated star tracker: exposure ``k`` is a pure function of the spec and ``k``.
 
@@ -760,59 +805,72 @@ class TrackerSimulator:
         """Exposure ``k``: stamp, reported attitude Q̂_IP (``icrf``) and the identified stars."""
         return self.exposure_and_truth(k)[0]
 
-    def truth(self, k: int) -> dict[str, Any]:
-        """Ground truth of exposure ``k``.
-
-        Keys: ``stamp_ns`` (int); ``body_attitude_xyzw`` ``(4,)`` body in ``icrf``;
-        ``attitude_xyzw`` ``(4,)`` TRUE tracker in ``icrf`` (actual mounting);
-        ``attitude_error_rotvec_rad`` ``(3,)`` e with Q̂_IP = Q_IP ∘ Exp(e);
-        ``true_tracker_unit`` ``(m, 3)`` noise-free star vectors, tracker frame;
-        ``true_catalog_unit`` ``(m, 3)`` their true catalogue vectors (``icrf``, before any
-        misidentification); ``true_star_id`` ``(m,)`` uint32; ``azimuth_rad`` and
-        ``off_axis_rad`` ``(m,)`` the true polar angles α, β the noise was applied to (paper
-        mode: the drawn, signed β in [-fov, fov]);
-        ``misidentified_index`` (int, row of the misidentified star, -1 if none);
-        ``blinded`` (bool, Sun in the exclusion cone).
-        """
+    def truth(self, k: int) -> ExposureTruth:
+        """Ground truth of exposure ``k`` (:class:`ExposureTruth`)."""
         return self.exposure_and_truth(k)[1]
 
-    def exposure_and_truth(self, k: int) -> tuple[TrackerExposure, dict[str, Any]]:
-        """:meth:`exposure` and :meth:`truth` of ``k`` from one simulation."""
-        k = self._check_k(k)
-        spec = self.spec
-        stamp = k * self.period_ns
-        rng = np.random.default_rng([spec.seed, self._crc, k])
+    def exposure_and_truth(self, k: int) -> tuple[TrackerExposure, ExposureTruth]:
+        """:meth:`exposure` and :meth:`truth` of ``k`` from one simulation.
 
+        The random draws, in this order, all from ``default_rng([seed, crc32(name), k])``: the
+        attitude error, the stars (paper source), the measurement noise, the misidentification.
+        """
+        k = self._check_k(k)
+        stamp = k * self.period_ns
+        rng = np.random.default_rng([self.spec.seed, self._crc, k])
         # 1. true attitude and the reported one, Q̂_IP = Q_IP ∘ E with e = e0 + ke ⊙ N(0, 1)
         #    (E the exact unit quaternion of e)
         e_rad = self._e0_rad + self._ke_rad * rng.standard_normal(3)
         q_body, q_true, r_true, q_reported = self._attitudes(stamp, e_rad)
+        # 2. stars: true polar angles (and vectors, catalog source) and their ids
+        sky_stars = self._true_stars(rng, r_true)
+        # 3. measurement noise: the true and the measured tracker-frame vectors
+        true_p, measured = self._measure(rng, sky_stars)
+        true_i = sky_stars.true_icrf if sky_stars.true_icrf is not None else true_p @ r_true.T
+        # 4. misidentification: one star gets another star's catalogue vector
+        catalog_i, star_id, magnitude, misid = self._misidentify(rng, sky_stars, true_i, r_true)
+        stars = StarFrame(measured_unit=measured, catalog_unit=catalog_i, star_id=star_id,
+                          magnitude=magnitude)
+        exposure = TrackerExposure(tracker=self.name, stamp_ns=stamp, attitude_xyzw=q_reported,
+                                   stars=stars)
+        truth = ExposureTruth(
+            stamp_ns=stamp, body_attitude_xyzw=q_body.copy(), attitude_xyzw=q_true.copy(),
+            attitude_error_rotvec_rad=e_rad, true_tracker_unit=true_p, true_catalog_unit=true_i,
+            true_star_id=sky_stars.star_id.copy(),
+            azimuth_rad=np.asarray(sky_stars.alpha, dtype=np.float64),
+            off_axis_rad=np.asarray(sky_stars.beta, dtype=np.float64),
+            misidentified_index=misid, blinded=sky_stars.blinded)
+        return exposure, truth
 
-        # 2. stars: true tracker-frame vectors and their catalogue vectors
+    def _true_stars(self, rng: np.random.Generator, r_true: FloatArray) -> _TrueStars:
+        """The stars in the field: paper source, ``stars_per_frame`` drawn polar angles; catalog
+        source, the brightest catalogue stars in the cone (none while blinded by the Sun)."""
+        spec = self.spec
         boresight_icrf = r_true[:, 2]
         blinded = (self._cos_sun_excl is not None
                    and float(boresight_icrf @ self._sun) > self._cos_sun_excl)
-        sky_idx = np.zeros(0, dtype=np.int64)
         if spec.source == "paper":
             m = 0 if blinded else spec.stars_per_frame
             alpha, beta = self._paper_angles(rng.random((2, m)))
-            star_id = np.zeros(m, dtype=np.uint32)
-            magnitude = np.full(m, np.nan, dtype=np.float32)
-            true_p = None  # computed below, together with the measured vectors if possible
-        else:
-            sky = self._sky
-            assert sky is not None
-            if not blinded:
-                sky_idx = _cone_sorted(sky, boresight_icrf, self._fov_rad)[: spec.stars_per_frame]
-            m = int(sky_idx.size)
-            true_i = sky.unit_icrf[sky_idx]
-            true_p = true_i @ r_true
-            alpha, beta = _polar_angles(true_p)
-            star_id = sky.hr[sky_idx].copy()
-            magnitude = sky.vmag[sky_idx].copy()
-        true_star_id = star_id.copy()
+            return _TrueStars(alpha, beta, None, None, np.zeros(m, dtype=np.uint32),
+                              np.full(m, np.nan, dtype=np.float32), np.zeros(0, dtype=np.int64),
+                              boresight_icrf, bool(blinded))
+        sky = self._sky
+        assert sky is not None
+        sky_idx = np.zeros(0, dtype=np.int64)
+        if not blinded:
+            sky_idx = _cone_sorted(sky, boresight_icrf, self._fov_rad)[: spec.stars_per_frame]
+        true_i = sky.unit_icrf[sky_idx]
+        true_p = true_i @ r_true
+        alpha, beta = _polar_angles(true_p)
+        return _TrueStars(alpha, beta, true_p, true_i, sky.hr[sky_idx].copy(),
+                          sky.vmag[sky_idx].copy(), sky_idx, boresight_icrf, bool(blinded))
 
-        # 3. measurement noise
+    def _measure(self, rng: np.random.Generator, t: _TrueStars) -> tuple[FloatArray, FloatArray]:
+        """``(true_p, measured)`` ``(m, 3)`` tracker-frame unit vectors by the noise model."""
+        spec = self.spec
+        m = int(t.star_id.size)
+        alpha, beta, true_p = t.alpha, t.beta, t.true_tracker
         if spec.noise_model == "polar_angles":
             f = rng.standard_normal((2, m))
             alpha_meas = alpha + (self._bias_alpha_rad + self._sigma_rad * f[0])
@@ -822,56 +880,41 @@ class TrackerSimulator:
                                                                np.stack([beta, beta_meas]))
             else:
                 measured = rot.unit_vectors_from_polar(alpha_meas, beta_meas)
-        else:
-            if true_p is None:
-                true_p = rot.unit_vectors_from_polar(alpha, beta)
-            if spec.noise_model == "isotropic":
-                g = rng.standard_normal((2, m)) * self._sigma_rad
-                measured = _tangent_step(true_p, g[0], g[1])
-            else:  # bounded_uniform
-                u = rng.random((2, m))
-                radius = self._bound_rad * np.sqrt(u[0])
-                phase = 2.0 * math.pi * u[1]
-                measured = _tangent_step(true_p, radius * np.cos(phase), radius * np.sin(phase))
-        if spec.source == "paper":
-            true_i = true_p @ r_true.T  # r_I = R(Q_IP) r_p
+            return true_p, measured
+        if true_p is None:
+            true_p = rot.unit_vectors_from_polar(alpha, beta)
+        if spec.noise_model == "isotropic":
+            g = rng.standard_normal((2, m)) * self._sigma_rad
+            return true_p, _tangent_step(true_p, g[0], g[1])
+        u = rng.random((2, m))  # bounded_uniform
+        radius = self._bound_rad * np.sqrt(u[0])
+        phase = 2.0 * math.pi * u[1]
+        return true_p, _tangent_step(true_p, radius * np.cos(phase), radius * np.sin(phase))
 
-        # 4. misidentification: one star gets another star's catalogue vector
+    def _misidentify(self, rng: np.random.Generator, t: _TrueStars, true_i: FloatArray,
+                     r_true: FloatArray
+                     ) -> tuple[FloatArray, NDArray[np.uint32], NDArray[np.float32], int]:
+        """``(catalog_icrf, star_id, magnitude, index)``: with probability
+        ``misid_rate_per_exposure`` one star gets another star's catalogue vector (and id);
+        ``index`` is its row, -1 if none."""
         catalog_i = true_i.copy()
-        misid = -1
-        if rng.random() < spec.misid_rate_per_exposure and m > 0:
-            j = int(rng.integers(m))
-            if spec.source == "paper":
-                wrong_alpha, wrong_beta = self._paper_angles(rng.random(2))
-                catalog_i[j] = r_true @ rot.unit_vectors_from_polar(wrong_alpha, wrong_beta)
-                misid = j
-            else:
-                sky = self._sky
-                assert sky is not None
-                cand = _cone_sorted(sky, boresight_icrf, min(math.pi, 2.0 * self._fov_rad))
-                cand = cand[~np.isin(cand, sky_idx)]
-                if cand.size:
-                    c = int(cand[rng.integers(cand.size)])
-                    catalog_i[j] = sky.unit_icrf[c]
-                    star_id[j] = sky.hr[c]
-                    magnitude[j] = sky.vmag[c]
-                    misid = j
-
-        stars = StarFrame(measured_unit=measured, catalog_unit=catalog_i, star_id=star_id,
-                          magnitude=magnitude)
-        exposure = TrackerExposure(tracker=self.name, stamp_ns=stamp, attitude_xyzw=q_reported,
-                                   stars=stars)
-        truth = {
-            "stamp_ns": stamp,
-            "body_attitude_xyzw": q_body.copy(),
-            "attitude_xyzw": q_true.copy(),
-            "attitude_error_rotvec_rad": e_rad,
-            "true_tracker_unit": true_p,
-            "true_catalog_unit": true_i,
-            "true_star_id": true_star_id,
-            "azimuth_rad": np.asarray(alpha, dtype=np.float64),
-            "off_axis_rad": np.asarray(beta, dtype=np.float64),
-            "misidentified_index": misid,
-            "blinded": bool(blinded),
-        }
-        return exposure, truth
+        star_id, magnitude = t.star_id.copy(), t.magnitude.copy()
+        m = int(star_id.size)
+        if not (rng.random() < self.spec.misid_rate_per_exposure and m > 0):
+            return catalog_i, star_id, magnitude, -1
+        j = int(rng.integers(m))
+        if self.spec.source == "paper":
+            wrong_alpha, wrong_beta = self._paper_angles(rng.random(2))
+            catalog_i[j] = r_true @ rot.unit_vectors_from_polar(wrong_alpha, wrong_beta)
+            return catalog_i, star_id, magnitude, j
+        sky = self._sky
+        assert sky is not None
+        cand = _cone_sorted(sky, t.boresight_icrf, min(math.pi, 2.0 * self._fov_rad))
+        cand = cand[~np.isin(cand, t.sky_index)]
+        if not cand.size:
+            return catalog_i, star_id, magnitude, -1
+        c = int(cand[rng.integers(cand.size)])
+        catalog_i[j] = sky.unit_icrf[c]
+        star_id[j] = sky.hr[c]
+        magnitude[j] = sky.vmag[c]
+        return catalog_i, star_id, magnitude, j

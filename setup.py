@@ -32,7 +32,9 @@ setup(
         ('share/ament_index/resource_index/packages', [os.path.join('resource', package_name)]),
         (share, ['package.xml']),
         (os.path.join(share, 'config'), _files('config/*.yaml')),
-        (os.path.join(share, 'config', 'scenarios'), _files('config/scenarios/*.yaml')),
+        # the scenarios have one source, the package data the simulator loads; share/ gets a copy
+        (os.path.join(share, 'config', 'scenarios'),
+         _files(f'{package_name}/core/data/scenarios/*.yaml')),
         (os.path.join(share, 'launch'), _files('launch/*.launch.py')),
     ],
     python_requires='>=3.10',

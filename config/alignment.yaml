@@ -1,5 +1,5 @@
 # alignment_node parameters: the paper scenario (config/st1.yaml + config/st2.yaml,
-# config/scenarios/paper.yaml). Names, units and ranges: docs/interfaces.md and
+# startracker_align/core/data/scenarios/paper.yaml). Names, units and ranges: docs/interfaces.md and
 # startracker_align/core/config.py; the offline `startracker-align process --params` reads
 # this same file.
 alignment_node:

@@ -1,5 +1,5 @@
 # alignment_node parameters: three trackers (config/st1.yaml, st2.yaml, st3.yaml,
-# config/scenarios/paper_3trackers.yaml); st2 and st3 each aligned to st1 on its own.
+# startracker_align/core/data/scenarios/paper_3trackers.yaml); st2 and st3 each aligned to st1 on its own.
 # Names, units and ranges: docs/interfaces.md and startracker_align/core/config.py.
 alignment_node:
   ros__parameters:

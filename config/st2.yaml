@@ -1,5 +1,5 @@
 # star_tracker_sim parameters: paper scenario, tracker st2.
-# Equal, key by key, to tracker st2 of config/scenarios/paper.yaml
+# Equal, key by key, to tracker st2 of startracker_align/core/data/scenarios/paper.yaml
 # (test/test_simulator.py checks it). Keys, units, ranges: core/simulator.py docstring.
 /**:
   ros__parameters:

@@ -1,5 +1,5 @@
 # star_tracker_sim parameters: three-tracker test, tracker st3 (with st1/st2.yaml).
-# Equal, key by key, to tracker st3 of config/scenarios/paper_3trackers.yaml
+# Equal, key by key, to tracker st3 of startracker_align/core/data/scenarios/paper_3trackers.yaml
 # (test/test_simulator.py checks it). Keys, units, ranges: core/simulator.py docstring.
 /**:
   ros__parameters:

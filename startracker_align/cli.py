@@ -83,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     src = s.add_mutually_exclusive_group()
     src.add_argument('--scenario', default='paper', metavar='NAME|YAML',
-                     help='scenario name (config/scenarios) or file (default: paper)')
+                     help='scenario name (a file of startracker_align/core/data/scenarios) or '
+                          'a YAML file (default: paper)')
     src.add_argument('--tracker-params', type=Path, nargs='+', default=None, metavar='YAML',
                      help='star_tracker_sim parameter files, one tracker each')
 

@@ -151,7 +151,8 @@ def test_colcon_installs_share_and_ament_index(colcon_install):
     configs = sorted(p.name for p in (REPO_ROOT / 'config').glob('*.yaml'))
     assert configs, 'config/ holds no *.yaml'
     assert sorted(p.name for p in (share / 'config').glob('*.yaml')) == configs
-    scenarios = sorted(p.name for p in (REPO_ROOT / 'config' / 'scenarios').glob('*.yaml'))
+    scenarios = sorted(p.name for p in (REPO_ROOT / 'startracker_align' / 'core' / 'data' /
+                                        'scenarios').glob('*.yaml'))
     assert sorted(p.name for p in (share / 'config' / 'scenarios').glob('*.yaml')) == scenarios
     launches = sorted(p.name for p in (REPO_ROOT / 'launch').glob('*.launch.py'))
     assert sorted(p.name for p in (share / 'launch').glob('*.launch.py')) == launches

@@ -72,15 +72,13 @@ def test_shipped_scenarios_load(name):
     assert scn.tracker_names[:2] == ("st1", "st2")
 
 
-def test_scenarios_are_shipped_as_identical_package_data():
+def test_scenarios_are_shipped_as_package_data_once():
+    """One source: the package data the simulator loads (``setup.py`` installs a copy into
+    ``share/<pkg>/config/scenarios`` for ROS users; ``test_packaging`` checks it)."""
     pkg = resources.files("startracker_align.core").joinpath("data").joinpath("scenarios")
     shipped = sorted(p.name for p in pkg.iterdir() if p.name.endswith(".yaml"))
-    source = sorted(p.name for p in (CONFIG / "scenarios").glob("*.yaml"))
-    assert shipped == source == sorted(f"{n}.yaml" for n in SCENARIOS)
-    for fname in source:
-        assert pkg.joinpath(fname).read_bytes() == (CONFIG / "scenarios" / fname).read_bytes(), (
-            f"startracker_align/core/data/scenarios/{fname} differs from config/scenarios/{fname}:"
-            " copy the config file over the package-data copy")
+    assert shipped == sorted(f"{n}.yaml" for n in SCENARIOS)
+    assert not (CONFIG / "scenarios").exists()
     assert set(SCENARIOS) <= set(available_scenarios())
 
 

@@ -60,7 +60,8 @@ def parameters_document() -> str:
         "",
         parameters_markdown(TRACKER_PARAMETERS, "<name>."),
         "",
-        "## star_tracker_sim (and the scenario files `config/scenarios/*.yaml`)",
+        "## star_tracker_sim (and the scenario files "
+        "`startracker_align/core/data/scenarios/*.yaml`)",
         "",
         "`max_exposures` is the node's own; every other row is a tracker key of a scenario",
         "file too.",

@@ -2,9 +2,10 @@
 
 One *tracker* is described by a flat dictionary of parameters. The same keys are the ROS
 parameters of the ``star_tracker_sim`` node (``config/st1.yaml``: ``/**: {ros__parameters: …}``)
-and the entries of the multi-tracker scenario files ``config/scenarios/<name>.yaml`` (top-level
-scenario keys, then ``trackers:``, a list of per-tracker dictionaries; a scenario-level key may be
-given per tracker too and the tracker's value wins).
+and the entries of the multi-tracker scenario files
+``startracker_align/core/data/scenarios/<name>.yaml`` (top-level scenario keys, then
+``trackers:``, a list of per-tracker dictionaries; a scenario-level key may be given per tracker
+too and the tracker's value wins).
 
 Tracker parameters: the fields of :class:`TrackerSpec` are the table (default, unit, range,
 meaning of every key; rendered in ``docs/parameters.md``). Every key is optional except
@@ -357,7 +358,7 @@ class Scenario:
     """A set of trackers on one spacecraft.
 
     Attributes:
-        name: scenario name (file stem for ``config/scenarios/<name>.yaml``).
+        name: scenario name (file stem for ``startracker_align/core/data/scenarios/<name>.yaml``).
         trackers: the tracker specifications, in file order; names unique.
         description: free text from the scenario file.
     """
@@ -535,7 +536,8 @@ def _read_scenario_text(name_or_path: str) -> tuple[str, str]:
 
 
 def load_scenario(name_or_path: str, overrides: Mapping[str, Any] | None = None) -> Scenario:
-    """Load ``config/scenarios/<name>.yaml`` (shipped as package data) or a YAML path.
+    """Load the package data ``startracker_align/core/data/scenarios/<name>.yaml`` or a YAML
+    path.
 
     File layout: scenario keys ``name``, ``description``, any tracker key (the scenario-level
     value of that key), and ``trackers``: a list of per-tracker dictionaries.

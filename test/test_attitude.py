@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from startracker_align.core.attitude import (AlignmentEstimate, TrackerStars,
                                              estimate_covariance_rad2, fuse_attitude,
-                                             fuse_exposure, rotvec_error_rad, wahba_svd)
+                                             fuse_exposure, fuse_exposure_reference,
+                                             rotvec_error_rad, wahba_svd)
 from startracker_align.core.config import AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine
 from startracker_align.core.estimators import (COVARIANCE_ELLIPSOID_SCALE, ExposureContext,
@@ -263,6 +264,74 @@ def test_fuse_exposure_rejects_a_misidentified_star_and_keeps_the_rest():
     assert f.stars_used == {"st1": 6, "st2": 9}
     assert f.stamp_ns == 100 and f.reference == "st1"
     assert np.linalg.norm(rotvec_error_rad(f.q_ref_in_icrf_xyzw, q_ref)) < 1e-12
+
+
+def _random_exposure(seed):
+    """A matched exposure of 1–3 trackers (random sizes, models, σ, q_rel, C), some catalogue
+    vectors swapped for another star's (outliers), in the shape :func:`fuse_exposure` takes."""
+    rng = np.random.default_rng(seed)
+    a = quat_to_matrix(rotvec_to_quat(rng.normal(size=3)))
+    exposures, noise, estimates = {}, {}, {}
+    for j in range(int(rng.integers(1, 4))):
+        name = f"st{j + 1}"
+        model = str(rng.choice(["isotropic", "polar_angles"]))
+        sigma = SIGMA_RAD * float(rng.uniform(0.5, 3.0))
+        theta = rng.normal(size=3) * arcsec_to_rad(20.0)
+        q_rel = (np.array([0.0, 0.0, 0.0, 1.0]) if j == 0 else
+                 quat_multiply(rotvec_to_quat(theta), rotvec_to_quat(rng.normal(size=3))))
+        m = int(rng.integers(0 if j else 2, 12))
+        b = _field(rng, m)
+        r = b @ (a @ quat_to_matrix(q_rel)).T
+        b = _noisy(rng, b, sigma, model) if m else b
+        for i in np.flatnonzero(rng.uniform(size=m) < 0.15):
+            r[i] = _field(rng, 1)[0] @ (a @ quat_to_matrix(q_rel)).T   # misidentified
+        exposures[name] = _exposure(name, StarFrame(b, r))
+        noise[name] = NoiseModel(6.0 * sigma, sigma, model)
+        g = rng.normal(size=(3, 3)) * arcsec_to_rad(float(rng.uniform(0.1, 30.0)))
+        estimates[name] = AlignmentEstimate(q_rel, theta, g @ g.T)
+    return exposures, noise, estimates
+
+
+def _assert_close_relative(got, ref, rtol=1e-12):
+    """``|got − ref| <= rtol · max|ref|`` elementwise (relative to the array's scale: an
+    off-diagonal covariance entry near 0 is held to the scale of the matrix)."""
+    got, ref = np.asarray(got), np.asarray(ref)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=rtol * float(np.max(np.abs(ref))))
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), weight_alignment=st.booleans(),
+       reject_outliers=st.booleans())
+def test_fuse_exposure_equals_its_readable_reference_within_1e_12(
+        seed, weight_alignment, reject_outliers):
+    exposures, noise, estimates = _random_exposure(seed)
+    args = ("st1", exposures, noise, estimates, None, weight_alignment, reject_outliers)
+    try:
+        ref = fuse_exposure_reference(*args)
+    except ValueError as exc:                      # e.g. too few stars: the fast path agrees
+        with pytest.raises(ValueError, match="non-parallel stars"):
+            fuse_exposure(*args)
+        assert "non-parallel stars" in str(exc)
+        return
+    fast = fuse_exposure(*args)
+    trusted = fuse_exposure(*args, validate=False)
+    assert fast.stars_used == ref.stars_used and fast.stars_rejected == ref.stars_rejected
+    _assert_close_relative(fast.q_ref_in_icrf_xyzw, ref.q_ref_in_icrf_xyzw)
+    _assert_close_relative(fast.covariance_rad2, ref.covariance_rad2)
+    # skipping the validation changes nothing but the checks
+    np.testing.assert_array_equal(trusted.q_ref_in_icrf_xyzw, fast.q_ref_in_icrf_xyzw)
+    np.testing.assert_array_equal(trusted.covariance_rad2, fast.covariance_rad2)
+
+
+def test_fuse_exposure_still_validates_its_input_by_default():
+    exposures, noise, estimates = _random_exposure(1)
+    bad = AlignmentEstimate(estimates["st1"].relative_attitude_xyzw, np.zeros(3),
+                            np.diag([1.0, -1.0, 1.0]) * 1e-10)
+    exposures["st2"] = _exposure("st2", StarFrame(_field(np.random.default_rng(0), 4),
+                                                  _field(np.random.default_rng(1), 4)))
+    noise["st2"] = noise["st1"]
+    with pytest.raises(ValueError, match="positive semi-definite"):
+        fuse_exposure("st1", exposures, noise, {**estimates, "st2": bad})
 
 
 def test_the_hybrid_estimate_covariance_is_its_gls_covariance_and_others_read_p_as_3_sigma():

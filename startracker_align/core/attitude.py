@@ -371,23 +371,11 @@ def estimate_covariance_rad2(estimator: Any) -> FloatArray:
     return _sym(np.asarray(estimator.estimate_covariance_rad2, dtype=np.float64))
 
 
-def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
-                  noise: Mapping[str, NoiseLike], estimates: Mapping[str, AlignmentEstimate],
-                  stamp_ns: int | None = None, weight_alignment: bool = True,
-                  reject_outliers: bool = True) -> FusedAttitude:
-    """Fused attitude of one matched exposure (what ``AlignmentEngine`` publishes).
-
-    Args:
-        reference: ``<ref>``; must be a key of ``exposures``.
-        exposures: the matched exposure of each tracker (reference included), by name.
-        noise: each tracker's noise model (``bound_rad``, ``sigma_rad``, ``model``), by name.
-        estimates: the current estimate of each aligned tracker in ``exposures``, by name.
-        stamp_ns: stamp of the record (default: the reference exposure's).
-        weight_alignment: see :func:`fuse_attitude`.
-        reject_outliers: screen stars by residual (module doc, "Outliers").
-    Raises:
-        ValueError: as :func:`fuse_attitude`; a tracker without noise model or estimate.
-    """
+def _exposure_inputs(reference: str, exposures: Mapping[str, TrackerExposure],
+                     noise: Mapping[str, NoiseLike], estimates: Mapping[str, AlignmentEstimate]
+                     ) -> tuple[list[TrackerStars], list[float]]:
+    """The :class:`TrackerStars` of every tracker of one matched exposure and its star bound
+    (rad), in the order of ``exposures``; ``ValueError`` for a missing model or estimate."""
     if reference not in exposures:
         raise ValueError(f"no exposure of the reference tracker {reference!r}")
     inputs: list[TrackerStars] = []
@@ -408,6 +396,76 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
         inputs.append(TrackerStars(name, exp.stars.measured_unit, exp.stars.catalog_unit,
                                    nm.sigma_rad, nm.model, q_rel, _sym(c)))
         bounds.append(float(nm.bound_rad))
+    return inputs, bounds
+
+
+def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
+                  noise: Mapping[str, NoiseLike], estimates: Mapping[str, AlignmentEstimate],
+                  stamp_ns: int | None = None, weight_alignment: bool = True,
+                  reject_outliers: bool = True, *, validate: bool = True) -> FusedAttitude:
+    """Fused attitude of one matched exposure (what ``AlignmentEngine`` publishes).
+
+    The same solution and outlier screen as :func:`fuse_exposure_reference` (which repeats
+    :func:`fuse_attitude`, validation included, per rejected star), with the inputs prepared
+    once (:class:`_PreparedTrackers`) and the screen vectorised over all stars: equal to it
+    within rounding (tested).
+
+    Args:
+        reference: ``<ref>``; must be a key of ``exposures``.
+        exposures: the matched exposure of each tracker (reference included), by name.
+        noise: each tracker's noise model (``bound_rad``, ``sigma_rad``, ``model``), by name.
+        estimates: the current estimate of each aligned tracker in ``exposures``, by name.
+        stamp_ns: stamp of the record (default: the reference exposure's).
+        weight_alignment: see :func:`fuse_attitude`.
+        reject_outliers: screen stars by residual (module doc, "Outliers").
+        validate: check every input as :func:`fuse_attitude` does (once, not per rejected
+            star). ``False`` is for a caller whose inputs are valid by construction — the
+            engine: its star frames passed ``engine._star_problem`` (finite, unit within
+            ``UNIT_VECTOR_TOLERANCE``), its noise models were checked by the configuration,
+            ``q_rel`` is built from ``Exp(θ̂)`` and ``q_nom`` (unit) and the covariance is
+            the estimator's, symmetrised (and SPD: the engine rolls back a non-SPD state).
+            Invalid input then gives wrong numbers, not an error.
+    Raises:
+        ValueError: as :func:`fuse_attitude`; a tracker without noise model or estimate.
+    """
+    inputs, bounds = _exposure_inputs(reference, exposures, noise, estimates)
+    if validate:                             # (names are unique: they are dict keys)
+        for t in inputs:
+            _check_tracker(t)
+    prep = _PreparedTrackers.build(inputs)
+    keep = np.ones(len(prep.tracker), dtype=bool)
+    sol = prep.solve(keep, weight_alignment)
+    if reject_outliers:
+        # per star: its tracker's bound and λmax(C_t) (constant over the screen)
+        bound_rad = np.asarray(bounds, dtype=np.float64)[prep.tracker]   # (n,)
+        lam_align = np.linalg.eigvalsh(prep.c_align)[:, -1][prep.tracker]
+    while reject_outliers:
+        a = quat_to_matrix(sol.q_ref_in_icrf_xyzw)
+        lam_fused = float(np.linalg.eigvalsh(sol.covariance_rad2)[-1])
+        cosang = np.clip(np.einsum("ij,ij->i", prep.body_all, prep.icrf_all @ a), -1.0,
+                         1.0)
+        gate = bound_rad + OUTLIER_GATE_SIGMA * np.sqrt(lam_align + lam_fused)
+        excess = np.where(keep, np.arccos(cosang) - gate, -np.inf)
+        i = int(np.argmax(excess))          # the first of equals: the reference's tie order
+        if not excess[i] > 0.0:
+            break
+        keep[i] = False
+        sol = prep.solve(keep, weight_alignment)
+    rejected = {t.name: t.measured_unit.shape[0] - sol.stars_used[t.name] for t in inputs}
+    stamp = exposures[reference].stamp_ns if stamp_ns is None else int(stamp_ns)
+    return FusedAttitude(int(stamp), reference, sol.q_ref_in_icrf_xyzw, sol.covariance_rad2,
+                         sol.stars_used, rejected)
+
+
+def fuse_exposure_reference(reference: str, exposures: Mapping[str, TrackerExposure],
+                            noise: Mapping[str, NoiseLike],
+                            estimates: Mapping[str, AlignmentEstimate],
+                            stamp_ns: int | None = None, weight_alignment: bool = True,
+                            reject_outliers: bool = True) -> FusedAttitude:
+    """The readable form of :func:`fuse_exposure` (same arguments, same result within
+    rounding): the outlier screen of the module doc around :func:`fuse_attitude`, tracker by
+    tracker. Kept as the reference the fast path is tested against; not used by the engine."""
+    inputs, bounds = _exposure_inputs(reference, exposures, noise, estimates)
     initial = [t.count for t in (e.stars for e in exposures.values())]
     sol = fuse_attitude(inputs, weight_alignment)
     while reject_outliers:
@@ -442,6 +500,139 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
                          sol.stars_used, rejected)
 
 
+# ----------------------------------------------------------------------------------------------
+# the fast path: the same arithmetic, without repeated validation, preparation and iteration
+
+
+def _cross(u: FloatArray, v: FloatArray) -> FloatArray:
+    """Row-wise ``u × v`` of two ``(n, 3)`` arrays: ``np.cross``'s formula and operation order
+    (the same bits) without its per-call overhead of moving axes."""
+    ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
+    vx, vy, vz = v[:, 0], v[:, 1], v[:, 2]
+    return np.column_stack([uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx])
+
+
+@dataclass(frozen=True)
+class _PreparedTrackers:
+    """What :func:`fuse_attitude` derives from its inputs, derived once per exposure (the
+    outlier screen solves again per rejected star with a mask only).
+
+    Per tracker ``t`` (lists of ``T``): ``measured`` ``(m_t, 3)`` ``b̃_i``, ``rotation``
+    ``(3, 3)`` ``R_t``, ``body`` ``(m_t, 3)`` ``b_i = R_t b̃_i`` (all stars), ``cov_tracker``
+    ``(m_t, 3, 3)`` ``Σ_i`` (tracker frame), ``weight`` ``(m_t,)`` ``w_i = 2 / tr Σ_i``.
+    Stacked over all ``n`` stars (input order): ``tracker`` ``(n,)`` index ``t`` of each star,
+    ``body_all`` and ``icrf_all`` ``(n, 3)``. ``c_align`` ``(T, 3, 3)`` the ``C_t``.
+
+    Each quantity is computed by the same numpy expression as in :func:`fuse_attitude`, so a
+    solution differs from it only where the order of the work differs (the step solved with
+    ``Λ⁻¹`` instead of ``solve``): within rounding. Why not the per-tracker sums as one stacked
+    product: the covariance is as sensitive as ``(I + M_t C_t)⁻¹`` is — a 1-ulp change of the
+    star vectors moves it by up to ~1e-11 relative when ``C_t`` is large against the star
+    noise (early in a run) — so a reordered sum would differ from the reference by that much.
+    """
+
+    names: tuple[str, ...]
+    measured: list[FloatArray]
+    catalog: list[FloatArray]
+    rotation: list[FloatArray]
+    body: list[FloatArray]
+    cov_tracker: list[FloatArray]
+    weight: list[FloatArray]
+    tracker: NDArray[np.intp]
+    body_all: FloatArray
+    icrf_all: FloatArray
+    c_align: FloatArray
+
+    @classmethod
+    def build(cls, trackers: Sequence[TrackerStars]) -> "_PreparedTrackers":
+        """Prepare ``trackers`` (taken as valid; their ``keep`` masks are not read)."""
+        measured = [np.asarray(t.measured_unit, dtype=np.float64) for t in trackers]
+        catalog = [np.asarray(t.catalog_unit, dtype=np.float64) for t in trackers]
+        rotation = [quat_to_matrix(np.asarray(t.q_rel_xyzw, dtype=np.float64))
+                    for t in trackers]
+        body = [b @ rot.T for b, rot in zip(measured, rotation)]
+        cov = [tangent_covariances(b, t.sigma_rad, t.noise_model)
+               for b, t in zip(measured, trackers)]
+        weight = [2.0 / np.trace(sig, axis1=1, axis2=2) for sig in cov]
+        tracker = np.concatenate([np.full(len(b), j, dtype=np.intp)
+                                  for j, b in enumerate(measured)])
+        c_align = np.array([np.asarray(t.alignment_covariance_rad2, dtype=np.float64)
+                            for t in trackers])
+        return cls(tuple(t.name for t in trackers), measured, catalog, rotation, body, cov,
+                   weight, tracker, np.concatenate(body), np.concatenate(catalog), c_align)
+
+    def solve(self, keep: NDArray[np.bool_], weight_alignment: bool = True) -> AttitudeSolution:
+        """:func:`fuse_attitude` of the stars where ``keep`` ``(n,)`` (stacked order).
+
+        The same equations; one difference of form: ``M_t``, ``K_t`` and ``Λ`` do not depend
+        on ``A``, so they are computed once, not per Gauss–Newton iteration, and the step is
+        ``Λ⁻¹ rhs`` with the ``Λ⁻¹`` the covariance needs anyway.
+        """
+        body: list[FloatArray] = []
+        icrf: list[FloatArray] = []
+        wts: list[FloatArray] = []
+        cov_ref: list[FloatArray] = []
+        used: dict[str, int] = {}
+        for j, name in enumerate(self.names):
+            k = keep[self.tracker == j]
+            rot = self.rotation[j]
+            if k.all():
+                b, r, sig, w = self.body[j], self.catalog[j], self.cov_tracker[j], self.weight[j]
+            else:
+                b = self.measured[j][k] @ rot.T
+                r, sig, w = self.catalog[j][k], self.cov_tracker[j][k], self.weight[j][k]
+            body.append(b)
+            icrf.append(r)
+            wts.append(w)
+            cov_ref.append(rot @ sig @ rot.T)
+            used[name] = int(b.shape[0])
+        c_align = list(self.c_align)
+        b_all = np.concatenate(body)
+        if b_all.shape[0] < 2 or float(np.linalg.eigvalsh(
+                b_all.shape[0] * np.eye(3) - b_all.T @ b_all)[0]) < MIN_SPREAD:
+            raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, got "
+                             f"{b_all.shape[0]} ({used})")
+        aligned = weight_alignment and bool(np.any(self.c_align != 0.0))
+        if aligned:
+            w0 = np.concatenate([w / (1.0 + w * float(np.trace(c)))
+                                 for w, c in zip(wts, c_align)])
+        else:
+            w0 = np.concatenate(wts)
+        a = wahba_svd(b_all, np.concatenate(icrf), w0)
+        eye = np.eye(3)
+        m_t: list[FloatArray] = []
+        k_t: list[FloatArray] = []
+        for b, w, c in zip(body, wts, c_align):
+            m = np.einsum("i,ij,ik->jk", w, b, b)
+            m = float(np.sum(w)) * eye - m                             # M_t = Σ w (I − b bᵀ)
+            m_t.append(m)
+            k_t.append(np.linalg.inv(eye + m @ c) if aligned else eye)  # K_t = (I + M_t C_t)⁻¹
+        lam = sum((k @ m for k, m in zip(k_t, m_t)), np.zeros((3, 3)))  # Λ = Σ K_t M_t
+        lam_inv = np.linalg.inv(0.5 * (lam + lam.T))
+        iterations = 0
+        while aligned:
+            rhs = np.zeros(3)
+            for b, r, w, k in zip(body, icrf, wts, k_t):
+                g = -np.einsum("i,ij->j", w, _cross(b, b - r @ a))    # g_t = Σ w [b]×ᵀ d
+                rhs = rhs + k @ g
+            phi = lam_inv @ rhs
+            a = a @ rotvec_to_matrix(phi)                              # A ← A Exp(φ̂)
+            iterations += 1
+            if float(np.linalg.norm(phi)) < CONVERGED_RAD or iterations >= MAX_ITERATIONS:
+                break
+        s_sum = np.zeros((3, 3))
+        a_sum = np.zeros((3, 3))
+        for b, w, sg, m, k, c in zip(body, wts, cov_ref, m_t, k_t, c_align):
+            bx = skew(b)                                               # (m, 3, 3)
+            s = np.einsum("i,ikj,ikl,ilm->jm", w**2, bx, sg, bx) if len(b) else np.zeros((3, 3))
+            s_sum += k @ s @ k.T                                       # K_t S_t K_tᵀ
+            a_sum += k @ m @ c @ m @ k.T                               # K_t M_t C_t M_t K_tᵀ
+        c_stars = _sym(lam_inv @ s_sum @ lam_inv)
+        c_align_part = _sym(lam_inv @ a_sum @ lam_inv)
+        return AttitudeSolution(matrix_to_quat(a), _sym(c_stars + c_align_part), c_stars,
+                                c_align_part, used, iterations)
+
+
 def rotvec_error_rad(q_est_xyzw: FloatArray, q_true_xyzw: FloatArray) -> FloatArray:
     """``e`` with ``R(q_est) = R(q_true) Exp(e)`` (rad, frame of the attitude), ``(..., 3)``:
     the error whose covariance :class:`AttitudeSolution` states."""
@@ -449,5 +640,5 @@ def rotvec_error_rad(q_est_xyzw: FloatArray, q_true_xyzw: FloatArray) -> FloatAr
 
 
 __all__ = ["AlignmentEstimate", "AttitudeSolution", "FusedAttitude", "TrackerStars",
-           "estimate_covariance_rad2", "fuse_attitude", "fuse_exposure", "rotvec_error_rad",
-           "wahba_svd"]
+           "estimate_covariance_rad2", "fuse_attitude", "fuse_exposure",
+           "fuse_exposure_reference", "rotvec_error_rad", "wahba_svd"]

@@ -150,12 +150,16 @@ class PairAligner:
         self.total_inflations += report.inflations
         return self.output(other.stamp_ns)
 
-    def output(self, stamp_ns: int) -> PairUpdate:
-        """The current estimate as a :class:`PairUpdate`."""
+    def relative_attitude(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(θ̂, q_err, q_rel)`` of the current estimate (copies; see :class:`PairUpdate`)."""
         theta = self.estimator.theta_rad.copy()
         q_err = quat_canonical(rotvec_to_quat(theta))
         q_nom = self.q_nom if self.q_nom is not None else np.array([0.0, 0.0, 0.0, 1.0])
-        q_rel = quat_canonical(quat_multiply(q_err, q_nom))
+        return theta, q_err, quat_canonical(quat_multiply(q_err, q_nom))
+
+    def output(self, stamp_ns: int) -> PairUpdate:
+        """The current estimate as a :class:`PairUpdate`."""
+        theta, q_err, q_rel = self.relative_attitude()
         p = self.estimator.shape_rad2.copy()
         r = self.last_report
         return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta, p,
@@ -350,13 +354,15 @@ class AlignmentEngine:
         estimates: dict[str, AlignmentEstimate] = {}
         for n in names:
             p = self.pairs[n]
-            o = p.output(ref_stamp)
+            theta, _, q_rel = p.relative_attitude()     # what output() publishes, without P's axes
             noise[n] = p.noise_other
-            estimates[n] = AlignmentEstimate(o.relative_attitude_xyzw, o.misalignment_rotvec_rad,
-                                             estimate_covariance_rad2(p.estimator))
+            estimates[n] = AlignmentEstimate(q_rel, theta, estimate_covariance_rad2(p.estimator))
         try:
+            # validate=False: the stars passed _star_problem, q_rel is unit by construction and
+            # the covariance is that of an estimator state that passed the SPD check
             self._fused.append(fuse_exposure(
-                ref, {ref: matched[ref], **{n: matched[n] for n in names}}, noise, estimates))
+                ref, {ref: matched[ref], **{n: matched[n] for n in names}}, noise, estimates,
+                validate=False))
         except (ValueError, np.linalg.LinAlgError):
             self.reject(ref, DropReason.ATTITUDE_NOT_FUSED)
 

@@ -199,3 +199,30 @@ def test_reference_exposures_used_by_one_pair_are_not_counted_lost_when_another_
             eng.add_stars(t, e.stamp_ns, e.stars)
     assert eng.pairs["st2"].frames == 20
     assert eng.counters["st1"].get("unmatched_exposure", 0) == 0
+
+
+@pytest.mark.parametrize("estimator", ["hybrid", "gls", "guaranteed", "naive"])
+def test_an_update_that_leaves_a_non_finite_estimate_is_rolled_back_and_counted(estimator):
+    cfg, scn = _cfg(estimator=estimator)
+    eng, clean = AlignmentEngine(cfg), AlignmentEngine(cfg)
+    _feed(eng, scn, range(4))
+    _feed(clean, scn, range(4))
+    est = eng.pairs["st2"].estimator
+    real_update = est.update
+
+    def update_then_break(ctx):         # a real update (state replaced), then a NaN estimate
+        report = real_update(ctx)
+        est.theta_rad = np.full(3, np.nan)
+        return report
+
+    est.update = update_then_break
+    assert _feed(eng, scn, [4]) == []
+    assert eng.counters["st2"]["numerical_failure"] == 1
+    # the failed exposure left nothing behind: the state is the one before it
+    assert eng.state_dict() == clean.state_dict()
+    # and it continues as if that exposure had never come
+    est.update = real_update
+    _feed(eng, scn, [5])
+    _feed(clean, scn, [5])
+    assert eng.state_dict()["pairs"]["st2"]["estimator"] == \
+        clean.state_dict()["pairs"]["st2"]["estimator"]

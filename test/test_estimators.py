@@ -1,5 +1,6 @@
 """Exposure-level estimators on simulated scenarios: containment, SPD, accuracy, outliers."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -124,6 +125,27 @@ def test_state_dict_round_trip(name):
     np.testing.assert_array_equal(other.shape_rad2, est.shape_rad2)
     with pytest.raises(ValueError, match="estimator"):
         make_estimator("gls" if name != "gls" else "rls", R0).load_state_dict(est.state_dict())
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_restore_of_a_snapshot_is_the_state_of_then_and_continues_as_its_state_dict_would(name):
+    # the engine's per-exposure rollback: a snapshot taken after 5 exposures, 3 more, restore
+    ctxs, _ = _contexts("paper", 7, 10)
+    ctxs = [dataclasses.replace(c, dt_s=0.1) for c in ctxs]   # with drift: predict runs too
+    est, twin = make_estimator(name, R0, 1e-7), make_estimator(name, R0, 1e-7)
+    for c in ctxs[:5]:
+        est.update(c)
+    snap, then = est.snapshot(), est.state_dict()
+    for c in ctxs[5:8]:
+        est.update(c)
+    assert est.state_dict() != then            # the three exposures changed it
+    est.restore(snap)
+    assert est.state_dict() == then
+    twin.load_state_dict(then)
+    for c in ctxs[8:]:
+        est.update(c)
+        twin.update(c)
+    assert est.state_dict() == twin.state_dict()
 
 
 def test_wahba_attitude_recovers_rotation():

@@ -132,12 +132,12 @@ class PairAligner:
         dt_s = 0.0 if self.last_stamp_ns is None else (other.stamp_ns - self.last_stamp_ns) * 1e-9
         ctx = ExposureContext(ref, other, self.q_nom, self.noise_ref, self.noise_other,
                               self.cfg.pairing, dt_s)
-        before = self.estimator.state_dict()
+        before = self.estimator.snapshot()
         report = self.estimator.update(ctx)
         if not (np.all(np.isfinite(self.estimator.theta_rad))
                 and is_spd(self.estimator.shape_rad2)):
             # never publish NaN or a broken P: roll back this exposure (counted by the caller)
-            self.estimator.load_state_dict(before)
+            self.estimator.restore(before)
             raise FloatingPointError("estimator produced a non-finite or non-SPD state")
         self.last_report = report
         self.last_stamp_ns = other.stamp_ns

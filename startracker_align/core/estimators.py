@@ -270,6 +270,18 @@ class Estimator:
         self.theta_rad = theta
         self.shape_rad2 = validate_shape_matrix(shape, "shape_rad2")
 
+    # -- rollback (the engine's, per exposure) -----------------------------------------------
+    def snapshot(self) -> Any:
+        """An opaque copy of the state for :meth:`restore` (the engine takes one before every
+        update, to roll back a failed one). Default: :meth:`state_dict`. An estimator whose
+        state arrays are only ever replaced, never written in place, overrides it with the
+        references themselves (no conversion per exposure)."""
+        return self.state_dict()
+
+    def restore(self, snap: Any) -> None:
+        """Back to the state of :meth:`snapshot` ``snap``."""
+        self.load_state_dict(snap)
+
 
 def _measurements(ctx: ExposureContext, theta_lin: FloatArray) -> PairMeasurements:
     return build_pair_measurements(
@@ -510,6 +522,16 @@ class GlsEstimator(Estimator):
         info = np.asarray(d["information"], dtype=np.float64)
         self.information = validate_shape_matrix(info, "information")
         self.info_vector = np.asarray(d["info_vector"], dtype=np.float64).reshape(3)
+
+    _SNAPSHOT = ("theta_rad", "shape_rad2", "information", "info_vector")
+
+    def snapshot(self) -> Any:
+        """The state arrays themselves (each update replaces them, none is written in place)."""
+        return tuple(getattr(self, k) for k in self._SNAPSHOT)
+
+    def restore(self, snap: Any) -> None:
+        for k, v in zip(self._SNAPSHOT, snap):
+            setattr(self, k, v)
 
 
 class RlsEstimator(Estimator):
@@ -776,6 +798,16 @@ class _PolytopeEstimator(Estimator):
         return {"polytope": self.feasible.state_dict(),
                 "fit_weights": self._warm_weights().tolist()}
 
+    def snapshot(self) -> Any:
+        """The state itself: ``θ̂``, ``P``, the polytope (frozen) and the fit's warm start are
+        replaced by every update, never written in place (the hybrid adds its GLS's)."""
+        return (self.theta_rad, self.shape_rad2, self.feasible.polytope, self.fit_vertices,
+                self.fit_weights)
+
+    def restore(self, snap: Any) -> None:
+        (self.theta_rad, self.shape_rad2, self.feasible.polytope, self.fit_vertices,
+         self.fit_weights) = snap
+
     def _load_common(self, d: dict[str, Any]) -> None:
         self.feasible.load_state_dict(d["polytope"])
         w = np.asarray(d["fit_weights"], dtype=np.float64).reshape(-1)
@@ -866,7 +898,7 @@ class HybridEstimator(_PolytopeEstimator):
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
-                  self.point.state_dict())
+                  self.point.snapshot())
         try:
             self._predict_set(ctx.dt_s)
             self.point.predict(ctx.dt_s)
@@ -877,7 +909,7 @@ class HybridEstimator(_PolytopeEstimator):
             return step.report
         except (EmptySetError, np.linalg.LinAlgError):
             self.feasible.polytope, self.fit_vertices, self.fit_weights = before[:3]
-            self.point.load_state_dict(before[3])
+            self.point.restore(before[3])
             report = self._fallback(ctx)
             self.point.update(ctx)
             fh_theta, fh_shape = self.theta_rad, self.shape_rad2
@@ -903,6 +935,13 @@ class HybridEstimator(_PolytopeEstimator):
         super().load_state_dict(d)
         self._load_common(d)
         self.point.load_state_dict(d["point"])
+
+    def snapshot(self) -> Any:
+        return (super().snapshot(), self.point.snapshot())
+
+    def restore(self, snap: Any) -> None:
+        super().restore(snap[0])
+        self.point.restore(snap[1])
 
 
 def _rotvec_error(q_rel_xyzw: FloatArray, q_nom_xyzw: FloatArray) -> FloatArray:

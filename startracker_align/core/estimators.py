@@ -415,7 +415,7 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
                                 ctx.noise_other.model)
     f = pair_noise_factor(meas, l_r, l_s, ctx.ref.stars.count, ctx.other.stars.count)
     g = f.T @ f
-    g += (1e-12 * float(np.trace(g)) / len(g)) * np.eye(len(g))
+    g[np.diag_indices(len(g))] += 1e-12 * float(np.trace(g)) / len(g)   # = g + ε I, no eye
     a = f.T @ np.column_stack([meas.h, meas.linear_measurement])   # [Fᵀ H, Fᵀ y]
     try:
         x = np.linalg.solve(g, a)
@@ -472,11 +472,19 @@ class GlsEstimator(Estimator):
         super().reset()
         self.information = np.eye(3) / self.initial_radius_rad**2
         self.info_vector = np.zeros(3)
+        self._covariance_of: tuple[FloatArray, FloatArray] | None = None   # (Λ, Λ⁻¹)
 
     @property
     def covariance_rad2(self) -> FloatArray:
-        """``Λ⁻¹`` (rad²)."""
-        return np.asarray(np.linalg.inv(self.information), dtype=np.float64)
+        """``Λ⁻¹`` (rad²), a new array. Inverted once per ``information`` array (an update
+        replaces that array, never writes it in place; the hybrid's ellipsoid and the fused
+        attitude both ask for it after every exposure)."""
+        info = self.information
+        cached = self._covariance_of
+        if cached is None or cached[0] is not info:
+            cached = (info, np.asarray(np.linalg.inv(info), dtype=np.float64))
+            self._covariance_of = cached
+        return cached[1].copy()
 
     def predict(self, dt_s: float) -> None:
         """Process model over ``dt_s``: the random walk of :func:`random_walk_covariance`."""
@@ -672,6 +680,7 @@ class FeasibleSetFilter:
             return SetAssimilation(report, keep, False)
         start = self.polytope
         delta = meas.noise_bound
+        strips: tuple[FloatArray, FloatArray] | None = None
         for attempt in range(MAX_INFLATIONS + 1):
             delta, bad = self._consistency(meas)
             if attempt == 0:
@@ -680,7 +689,7 @@ class FeasibleSetFilter:
                 screen = screen_pairs(meas, bad)
                 result = self._intersect_rejecting_stars(meas, delta, screen)
                 if result is not None:
-                    self.polytope, keep, stars = result
+                    self.polytope, keep, stars, strips = result
                     report.stars_rejected = stars
                     break
             if attempt == MAX_INFLATIONS:
@@ -691,18 +700,21 @@ class FeasibleSetFilter:
             report.ellipsoid_consistent = False
         report.pairs_used = int(np.count_nonzero(keep))
         report.pairs_rejected = meas.count - report.pairs_used
-        rows, offsets = _strip_halfspaces(meas, delta, keep)
+        rows, offsets = _strip_halfspaces(meas, delta, keep) if strips is None else strips
         return SetAssimilation(report, keep, self.polytope is not start, rows, offsets)
 
     def _intersect_rejecting_stars(self, meas: PairMeasurements, delta: FloatArray,
                                    screen: ScreenResult
-                                   ) -> tuple[FeasiblePolytope, NDArray[np.bool_], int] | None:
+                                   ) -> tuple[FeasiblePolytope, NDArray[np.bool_], int,
+                                              tuple[FloatArray, FloatArray] | None] | None:
         """The set ∩ the kept strips; when that is empty, without the one star whose pairs
-        empty it (module doc). ``None``: no single star explains it (the caller inflates)."""
+        empty it (module doc). ``None``: no single star explains it (the caller inflates).
+        The last item: the half-spaces intersected (``None`` when a star was rejected)."""
         keep = screen.keep.copy()
         stars = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
+        strips = _strip_halfspaces(meas, delta, keep)
         try:
-            return self.polytope.intersect(*_strip_halfspaces(meas, delta, keep)), keep, stars
+            return self.polytope.intersect(*strips), keep, stars, strips
         except EmptySetError:
             pass
         best: tuple[float, FeasiblePolytope, NDArray[np.bool_]] | None = None
@@ -718,7 +730,7 @@ class FeasibleSetFilter:
                     best = (size, poly, trial)
         if best is None:
             return None
-        return best[1], best[2], stars + 1
+        return best[1], best[2], stars + 1, None
 
     def state_dict(self) -> dict[str, Any]:
         """JSON-able: the polytope."""

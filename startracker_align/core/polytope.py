@@ -188,8 +188,8 @@ class FeasiblePolytope:
         big_a, big_b, v = self.normals, self.offsets, self.vertices
         for i in order.tolist():
             big_a, big_b, v = _clip(big_a, big_b, v, a[i], float(beta[i]), tol)
-        big_a, big_b, v = _prune(big_a, big_b, v)
-        if not _euler_ok(big_a, big_b, v):
+        big_a, big_b, v, inc = _prune_with_incidence(big_a, big_b, v)
+        if not _euler_ok(big_a, big_b, v, inc):
             v = _enumerate(big_a, big_b, v.mean(axis=0))
             big_a, big_b, v = _prune(big_a, big_b, v)
         if big_b.shape[0] > max_facets:
@@ -291,6 +291,14 @@ def _dedupe(v: FloatArray, tol: float, n_fixed: int) -> FloatArray:
 def _prune(a: FloatArray, b: FloatArray, v: FloatArray
            ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Drop facets with fewer than 3 vertices on them, and repeated planes."""
+    a, b, v, _ = _prune_with_incidence(a, b, v)
+    return a, b, v
+
+
+def _prune_with_incidence(a: FloatArray, b: FloatArray, v: FloatArray
+                          ) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+    """:func:`_prune`, and the ``(N, m')`` incidence of the kept facets (for
+    :func:`_euler_ok`: the same tolerance, since the vertices are unchanged)."""
     tol = _tolerance(v)
     inc = _incidence(a, b, v, tol)
     keep = inc.sum(axis=0) >= 3
@@ -305,16 +313,20 @@ def _prune(a: FloatArray, b: FloatArray, v: FloatArray
             keep[j1] = False
     # points that are not vertices (a degeneracy) are kept: inside the set, they leave its hull
     # unchanged, and Euler's check sends such a set to Qhull, which returns true vertices only
-    return a[keep], b[keep], v
+    return a[keep], b[keep], v, inc[:, keep]
 
 
-def _euler_ok(a: FloatArray, b: FloatArray, v: FloatArray) -> bool:
+def _euler_ok(a: FloatArray, b: FloatArray, v: FloatArray,
+              incidence: NDArray[np.bool_] | None = None) -> bool:
     """``V − E + F = 2`` with edges = vertex pairs sharing two facets.
 
     For a simple polytope (every vertex on exactly 3 facets, the usual case) ``E = 3V/2`` and
-    the test is ``V = 2F − 4``, without forming the edges.
+    the test is ``V = 2F − 4``, without forming the edges. ``incidence``: the ``(N, m)``
+    vertex–facet incidence when the caller has it (:func:`_prune_with_incidence`).
     """
-    inc = _incidence(a, b, v, _tolerance(v)).astype(np.int32)
+    if incidence is None:
+        incidence = _incidence(a, b, v, _tolerance(v))
+    inc = incidence.astype(np.int32)
     degree = inc.sum(axis=1)
     if np.all(degree == 3):
         return bool(len(v) == 2 * len(b) - 4 and np.all(inc.sum(axis=0) >= 3))

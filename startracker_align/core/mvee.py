@@ -57,23 +57,25 @@ class MveeResult:
     iterations: int
 
 
-def _initial_weights(q: FloatArray, weights: FloatArray | None) -> FloatArray:
+def _initial_weights(q: FloatArray, weights: FloatArray | None) -> tuple[FloatArray, bool]:
     """The warm start as given (normalised) if it is a valid one with ``X(u)`` well
-    conditioned; else uniform weights (Khachiyan's start)."""
+    conditioned; else uniform weights (Khachiyan's start). The flag: ``u`` is the given warm
+    start and ``λ_min(X(u)) > WARM_START_MIN_CONDITION λ_max`` (so if Khachiyan stops at once
+    on it, :func:`_certified` holds: the same ``X``, a stricter condition, the same κ)."""
     n = len(q)
     uniform = np.full(n, 1.0 / n)
     if weights is None:
-        return uniform
+        return uniform, False
     w = np.asarray(weights, dtype=np.float64).reshape(-1)
     if len(w) != n or not np.all(np.isfinite(w)) or np.any(w < 0.0) or not np.sum(w) > 0.0:
-        return uniform
+        return uniform, False
     u = w / float(np.sum(w))
     # zero weights are fine (a toward step adds weight to any point), a singular X(u) is not
     # (weighted points in a plane): then half the weight goes to the uniform start
     lam = np.linalg.eigvalsh((q * u[:, None]).T @ q)
     if not lam[0] > WARM_START_MIN_CONDITION * lam[-1]:
-        u = 0.5 * u + 0.5 * uniform
-    return np.asarray(u, dtype=np.float64)
+        return np.asarray(0.5 * u + 0.5 * uniform, dtype=np.float64), False
+    return np.asarray(u, dtype=np.float64), True
 
 
 WARM_START_MIN_CONDITION: float = 1e-8
@@ -167,8 +169,12 @@ def mvee(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
     q = np.column_stack([x, np.ones(len(x))])
     # κ_i = 1 + m_i with m_i the Mahalanobis² in S; the certificate is max m <= 3 (1 + ρ)^{2/3}
     m_target = DIM * (1.0 + volume_rtol) ** (2.0 / DIM)
-    u, it = _khachiyan(q, _initial_weights(q, weights), 1.0 + m_target, volume_rtol)
-    if weights is not None and not _certified(q, u, 1.0 + m_target):
+    u0, conditioned = _initial_weights(q, weights)
+    u, it = _khachiyan(q, u0, 1.0 + m_target, volume_rtol)
+    # it == 1: no step, max κ <= target on fresh values of u0; with ``conditioned`` that is
+    # _certified's test already passed (the warm start's usual case: ~80 % of exposures)
+    if weights is not None and not (it == 1 and conditioned) and \
+            not _certified(q, u, 1.0 + m_target):
         return mvee(points, volume_rtol, None)                      # distrust the warm start
     c = u @ x
     d = x - c
@@ -192,8 +198,10 @@ def mvee_centered(points: FloatArray, center: FloatArray, volume_rtol: float = V
         raise ValueError("Expected points spanning R³ about the centre.")
     x = x / scale
     m_target = DIM * (1.0 + volume_rtol) ** (2.0 / DIM)
-    u, it = _khachiyan(x, _initial_weights(x, weights), m_target, volume_rtol)
-    if weights is not None and not _certified(x, u, m_target):
+    u0, conditioned = _initial_weights(x, weights)
+    u, it = _khachiyan(x, u0, m_target, volume_rtol)
+    if weights is not None and not (it == 1 and conditioned) and \
+            not _certified(x, u, m_target):          # (it == 1 and conditioned: see mvee)
         return mvee_centered(points, center, volume_rtol, None)     # distrust the warm start
     mm = symmetrize((x * u[:, None]).T @ x)                         # M = Σ u x xᵀ
     m = np.einsum("ij,ij->i", x, np.linalg.solve(mm, x.T).T)

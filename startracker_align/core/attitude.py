@@ -564,9 +564,11 @@ class _PreparedTrackers:
     def solve(self, keep: NDArray[np.bool_], weight_alignment: bool = True) -> AttitudeSolution:
         """:func:`fuse_attitude` of the stars where ``keep`` ``(n,)`` (stacked order).
 
-        The same equations; one difference of form: ``M_t``, ``K_t`` and ``Λ`` do not depend
-        on ``A``, so they are computed once, not per Gauss–Newton iteration, and the step is
-        ``Λ⁻¹ rhs`` with the ``Λ⁻¹`` the covariance needs anyway.
+        The same equations; differences of form: ``M_t``, ``K_t`` and ``Λ`` do not depend
+        on ``A``, so they are computed once, not per Gauss–Newton iteration; the step is
+        ``Λ⁻¹ rhs`` with the ``Λ⁻¹`` the covariance needs anyway, its sums over the stars
+        of all trackers at once (``A`` moves by rounding, ~1e-16; the covariance is computed
+        as in :func:`fuse_attitude`, so bit for bit).
         """
         body: list[FloatArray] = []
         icrf: list[FloatArray] = []
@@ -598,7 +600,8 @@ class _PreparedTrackers:
                                  for w, c in zip(wts, c_align)])
         else:
             w0 = np.concatenate(wts)
-        a = wahba_svd(b_all, np.concatenate(icrf), w0)
+        r_all = np.concatenate(icrf)
+        a = wahba_svd(b_all, r_all, w0)
         eye = np.eye(3)
         m_t: list[FloatArray] = []
         k_t: list[FloatArray] = []
@@ -606,16 +609,21 @@ class _PreparedTrackers:
             m = np.einsum("i,ij,ik->jk", w, b, b)
             m = float(np.sum(w)) * eye - m                             # M_t = Σ w (I − b bᵀ)
             m_t.append(m)
-            k_t.append(np.linalg.inv(eye + m @ c) if aligned else eye)  # K_t = (I + M_t C_t)⁻¹
+            # K_t = (I + M_t C_t)⁻¹; = I exactly when C_t = 0 (the reference: no inversion)
+            k_t.append(np.linalg.inv(eye + m @ c) if aligned and np.any(c != 0.0) else eye)
         lam = sum((k @ m for k, m in zip(k_t, m_t)), np.zeros((3, 3)))  # Λ = Σ K_t M_t
         lam_inv = np.linalg.inv(0.5 * (lam + lam.T))
         iterations = 0
+        if aligned:
+            # the step moves A only (the covariance does not depend on it), and A is well
+            # conditioned: its per-tracker sums are one product over all stars
+            w_all, k_all = np.concatenate(wts), np.array(k_t)
+            tid = np.concatenate([np.full(len(b), j) for j, b in enumerate(body)])
+            onehot = (tid[None, :] == np.arange(len(body))[:, None]).astype(np.float64)
         while aligned:
-            rhs = np.zeros(3)
-            for b, r, w, k in zip(body, icrf, wts, k_t):
-                g = -np.einsum("i,ij->j", w, _cross(b, b - r @ a))    # g_t = Σ w [b]×ᵀ d
-                rhs = rhs + k @ g
-            phi = lam_inv @ rhs
+            d = b_all - r_all @ a                                      # d_i = b_i − Aᵀ r_i
+            g_t = -(onehot @ (w_all[:, None] * _cross(b_all, d)))      # g_t = Σ w [b]×ᵀ d
+            phi = lam_inv @ np.einsum("tij,tj->i", k_all, g_t)         # Λ⁻¹ Σ_t K_t g_t
             a = a @ rotvec_to_matrix(phi)                              # A ← A Exp(φ̂)
             iterations += 1
             if float(np.linalg.norm(phi)) < CONVERGED_RAD or iterations >= MAX_ITERATIONS:

@@ -64,10 +64,11 @@ def skew(v: ArrayLike) -> FloatArray:
         x, y, z = a.tolist()
         return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     x, y, z = a[..., 0], a[..., 1], a[..., 2]
-    o = np.zeros_like(x)
-    return np.stack(
-        [np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2
-    )
+    out = np.zeros(a.shape + (3,), dtype=a.dtype)   # filled entry by entry: nested np.stack
+    out[..., 0, 1], out[..., 0, 2] = -z, y          # costs 4x as much for (m, 3)
+    out[..., 1, 0], out[..., 1, 2] = z, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
 
 
 def quat_identity() -> FloatArray:

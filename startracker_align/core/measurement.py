@@ -228,13 +228,16 @@ def tangent_factors(unit: FloatArray, sigma_rad: float, model: str) -> FloatArra
     safe = np.where(on_axis, 1.0, rho)
     ca = np.where(on_axis, 1.0, x / safe)     # cos α, sin α of the azimuth (α = 0 on the axis)
     sa = np.where(on_axis, 0.0, y / safe)
-    e_beta = np.column_stack([ca * z, sa * z, -rho])          # ∂u/∂β
-    e_alpha = np.column_stack([-sa, ca, np.zeros_like(ca)])   # ∂u/∂α / sin β
-    if model == "isotropic":
-        return sig * np.stack([e_beta, e_alpha], -1)
+    if model not in NOISE_MODELS:
+        raise ValueError(f"Expected noise model 'isotropic' or 'polar_angles', got {model!r}.")
+    # filled column by column (np.column_stack / np.stack cost more than the arithmetic)
+    out = np.empty((u.shape[0], 3, 2))
+    out[:, 0, 0], out[:, 1, 0], out[:, 2, 0] = ca * z, sa * z, -rho   # e_β = ∂u/∂β
+    out[:, 0, 1], out[:, 1, 1], out[:, 2, 1] = -sa, ca, 0.0           # e_α = ∂u/∂α / sin β
     if model == "polar_angles":
-        return sig * np.stack([e_beta, rho[:, None] * e_alpha], -1)
-    raise ValueError(f"Expected noise model 'isotropic' or 'polar_angles', got {model!r}.")
+        out[:, :, 1] *= rho[:, None]                                  # sin β e_α
+    out *= sig
+    return out
 
 
 def tangent_covariances(unit: FloatArray, sigma_rad: float, model: str) -> FloatArray:

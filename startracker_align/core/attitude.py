@@ -520,8 +520,9 @@ class _PreparedTrackers:
     Per tracker ``t`` (lists of ``T``): ``measured`` ``(m_t, 3)`` ``b̃_i``, ``rotation``
     ``(3, 3)`` ``R_t``, ``body`` ``(m_t, 3)`` ``b_i = R_t b̃_i`` (all stars), ``cov_tracker``
     ``(m_t, 3, 3)`` ``Σ_i`` (tracker frame), ``weight`` ``(m_t,)`` ``w_i = 2 / tr Σ_i``.
-    Stacked over all ``n`` stars (input order): ``tracker`` ``(n,)`` index ``t`` of each star,
-    ``body_all`` and ``icrf_all`` ``(n, 3)``. ``c_align`` ``(T, 3, 3)`` the ``C_t``.
+    Stacked over all ``n`` stars (input order): ``tracker`` ``(n,)`` index ``t`` of each star
+    (tracker ``t`` holds rows ``start[t]:start[t + 1]``), ``body_all`` and ``icrf_all``
+    ``(n, 3)``. ``c_align`` ``(T, 3, 3)`` the ``C_t``.
 
     Each quantity is computed by the same numpy expression as in :func:`fuse_attitude`, so a
     solution differs from it only where the order of the work differs (the step solved with
@@ -539,6 +540,7 @@ class _PreparedTrackers:
     cov_tracker: list[FloatArray]
     weight: list[FloatArray]
     tracker: NDArray[np.intp]
+    start: list[int]
     body_all: FloatArray
     icrf_all: FloatArray
     c_align: FloatArray
@@ -558,8 +560,10 @@ class _PreparedTrackers:
                                   for j, b in enumerate(measured)])
         c_align = np.array([np.asarray(t.alignment_covariance_rad2, dtype=np.float64)
                             for t in trackers])
+        start = np.cumsum([0] + [len(b) for b in measured]).tolist()
         return cls(tuple(t.name for t in trackers), measured, catalog, rotation, body, cov,
-                   weight, tracker, np.concatenate(body), np.concatenate(catalog), c_align)
+                   weight, tracker, start, np.concatenate(body), np.concatenate(catalog),
+                   c_align)
 
     def solve(self, keep: NDArray[np.bool_], weight_alignment: bool = True) -> AttitudeSolution:
         """:func:`fuse_attitude` of the stars where ``keep`` ``(n,)`` (stacked order).
@@ -576,7 +580,7 @@ class _PreparedTrackers:
         cov_ref: list[FloatArray] = []
         used: dict[str, int] = {}
         for j, name in enumerate(self.names):
-            k = keep[self.tracker == j]
+            k = keep[self.start[j]:self.start[j + 1]]
             rot = self.rotation[j]
             if k.all():
                 b, r, sig, w = self.body[j], self.catalog[j], self.cov_tracker[j], self.weight[j]
@@ -633,8 +637,10 @@ class _PreparedTrackers:
         for b, w, sg, m, k, c in zip(body, wts, cov_ref, m_t, k_t, c_align):
             bx = skew(b)                                               # (m, 3, 3)
             s = np.einsum("i,ikj,ikl,ilm->jm", w**2, bx, sg, bx) if len(b) else np.zeros((3, 3))
-            s_sum += k @ s @ k.T                                       # K_t S_t K_tᵀ
-            a_sum += k @ m @ c @ m @ k.T                               # K_t M_t C_t M_t K_tᵀ
+            # (K_t = I: the sandwich is s itself; C_t = 0: the term is exactly 0 — same sums)
+            s_sum += s if k is eye else k @ s @ k.T                    # K_t S_t K_tᵀ
+            if np.any(c != 0.0):
+                a_sum += k @ m @ c @ m @ k.T                           # K_t M_t C_t M_t K_tᵀ
         c_stars = _sym(lam_inv @ s_sum @ lam_inv)
         c_align_part = _sym(lam_inv @ a_sum @ lam_inv)
         return AttitudeSolution(matrix_to_quat(a), _sym(c_stars + c_align_part), c_stars,

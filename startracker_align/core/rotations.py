@@ -96,6 +96,12 @@ def quat_canonical(q: ArrayLike) -> FloatArray:
     """The member of ``{q, -q}`` with ``w >= 0`` (for ``w == 0``, first non-zero of
     x, y, z > 0)."""
     a = np.array(_as_array(q, 4, "q"), dtype=np.float64)
+    if a.shape == (4,):  # one quaternion: plain floats (the fancy-indexed loop below dominates)
+        x, y, z, w = a.tolist()
+        for c in (w, x, y, z):
+            if c != 0.0:
+                return -a if c < 0.0 else a
+        return a
     flat = a.reshape(-1, 4)
     for row in flat:
         key = row[[3, 0, 1, 2]]

@@ -97,8 +97,11 @@ class PairMeasurements:
         return self.innovation + self.h @ self.theta_lin_rad
 
     def subset(self, keep: NDArray[np.bool_]) -> "PairMeasurements":
-        """The pairs where ``keep`` is true."""
+        """The pairs where ``keep`` is true (``self`` when that is all of them: the arrays
+        are only read, and a copy would hold the same values)."""
         k = np.asarray(keep, dtype=bool)
+        if k.shape == (self.count,) and k.all():
+            return self
         return PairMeasurements(
             self.theta_lin_rad, self.innovation[k], self.h[k], self.noise_bound[k],
             self.h_error_bound[k], self.cos_catalog[k], self.ref_index[k],

@@ -80,6 +80,28 @@ def test_left_jacobian_first_order():
     assert np.abs(lhs - rhs).max() < 1e-11
 
 
+@pytest.mark.parametrize("q", [[0.1, -0.2, 0.3, -0.9], [0.0, -0.6, 0.8, 0.0],
+                               [-0.6, 0.0, 0.8, 0.0], [0.0, 0.0, -1.0, -0.0],
+                               [0.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.5, 0.5]])
+def test_canonical_of_one_quaternion_equals_the_batched_rule_including_w_zero_ties(q):
+    # the (4,) fast path and the (..., 4) loop: same member, same bits
+    one = r.quat_canonical(np.array(q))
+    batched = r.quat_canonical(np.array([q, q]))
+    np.testing.assert_array_equal(one, batched[0])
+    assert np.array_equal(np.signbit(one), np.signbit(batched[0]))
+
+
+def test_batched_skew_is_the_stack_of_single_ones_exactly():
+    v = np.random.default_rng(4).normal(size=(2, 5, 3))
+    k = r.skew(v)
+    assert k.shape == (2, 5, 3, 3) and k.dtype == np.float64
+    for idx in np.ndindex(2, 5):
+        np.testing.assert_array_equal(k[idx], r.skew(v[idx]))
+        np.testing.assert_allclose(k[idx] @ [1.0, 2.0, 3.0], np.cross(v[idx], [1.0, 2.0, 3.0]),
+                                   rtol=0, atol=1e-14)
+    assert r.skew(np.zeros((0, 3))).shape == (0, 3, 3)
+
+
 def test_canonical_picks_nonnegative_w():
     q = np.array([0.1, 0.2, 0.3, -0.927])
     assert r.quat_canonical(q)[3] > 0

@@ -64,10 +64,11 @@ def skew(v: ArrayLike) -> FloatArray:
         x, y, z = a.tolist()
         return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     x, y, z = a[..., 0], a[..., 1], a[..., 2]
-    o = np.zeros_like(x)
-    return np.stack(
-        [np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2
-    )
+    out = np.zeros(a.shape + (3,), dtype=a.dtype)   # filled entry by entry: nested np.stack
+    out[..., 0, 1], out[..., 0, 2] = -z, y          # costs 4x as much for (m, 3)
+    out[..., 1, 0], out[..., 1, 2] = z, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
 
 
 def quat_identity() -> FloatArray:
@@ -95,6 +96,12 @@ def quat_canonical(q: ArrayLike) -> FloatArray:
     """The member of ``{q, -q}`` with ``w >= 0`` (for ``w == 0``, first non-zero of
     x, y, z > 0)."""
     a = np.array(_as_array(q, 4, "q"), dtype=np.float64)
+    if a.shape == (4,):  # one quaternion: plain floats (the fancy-indexed loop below dominates)
+        x, y, z, w = a.tolist()
+        for c in (w, x, y, z):
+            if c != 0.0:
+                return -a if c < 0.0 else a
+        return a
     flat = a.reshape(-1, 4)
     for row in flat:
         key = row[[3, 0, 1, 2]]

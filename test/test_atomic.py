@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from startracker_align.core.atomic import atomic_path, write_text_atomic
+from startracker_align.core.atomic import atomic_path, remove_temporaries, write_text_atomic
 
 
 def test_write_replaces_the_file_and_leaves_no_temporary(tmp_path: Path) -> None:
@@ -35,3 +35,15 @@ def test_temporary_is_a_sibling_so_the_rename_is_atomic(tmp_path: Path) -> None:
         assert tmp.parent == target.parent and tmp != target
         tmp.write_text('{}', encoding='utf-8')
     assert target.read_text(encoding='utf-8') == '{}'
+
+
+def test_temporaries_of_a_dead_writer_are_removed_and_nothing_else(tmp_path: Path) -> None:
+    target = tmp_path / 'out.json'
+    target.write_text('final', encoding='utf-8')
+    stale = [tmp_path / '.out.json.abc123.tmp', tmp_path / '.out.json.zz_9.tmp']
+    other = [tmp_path / '.other.json.abc.tmp', tmp_path / 'out.json.tmp']
+    for p in stale + other:
+        p.write_text('x', encoding='utf-8')
+    assert remove_temporaries(target) == sorted(stale)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ['out.json'] + [p.name for p in other])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+import glob
 import os
 from pathlib import Path
 import tempfile
@@ -37,6 +38,17 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def remove_temporaries(path: str | os.PathLike[str]) -> list[Path]:
+    """Remove the temporary siblings :func:`atomic_path` left for ``path`` when its writer died
+    (killed before it could clean up); return what was removed. Only for a writer known dead:
+    a live writer's temporary would go too."""
+    final = Path(path)
+    removed = sorted(final.parent.glob(f'.{glob.escape(final.name)}.*.tmp'))
+    for tmp in removed:
+        tmp.unlink(missing_ok=True)
+    return removed
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:

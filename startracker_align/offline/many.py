@@ -35,6 +35,7 @@ import os
 import time
 
 from startracker_align.bags import BagError
+from startracker_align.core.atomic import remove_temporaries
 from startracker_align.core.config import AlignmentConfig
 from startracker_align.core.errors import one_line
 from startracker_align.core.rotations import ARCSEC_PER_RAD
@@ -244,6 +245,9 @@ def run_local(jobs: Sequence[BagJob], n_jobs: int, on_done: Callback | None = No
     todo = collections.deque(range(len(jobs)))
     while todo:
         for i in _run_pool(jobs, todo, max(1, min(n_jobs, len(todo))), finish, work):
+            # the pool's workers are gone: a bag killed while writing left its temporaries
+            for path in jobs[i].outputs.paths():
+                remove_temporaries(path)
             if _run_pool(jobs, collections.deque([i]), 1, finish, work):
                 finish(i, BagOutcome(bag=jobs[i].bag, error='the worker process died while '
                                      'processing this bag, twice (killed, out of memory or a '

@@ -23,19 +23,10 @@ from startracker_align.core.config import AlignmentConfig  # noqa: E402
 from startracker_align.core.simulator import load_scenario  # noqa: E402
 from startracker_align.offline import many  # noqa: E402
 from startracker_align.offline.simulate import write_scenario_bag  # noqa: E402
+from test_cli import params_text  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-PARAMS = (
-    'alignment_node:\n'
-    '  ros__parameters:\n'
-    '    reference_tracker: st1\n'
-    '    trackers: [st2]\n'
-    '    st1.measurement_bound_arcsec: 3.0\n'
-    '    st2.measurement_bound_arcsec: 3.0\n'
-    '    initial_bound_arcmin: 30.0\n'
-    '    pairing: all\n'
-    '    st2.nominal_relative_attitude: [0.5446390350150271, 0.0, 0.0, 0.838670567945424]\n'
-)
+PARAMS = params_text()  # the single-bag tests' parameter file
 #: (bag name, scenario seed, duration s, storage): the paper scenario, 10 Hz.
 GOOD_BAGS = (
     ('seed1_1s', 1, 1.0, 'mcap'),

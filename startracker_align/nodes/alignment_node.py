@@ -452,31 +452,23 @@ class AlignmentNode(Node):
         ellipsoid, feasible set, markers; one stamp); ``False`` if refused or limited."""
         name, ref = update.tracker, update.reference
         status = self._pairs[name]
-        arrays = (update.relative_attitude_xyzw, update.misalignment_xyzw,
-                  update.misalignment_rotvec_rad, update.ellipsoid_rad2,
-                  update.feasible_set_vertices_rad)
-        if not all(np.all(np.isfinite(a)) for a in arrays):
-            self.engine.reject(name, DropReason.NON_FINITE_OUTPUT)
-            self.get_logger().error(f'{ref}-{name}: non-finite estimate at stamp '
-                                    f'{update.stamp_ns} not published',
-                                    throttle_duration_sec=LOG_THROTTLE_S)
-            return False
-        try:
-            msgs = (numpy_to_quaternion_stamped(update.stamp_ns, update.relative_attitude_xyzw,
-                                                ref),
-                    numpy_to_quaternion_stamped(update.stamp_ns, update.misalignment_xyzw, ref),
-                    numpy_to_ellipsoid(update.ellipsoid_rad2),
-                    numpy_to_feasible_set(update.stamp_ns, ref, update.feasible_set_vertices_rad),
-                    numpy_to_marker_array(
-                        update.stamp_ns, ref, name,
-                        *ellipsoid_marker_geometry(update.misalignment_rotvec_rad,
-                                                   update.ellipsoid_rad2),
-                        hull_triangles_arcsec(update.feasible_set_vertices_rad),
-                        ESTIMATE_DIAMETER_ARCSEC))
-        except AdapterError as exc:
-            self.engine.reject(name, DropReason.INVALID_OUTPUT)
-            self.get_logger().error(f'{ref}-{name}: estimate at stamp {update.stamp_ns} not '
-                                    f'published: {exc}', throttle_duration_sec=LOG_THROTTLE_S)
+        msgs = self._output_messages(
+            name, f'{ref}-{name}: estimate', update.stamp_ns,
+            (update.relative_attitude_xyzw, update.misalignment_xyzw,
+             update.misalignment_rotvec_rad, update.ellipsoid_rad2,
+             update.feasible_set_vertices_rad),
+            lambda: (
+                numpy_to_quaternion_stamped(update.stamp_ns, update.relative_attitude_xyzw, ref),
+                numpy_to_quaternion_stamped(update.stamp_ns, update.misalignment_xyzw, ref),
+                numpy_to_ellipsoid(update.ellipsoid_rad2),
+                numpy_to_feasible_set(update.stamp_ns, ref, update.feasible_set_vertices_rad),
+                numpy_to_marker_array(
+                    update.stamp_ns, ref, name,
+                    *ellipsoid_marker_geometry(update.misalignment_rotvec_rad,
+                                               update.ellipsoid_rad2),
+                    hull_triangles_arcsec(update.feasible_set_vertices_rad),
+                    ESTIMATE_DIAMETER_ARCSEC)))
+        if msgs is None:
             return False
         limit_hz = self.cfg.publish_rate_limit_hz
         if limit_hz > 0.0 and status.last_published_stamp_ns is not None and \
@@ -488,25 +480,36 @@ class AlignmentNode(Node):
         status.published += 1
         return True
 
+    def _output_messages(self, tracker: str, what: str, stamp_ns: int,
+                         arrays: tuple[Any, ...], build: Callable[[], tuple[Any, ...]]
+                         ) -> tuple[Any, ...] | None:
+        """The messages of one set of outputs, or ``None`` when one of ``arrays`` is not finite
+        (``non_finite_output``) or the adapters refuse them (``invalid_output``): counted under
+        ``tracker``, logged (ERROR, throttled), nothing of the set published."""
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            self.engine.reject(tracker, DropReason.NON_FINITE_OUTPUT)
+            self.get_logger().error(f'{what} at stamp {stamp_ns} not published: not finite',
+                                    throttle_duration_sec=LOG_THROTTLE_S)
+            return None
+        try:
+            return build()
+        except AdapterError as exc:
+            self.engine.reject(tracker, DropReason.INVALID_OUTPUT)
+            self.get_logger().error(f'{what} at stamp {stamp_ns} not published: {exc}',
+                                    throttle_duration_sec=LOG_THROTTLE_S)
+            return None
+
     def _publish_attitude(self, fused: FusedAttitude) -> bool:
         """Publish ``/alignment/attitude`` and its covariance back to back; ``False`` (and
         counted under the reference tracker) if not finite or refused by the adapters."""
         ref = fused.reference
-        if not (np.all(np.isfinite(fused.q_ref_in_icrf_xyzw)) and
-                np.all(np.isfinite(fused.covariance_rad2))):
-            self.engine.reject(ref, DropReason.NON_FINITE_OUTPUT)
-            self.get_logger().error(f'{ref}: non-finite fused attitude at stamp '
-                                    f'{fused.stamp_ns} not published',
-                                    throttle_duration_sec=LOG_THROTTLE_S)
-            return False
-        try:
-            msgs = (numpy_to_quaternion_stamped(fused.stamp_ns, fused.q_ref_in_icrf_xyzw,
-                                                ATTITUDE_FRAME_ID),
-                    numpy_to_attitude_covariance(fused.covariance_rad2))
-        except AdapterError as exc:
-            self.engine.reject(ref, DropReason.INVALID_OUTPUT)
-            self.get_logger().error(f'{ref}: fused attitude at stamp {fused.stamp_ns} not '
-                                    f'published: {exc}', throttle_duration_sec=LOG_THROTTLE_S)
+        msgs = self._output_messages(
+            ref, f'{ref}: fused attitude', fused.stamp_ns,
+            (fused.q_ref_in_icrf_xyzw, fused.covariance_rad2),
+            lambda: (numpy_to_quaternion_stamped(fused.stamp_ns, fused.q_ref_in_icrf_xyzw,
+                                                 ATTITUDE_FRAME_ID),
+                     numpy_to_attitude_covariance(fused.covariance_rad2)))
+        if msgs is None:
             return False
         for pub, msg in zip(self._attitude_outputs, msgs):
             pub.publish(msg)

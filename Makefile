@@ -22,6 +22,7 @@ export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)$(if $(AMENT_PREFIX_PATH),:$(AMENT_
 # by setup.py's own install_data: a change to any input below re-runs the install.
 VENV_INPUTS := constraints.txt requirements.txt requirements-dev.txt setup.py setup.cfg \
 	package.xml resource/startracker_align \
+	$(wildcard startracker_align/core/csrc/*.c startracker_align/core/csrc/*.h) \
 	$(wildcard config/*.yaml startracker_align/core/data/scenarios/*.yaml launch/*.launch.py)
 
 .PHONY: help venv test demo clean-venv

@@ -3,7 +3,7 @@
 from glob import glob
 import os
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 package_name = 'startracker_align'
 
@@ -14,6 +14,18 @@ def _files(pattern: str) -> list[str]:
 
 
 share = os.path.join('share', package_name)
+
+# The compiled kernels of the core (docs/architecture.md, "Compiled kernels"): one C file each,
+# core/csrc/_<name>.c -> startracker_align.core._<name>; they need only Python.h (the buffer
+# protocol, no numpy headers), so pip and colcon build them with the system compiler. No
+# -ffast-math: IEEE arithmetic, the results do not depend on the flags.
+_CSRC = os.path.join(package_name, 'core', 'csrc')
+kernels = [
+    Extension(f'{package_name}.core.{os.path.splitext(os.path.basename(src))[0]}', [src],
+              include_dirs=[_CSRC], depends=_files(os.path.join(_CSRC, '*.h')),
+              extra_compile_args=['-O2', '-std=c99', '-fno-fast-math', '-Wall'])
+    for src in _files(os.path.join(_CSRC, '_*.c'))
+]
 
 setup(
     name=package_name,
@@ -37,9 +49,10 @@ setup(
          _files(f'{package_name}/core/data/scenarios/*.yaml')),
         (os.path.join(share, 'launch'), _files('launch/*.launch.py')),
     ],
+    ext_modules=kernels,
     python_requires='>=3.10',
     install_requires=['setuptools'],
-    zip_safe=True,
+    zip_safe=False,
     maintainer='startracker_align maintainers',
     maintainer_email='startracker-align@example.org',
     description='Misalignment estimation between spacecraft star trackers from star pairs.',

@@ -31,7 +31,7 @@ from types import ModuleType
 ENV_VAR: str = "STARTRACKER_ALIGN_KERNELS"
 """Environment variable: ``reference`` forces the numpy references (else ``compiled``)."""
 
-KERNEL_NAMES: tuple[str, ...] = ("pairs_c", "polytope_c", "attitude_c")
+KERNEL_NAMES: tuple[str, ...] = ("pairs_c", "polytope_c", "mvee_c", "attitude_c")
 """The compiled kernels the core knows (module ``startracker_align.core._<name>``)."""
 
 

@@ -19,14 +19,21 @@ inside, exactly: scaled by the largest Mahalanobis distance, not approximately),
 ``vol(P) / vol(P*) <= (max_i (v_i − c)ᵀ S⁻¹ (v_i − c) / 3)^{3/2} <= 1 + volume_rtol``.
 
 Deterministic: fixed iteration order, ``argmax`` ties to the lowest index.
+
+Compiled kernel: :func:`mvee` and :func:`mvee_centered` run one fit in C
+(``core/csrc/_mvee_c.c``, the same steps in the same order) when ``kernels.get("mvee_c")``
+returns it; the numpy functions here (``_mvee_reference``, ``_mvee_centered_reference``) are the
+reference it is tested against (``test/test_kernel_mvee.py``) and what runs without the build.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
+from . import kernels
 from .ellipsoid import symmetrize
 from .types import FloatArray
 
@@ -82,6 +89,10 @@ WARM_START_MIN_CONDITION: float = 1e-8
 """Smallest ``λ_min / λ_max`` of ``X(u)`` accepted from a warm start."""
 RESYNC_PERIOD: int = 32
 """Iterations between two full recomputations of ``X⁻¹`` and κ (rank-one updates between)."""
+CERTIFIED_MIN_CONDITION: float = 1e-12
+"""Smallest ``λ_min / λ_max`` of ``X(u)`` for which :func:`_certified` trusts ``X⁻¹``."""
+CERTIFIED_RTOL: float = 1e-9
+"""Slack of :func:`_certified` on the κ target (fresh values vs the updated ones)."""
 
 
 def _khachiyan(q: FloatArray, u: FloatArray, kappa_target: float, volume_rtol: float
@@ -144,10 +155,10 @@ def _certified(q: FloatArray, u: FloatArray, kappa_target: float) -> bool:
     """Whether ``X(u)`` is well conditioned and ``max κ <= kappa_target`` on fresh values."""
     x = (q * u[:, None]).T @ q
     lam = np.linalg.eigvalsh(x)
-    if not lam[0] > 1e-12 * lam[-1]:
+    if not lam[0] > CERTIFIED_MIN_CONDITION * lam[-1]:
         return False
     kappa = np.einsum("ij,ij->i", q @ np.linalg.inv(x), q)
-    return bool(np.max(kappa) <= kappa_target * (1.0 + 1e-9))
+    return bool(np.max(kappa) <= kappa_target * (1.0 + CERTIFIED_RTOL))
 
 
 def mvee(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
@@ -159,6 +170,20 @@ def mvee(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
         volume_rtol: certified ``vol / vol_opt − 1`` bound.
         weights: ``(N,)`` warm start (e.g. the previous result's weights mapped to these points).
     """
+    _c = kernels.get("mvee_c")
+    if _c is not None:
+        v = np.asarray(points, dtype=np.float64).reshape(-1, DIM)
+        if len(v) < DIM + 1:
+            raise ValueError(f"Expected at least {DIM + 1} points, got {len(v)}.")
+        fit = _fit_compiled(_c, v, None, volume_rtol, weights)
+        if fit is not None:
+            return fit
+    return _mvee_reference(points, volume_rtol, weights)
+
+
+def _mvee_reference(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
+                    weights: FloatArray | None = None) -> MveeResult:
+    """:func:`mvee` in numpy (the reference of the compiled kernel)."""
     v = np.asarray(points, dtype=np.float64).reshape(-1, DIM)
     if len(v) < DIM + 1:
         raise ValueError(f"Expected at least {DIM + 1} points, got {len(v)}.")
@@ -175,7 +200,7 @@ def mvee(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
     # _certified's test already passed (the warm start's usual case: ~80 % of exposures)
     if weights is not None and not (it == 1 and conditioned) and \
             not _certified(q, u, 1.0 + m_target):
-        return mvee(points, volume_rtol, None)                      # distrust the warm start
+        return _mvee_reference(points, volume_rtol, None)           # distrust the warm start
     c = u @ x
     d = x - c
     s = symmetrize((d * u[:, None]).T @ d)                         # S = Σ u (x − c)(x − c)ᵀ
@@ -191,6 +216,21 @@ def mvee_centered(points: FloatArray, center: FloatArray, volume_rtol: float = V
 
     The MVEE of ``{±(v_i − c)}`` (see the module doc). The points must span R³ about ``c``.
     """
+    _c = kernels.get("mvee_c")
+    if _c is not None:
+        v = np.asarray(points, dtype=np.float64).reshape(-1, DIM)
+        if len(v) >= DIM:                   # else the reference raises its ValueError
+            c = np.asarray(center, dtype=np.float64).reshape(DIM)
+            fit = _fit_compiled(_c, v, c, volume_rtol, weights)
+            if fit is not None:
+                return fit
+    return _mvee_centered_reference(points, center, volume_rtol, weights)
+
+
+def _mvee_centered_reference(points: FloatArray, center: FloatArray,
+                             volume_rtol: float = VOLUME_RTOL,
+                             weights: FloatArray | None = None) -> MveeResult:
+    """:func:`mvee_centered` in numpy (the reference of the compiled kernel)."""
     c = np.asarray(center, dtype=np.float64).reshape(DIM)
     x = np.asarray(points, dtype=np.float64).reshape(-1, DIM) - c
     scale = float(np.max(np.abs(x)))
@@ -202,12 +242,42 @@ def mvee_centered(points: FloatArray, center: FloatArray, volume_rtol: float = V
     u, it = _khachiyan(x, u0, m_target, volume_rtol)
     if weights is not None and not (it == 1 and conditioned) and \
             not _certified(x, u, m_target):          # (it == 1 and conditioned: see mvee)
-        return mvee_centered(points, center, volume_rtol, None)     # distrust the warm start
+        return _mvee_centered_reference(points, center, volume_rtol, None)  # distrust it
     mm = symmetrize((x * u[:, None]).T @ x)                         # M = Σ u x xᵀ
     m = np.einsum("ij,ij->i", x, np.linalg.solve(mm, x.T).T)
     m_max = float(np.max(m))
     shape = symmetrize(mm * (m_max * CONTAINMENT_MARGIN)) * scale**2
     return MveeResult(c.copy(), shape, u, (m_max / DIM) ** (DIM / 2.0), it)
+
+
+def _fit_compiled(_c: ModuleType, v: FloatArray, center: FloatArray | None,
+                  volume_rtol: float, weights: FloatArray | None) -> MveeResult | None:
+    """One fit by the compiled kernel (``_mvee_c.fit``): :func:`mvee` when ``center`` is None,
+    else :func:`mvee_centered`; ``None`` when the kernel hands the call back to the reference
+    (a non-finite input, a matrix that is not numerically positive definite).
+
+    ``v`` ``(N, 3)``, ``center`` ``(3,)``; ``weights`` as :func:`_initial_weights` takes them (a
+    wrong length is a cold start there, so it is one here).
+    """
+    n = len(v)
+    w = None
+    if weights is not None:
+        w_in = np.asarray(weights, dtype=np.float64).reshape(-1)
+        w = np.ascontiguousarray(w_in) if len(w_in) == n else None
+    lifted = center is None
+    # the κ target: m_i <= m_target for the centred problem, κ_i = 1 + m_i lifted (see mvee)
+    m_target = DIM * (1.0 + volume_rtol) ** (2.0 / DIM)
+    kappa_target = 1.0 + m_target if lifted else m_target
+    u = np.empty(n)
+    c_out = np.empty(DIM)
+    shape = np.empty((DIM, DIM))
+    status, iterations, ratio = _c.fit(
+        np.ascontiguousarray(v), None if center is None else np.ascontiguousarray(center), w,
+        kappa_target, MAX_ITERATIONS, RESYNC_PERIOD, WARM_START_MIN_CONDITION,
+        CERTIFIED_MIN_CONDITION, CERTIFIED_RTOL, CONTAINMENT_MARGIN, u, c_out, shape)
+    if status != 0:
+        return None
+    return MveeResult(c_out, shape, u, float(ratio), int(iterations))
 
 
 def max_mahalanobis2(points: FloatArray, center: FloatArray, shape: FloatArray) -> float:

@@ -13,6 +13,7 @@
  *     when the weighted points span the space: Cholesky (no pivoting needed, backward stable,
  *     it fails exactly when the matrix is not numerically positive definite). The iteration
  *     needs X^-1 itself (its rank-one updates), so X^-1 = L^-T L^-1, symmetric by construction;
+ *     a pivot below 64 eps of the largest diagonal element counts as failure (cond > 7e13);
  *     the Mahalanobis^2 of the final scaling are m_i = |L^-1 d_i|^2, sums of squares, never
  *     negative, one triangular solve each.
  *   - the warm-start and certificate conditions lambda_min > c lambda_max: cyclic Jacobi on the
@@ -48,18 +49,29 @@ typedef struct {
 
 /* ---- small dense linear algebra (row-major n x n, n <= MV_NMAX) ---------------------------- */
 
-/* Cholesky a = L L^T (lower L). Returns 0, or -1 when a pivot is not > 0 (or is NaN). */
+/* A Cholesky pivot below this fraction of the largest diagonal element means cond(a) > 1 / it
+ * (every pivot is >= lambda_min, every diagonal element <= lambda_max): numerically singular.
+ * The call then goes to the reference, whose LU decides (LinAlgError or numbers), so the two
+ * backends do not part ways on matrices that neither inverts meaningfully. */
+#define MV_SINGULAR_RTOL (64.0 * 2.220446049250313e-16)
+
+/* Cholesky a = L L^T (lower L). Returns 0, or -1 when a pivot is not > MV_SINGULAR_RTOL times
+ * the largest diagonal element (or is NaN). */
 static int mv_cholesky(const double *a, int n, double *l)
 {
+    double diag_max = 0.0;
     for (int i = 0; i < n * n; i++) {
         l[i] = 0.0;
+    }
+    for (int j = 0; j < n; j++) {
+        diag_max = a[j * n + j] > diag_max ? a[j * n + j] : diag_max;
     }
     for (int j = 0; j < n; j++) {
         double d = a[j * n + j];
         for (int k = 0; k < j; k++) {
             d -= l[j * n + k] * l[j * n + k];
         }
-        if (!(d > 0.0) || !isfinite(d)) {
+        if (!(d > MV_SINGULAR_RTOL * diag_max) || !isfinite(d)) {
             return -1;
         }
         double ljj = sqrt(d);

@@ -556,6 +556,7 @@ static const char fit_doc[] =
 
 static PyObject *mv_fit(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o_points, *o_center, *o_weights, *o_uw, *o_uc, *o_us;
     mv_params prm;
     if (!PyArg_ParseTuple(args, "OOOdnnddddOOO", &o_points, &o_center, &o_weights,

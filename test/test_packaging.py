@@ -7,6 +7,7 @@ a copy of the work tree in a temporary workspace, so the work tree stays untouch
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import os
 from pathlib import Path
 import queue
@@ -20,6 +21,8 @@ import threading
 import time
 
 import pytest
+
+from startracker_align.core import kernels
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = 'startracker_align'
@@ -39,7 +42,7 @@ EMAIL = re.compile(r'^[A-Za-z0-9._%+-]+@[A-Za-z0-9.-]+\.[A-Za-z]{2,}$')
 #: Not copied into the temporary workspace: outputs, caches and the venv.
 COPY_IGNORE = shutil.ignore_patterns('.git', '.venv', 'build', 'install', 'log', 'demo_out',
                                      'bench_out', '__pycache__', '*.egg-info', '.hypothesis',
-                                     '.pytest_cache')
+                                     '.pytest_cache', '*.so')   # colcon must build the kernels
 
 
 # ------------------------------------------------------------------------ package.xml
@@ -189,6 +192,26 @@ def test_installed_package_is_the_one_imported(colcon_install, private_ros_env, 
     module_file, share = proc.stdout.split()
     assert Path(module_file).is_relative_to(colcon_install)
     assert Path(share) == colcon_install / 'share' / PACKAGE
+
+
+def test_colcon_builds_the_compiled_kernels_and_they_run(colcon_install, private_ros_env,
+                                                         tmp_path):
+    # the copy of the work tree holds no *.so (COPY_IGNORE): these are colcon's own build
+    env = _installed_env(colcon_install, private_ros_env, tmp_path)
+    env.pop('STARTRACKER_ALIGN_KERNELS', None)
+    proc = subprocess.run(
+        [sys.executable, '-c', 'import json; from startracker_align.core import kernels; '
+         'print(json.dumps({n: [kernels.status()[n], kernels.get(n).__file__] '
+         'for n in kernels.KERNEL_NAMES if kernels.get(n) is not None} | '
+         '{n: [kernels.status()[n], ""] for n in kernels.KERNEL_NAMES '
+         'if kernels.get(n) is None}))'],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    found = json.loads(proc.stdout)
+    assert set(found) == set(kernels.KERNEL_NAMES)
+    for name, (state, path) in found.items():
+        assert state == 'compiled', f'{name}: {state}'
+        assert Path(path).is_relative_to(colcon_install), path
 
 
 def test_installed_alignment_node_starts_and_stops_on_sigint(colcon_install, private_ros_env,

@@ -61,10 +61,12 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from . import kernels
 from . import observers as obs
 from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
-from .measurement import (LINEARIZATION_CONSTANT, PairMeasurements, build_pair_measurements,
-                          pair_noise_factor, tangent_covariances, tangent_factors)
+from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements,
+                          as_kernel_array, build_pair_measurements, pair_noise_factor,
+                          tangent_covariances, tangent_factors)
 from .mvee import MveeResult, mvee, mvee_centered
 from .polytope import EmptySetError, FeasiblePolytope
 from .rotations import (matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix,
@@ -400,6 +402,15 @@ class PaperTunedObserver(PaperObserver):
     add_remainder = False  # as printed: δ is the only tuning constant
 
 
+def _noise_model_code(model: str) -> int:
+    """The compiled kernel's code of a noise model: its index in ``NOISE_MODELS`` (0 isotropic,
+    1 polar_angles, as ``_pairs_c.c`` reads it; ``ValueError`` for an unknown one, as
+    :func:`~.measurement.tangent_factors`)."""
+    if model not in NOISE_MODELS:
+        raise ValueError(f"Expected noise model 'isotropic' or 'polar_angles', got {model!r}.")
+    return NOISE_MODELS.index(model)
+
+
 def _pair_information(ctx: ExposureContext, meas: PairMeasurements
                       ) -> tuple[FloatArray, FloatArray]:
     """``(Hᵀ C⁺ H, Hᵀ C⁺ y)`` with ``C = F Fᵀ`` the pair-noise covariance.
@@ -407,7 +418,25 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
     ``F`` ``(n, 2(m1+m2))`` has full column rank for generic geometry, so for vectors in its range
     (``H`` is: a rigid rotation of the P1 stars mimics θ) ``C⁺ = F G⁻² Fᵀ``, ``G = Fᵀ F``: two
     solves of a 2(m1+m2)-square system (one LU) instead of an SVD of ``F``.
+
+    Compiled (``core/csrc/_pairs_c.c`` ``information()``): ``G`` and ``Fᵀ [H, y]`` accumulated
+    from the 4 nonzeros of each row of ``F``, a Cholesky solve (``G + εI`` is SPD); when the
+    factorisation breaks down the numpy code below runs instead.
     """
+    _c = kernels.get("pairs_c")
+    if _c is not None:
+        info, vec = np.empty((3, 3)), np.empty(3)
+        a = as_kernel_array
+        status = _c.information(
+            a(ctx.ref.stars.measured_unit), a(ctx.other.stars.measured_unit), a(ctx.q_nom_xyzw),
+            a(meas.theta_lin_rad),
+            float(ctx.noise_ref.sigma_rad), _noise_model_code(ctx.noise_ref.model),
+            float(ctx.noise_other.sigma_rad), _noise_model_code(ctx.noise_other.model),
+            np.ascontiguousarray(meas.ref_index, dtype=np.int64),
+            np.ascontiguousarray(meas.other_index, dtype=np.int64), a(meas.r_meas), a(meas.s_hat), a(meas.h),
+            a(meas.linear_measurement), info, vec)
+        if status == 0:
+            return info, vec
     rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
     l_r = tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
                           ctx.noise_ref.model)

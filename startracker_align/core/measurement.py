@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from . import kernels
 from .rotations import left_jacobian, quat_to_matrix, rotvec_to_matrix
 from .types import FloatArray, StarFrame
 
@@ -91,10 +92,14 @@ class PairMeasurements:
         """Number of pairs ``n``."""
         return int(self.innovation.shape[0])
 
-    @property
+    @functools.cached_property
     def linear_measurement(self) -> FloatArray:
-        """``(n,)`` ``y_l = z̃_l + h_l θ_lin``: the linear model ``y ≈ h θ``."""
-        return self.innovation + self.h @ self.theta_lin_rad
+        """``(n,)`` ``y_l = z̃_l + h_l θ_lin``: the linear model ``y ≈ h θ``.
+
+        Computed once per instance (an exposure asks for it four times), read-only."""
+        y: FloatArray = self.innovation + self.h @ self.theta_lin_rad
+        y.flags.writeable = False
+        return y
 
     def subset(self, keep: NDArray[np.bool_]) -> "PairMeasurements":
         """The pairs where ``keep`` is true (``self`` when that is all of them: the arrays
@@ -107,6 +112,11 @@ class PairMeasurements:
             self.h_error_bound[k], self.cos_catalog[k], self.ref_index[k],
             self.other_index[k], self.r_meas[k], self.s_hat[k],
         )
+
+
+def as_kernel_array(a: FloatArray) -> FloatArray:
+    """``a`` as the C-contiguous float64 array a compiled kernel reads (no copy when it is)."""
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def pair_indices(m_ref: int, m_other: int,
@@ -177,6 +187,18 @@ def build_pair_measurements(
     """
     theta = np.asarray(theta_lin_rad, dtype=np.float64).reshape(3)
     i, j = pair_indices(ref.count, other.count, pairing)
+    d = float(bound_ref_rad) + float(bound_other_rad)
+    _c = kernels.get("pairs_c")
+    if _c is not None:   # core/csrc/_pairs_c.c build(): the code below, one loop over the pairs
+        n = i.shape[0]
+        innovation, noise_bound, cos_cat = np.empty(n), np.empty(n), np.empty(n)
+        h, r_meas, s_hat = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        _c.build(as_kernel_array(ref.measured_unit), as_kernel_array(ref.catalog_unit),
+                 as_kernel_array(other.measured_unit), as_kernel_array(other.catalog_unit),
+                 as_kernel_array(q_nom_xyzw), as_kernel_array(theta), d, i, j,
+                 innovation, h, noise_bound, cos_cat, r_meas, s_hat)
+        return PairMeasurements(theta, innovation, h, noise_bound, np.full(n, d), cos_cat,
+                                i, j, r_meas, s_hat)
     rot = rotvec_to_matrix(theta) @ quat_to_matrix(q_nom_xyzw)
     s_hat_all = other.measured_unit @ rot.T  # (m2, 3) P2 -> P1 with the estimate
     r_meas = ref.measured_unit[i]
@@ -189,7 +211,6 @@ def build_pair_measurements(
     rx, ry, rz = r_meas.T
     cross = np.column_stack([sy * rz - sz * ry, sz * rx - sx * rz, sx * ry - sy * rx])  # ŝ × r̃
     h = cross @ left_jacobian(theta)
-    d = float(bound_ref_rad) + float(bound_other_rad)
     noise_bound = angular_distance_bound(cos_cat, d)
     mu = np.full(innovation.shape, d)
     return PairMeasurements(theta, innovation, h, noise_bound, mu, cos_cat, i, j, r_meas, s_hat)

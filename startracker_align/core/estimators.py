@@ -65,8 +65,8 @@ from . import kernels
 from . import observers as obs
 from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
 from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements,
-                          as_kernel_array, build_pair_measurements, pair_noise_factor,
-                          tangent_covariances, tangent_factors)
+                          as_index_array, as_kernel_array, build_pair_measurements,
+                          pair_noise_factor, tangent_covariances, tangent_factors)
 from .mvee import MveeResult, mvee, mvee_centered
 from .polytope import EmptySetError, FeasiblePolytope
 from .rotations import (matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix,
@@ -426,15 +426,14 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
     _c = kernels.get("pairs_c")
     if _c is not None:
         info, vec = np.empty((3, 3)), np.empty(3)
-        a = as_kernel_array
+        c64, i64 = as_kernel_array, as_index_array
         status = _c.information(
-            a(ctx.ref.stars.measured_unit), a(ctx.other.stars.measured_unit), a(ctx.q_nom_xyzw),
-            a(meas.theta_lin_rad),
+            c64(ctx.ref.stars.measured_unit), c64(ctx.other.stars.measured_unit),
+            c64(ctx.q_nom_xyzw), c64(meas.theta_lin_rad),
             float(ctx.noise_ref.sigma_rad), _noise_model_code(ctx.noise_ref.model),
             float(ctx.noise_other.sigma_rad), _noise_model_code(ctx.noise_other.model),
-            np.ascontiguousarray(meas.ref_index, dtype=np.int64),
-            np.ascontiguousarray(meas.other_index, dtype=np.int64), a(meas.r_meas), a(meas.s_hat), a(meas.h),
-            a(meas.linear_measurement), info, vec)
+            i64(meas.ref_index), i64(meas.other_index), c64(meas.r_meas), c64(meas.s_hat),
+            c64(meas.h), c64(meas.linear_measurement), info, vec)
         if status == 0:
             return info, vec
     rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))

@@ -119,6 +119,12 @@ def as_kernel_array(a: FloatArray) -> FloatArray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
+def as_index_array(a: NDArray[np.intp]) -> NDArray[np.int64]:
+    """Star indices as the C-contiguous int64 array a compiled kernel reads (no copy when
+    they are: ``np.intp`` is int64 on the 64-bit platforms)."""
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
 def pair_indices(m_ref: int, m_other: int,
                  pairing: str) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Indices ``(i, j)`` of the cross pairs for a pairing mode (see :data:`PAIRING_MODES`).
@@ -193,9 +199,9 @@ def build_pair_measurements(
         n = i.shape[0]
         innovation, noise_bound, cos_cat = np.empty(n), np.empty(n), np.empty(n)
         h, r_meas, s_hat = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-        _c.build(as_kernel_array(ref.measured_unit), as_kernel_array(ref.catalog_unit),
-                 as_kernel_array(other.measured_unit), as_kernel_array(other.catalog_unit),
-                 as_kernel_array(q_nom_xyzw), as_kernel_array(theta), d, i, j,
+        c64, i64 = as_kernel_array, as_index_array
+        _c.build(c64(ref.measured_unit), c64(ref.catalog_unit), c64(other.measured_unit),
+                 c64(other.catalog_unit), c64(q_nom_xyzw), c64(theta), d, i64(i), i64(j),
                  innovation, h, noise_bound, cos_cat, r_meas, s_hat)
         return PairMeasurements(theta, innovation, h, noise_bound, np.full(n, d), cos_cat,
                                 i, j, r_meas, s_hat)

@@ -1,0 +1,265 @@
+"""The compiled pair kernel (``core/csrc/_pairs_c.c``) against its numpy references.
+
+``build`` is compared with ``measurement.build_pair_measurements`` and ``information`` with
+``estimators._pair_information`` on random exposures (hypothesis, derandomised), then the whole
+hybrid estimator on the paper scenario, compiled vs reference in one process
+(``kernels.reference_only``).
+"""
+
+import contextlib
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from startracker_align.benchmarks.common import assumed_noise
+from startracker_align.core import estimators as est
+from startracker_align.core import kernels
+from startracker_align.core import measurement as m
+from startracker_align.core.estimators import ExposureContext, NoiseModel
+from startracker_align.core.rotations import (ARCSEC_PER_RAD, quat_multiply, quat_normalize,
+                                              quat_rotate, quat_to_matrix, rotvec_to_quat,
+                                              unit_vectors_from_polar)
+from startracker_align.core.simulator import load_scenario
+from startracker_align.core.types import StarFrame, TrackerExposure
+
+AS = 1.0 / ARCSEC_PER_RAD
+EPS = float(np.finfo(np.float64).eps)
+BUILD_ATOL = 1e-14
+"""``build``: every output is a unit-scale quantity (unit vectors, cosines, ``h`` with
+``|h| <= |J_l|``) or a difference of two of them (``z̃ = r·s − r̃·ŝ``, ``δ_l``), so the two
+implementations agree to a few ulp of 1 *absolutely* (observed <= 6e-16 on 4000 random
+exposures); a relative test of ``z̃ ≈ 1e-5`` would only measure that cancellation."""
+INFO_CONDITION_FACTOR = 10.0
+"""``information``: tolerance ``INFO_CONDITION_FACTOR (u κ)²`` (see the test's docstring)."""
+
+_c = kernels.get("pairs_c")
+needs_kernel = pytest.mark.skipif(_c is None, reason="pairs_c is not built")
+
+
+def test_pairs_kernel_is_compiled_in_this_install():
+    assert kernels.get("pairs_c") is not None
+    assert kernels.status()["pairs_c"] == "compiled"
+
+
+def _random_context(seed):
+    """A random exposure: 1..15 stars a tracker in an 8.5°, 30° or 90° field, a random nominal
+    mounting, misalignment and noise models, star errors ~ 2″, either pairing."""
+    rng = np.random.default_rng(seed)
+    m1, m2 = (int(k) for k in rng.integers(1, 16, size=2))
+    fov = np.radians(rng.choice([8.5, 30.0, 90.0]))
+    r = unit_vectors_from_polar(rng.uniform(-np.pi, np.pi, m1), rng.uniform(0.0, fov, m1))
+    s = unit_vectors_from_polar(rng.uniform(-np.pi, np.pi, m2), rng.uniform(0.0, fov, m2))
+    q_nom = quat_normalize(rng.normal(size=4))
+    theta = rng.normal(size=3) * 1e-3
+    q_att = quat_normalize(rng.normal(size=4))
+    q_other = quat_multiply(q_att, quat_multiply(rotvec_to_quat(theta), q_nom))
+
+    def noisy(u):
+        v = u + rng.normal(size=u.shape) * 1e-5
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+    ref = StarFrame(noisy(r), quat_rotate(q_att, r))
+    other = StarFrame(noisy(s), quat_rotate(q_other, s))
+    models = m.NOISE_MODELS
+    noise_ref = NoiseModel(3 * AS, rng.uniform(0.1, 5.0) * AS, models[rng.integers(2)])
+    noise_other = NoiseModel(3 * AS, rng.uniform(0.1, 5.0) * AS, models[rng.integers(2)])
+    pairing = m.PAIRING_MODES[rng.integers(2)]
+    ctx = ExposureContext(TrackerExposure("st1", 0, q_att, ref),
+                          TrackerExposure("st2", 0, q_other, other), q_nom, noise_ref,
+                          noise_other, pairing)
+    # linearised away from the truth; now and then at exactly 0 or below the series thresholds
+    theta_lin = [theta + rng.normal(size=3) * 1e-4, np.zeros(3),
+                 rng.normal(size=3) * 1e-7][int(rng.choice(3, p=[0.8, 0.1, 0.1]))]
+    return ctx, theta_lin
+
+
+def _reference_solve(ctx, meas):
+    """The reference's ``G + εI`` and ``X = G⁻¹ [Fᵀ H, Fᵀ y]`` (numpy, for the tolerances)."""
+    rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
+    l_r = m.tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
+                            ctx.noise_ref.model)
+    l_s = rot @ m.tangent_factors(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
+                                  ctx.noise_other.model)
+    f = m.pair_noise_factor(meas, l_r, l_s, ctx.ref.stars.count, ctx.other.stars.count)
+    g = f.T @ f
+    g[np.diag_indices(len(g))] += 1e-12 * float(np.trace(g)) / len(g)
+    x = np.linalg.solve(g, f.T @ np.column_stack([meas.h, meas.linear_measurement]))
+    return g, x
+
+
+@needs_kernel
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, 20.0))
+def test_build_matches_reference_on_random_exposures(seed, bound_arcsec):
+    ctx, theta_lin = _random_context(seed)
+    args = (ctx.ref.stars, ctx.other.stars, ctx.q_nom_xyzw, theta_lin, bound_arcsec * AS,
+            0.5 * bound_arcsec * AS, ctx.pairing)
+    fast = m.build_pair_measurements(*args)
+    with kernels.reference_only():
+        ref = m.build_pair_measurements(*args)
+    assert fast.count == ref.count
+    np.testing.assert_array_equal(fast.ref_index, ref.ref_index)
+    np.testing.assert_array_equal(fast.other_index, ref.other_index)
+    np.testing.assert_array_equal(fast.theta_lin_rad, ref.theta_lin_rad)
+    np.testing.assert_array_equal(fast.h_error_bound, ref.h_error_bound)
+    np.testing.assert_array_equal(fast.r_meas, ref.r_meas)
+    for name in ("innovation", "h", "noise_bound", "cos_catalog", "s_hat",
+                 "linear_measurement"):
+        np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), rtol=0.0,
+                                   atol=BUILD_ATOL, err_msg=name)
+
+
+@needs_kernel
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_information_matches_reference_within_its_conditioning(seed):
+    """``(Hᵀ C⁺ H, Hᵀ C⁺ y)``, compiled (Cholesky) vs reference (LU), on random exposures.
+
+    Why not 1e-12: ``F`` has a 3-dimensional null space for every geometry (a common rotation
+    ``ω`` of all stars, ``δr = ω × r̃``, ``δs = ω × ŝ``, leaves every ``r̃·ŝ`` unchanged), so
+    ``G = FᵀF`` is singular and ``G + εI`` (``ε = 1e-12 tr G / N``) has condition number
+    ``κ ≈ 1e12 λ_max N / tr G`` (5e12–1e13 on the paper scenario). ``Fᵀ [H, y]`` lies in the
+    range of ``G`` exactly, but its rounding (``u |F| |H|``) has a component in the null space
+    that the solve divides by ``ε``: ``X`` carries a spurious part of relative size ``u κ`` in
+    both implementations (different bits in each: a different summation order and
+    factorisation), orthogonal to the true part, so it enters ``XᵀX`` squared. Criterion:
+
+        |Δ info| <= 10 (u κ)² max|info|,   |Δ vec| <= 10 (u κ)² |X_h|_F |X_y|
+
+    (``u`` = machine epsilon, ``κ`` from ``eigvalsh`` of the reference's ``G + εI``). Observed
+    on 3000 random exposures (seed 3): ratio of the error to ``(u κ)²`` median 4e-3, p99 0.17,
+    max 2.8 for ``info`` (one star on one side), max 0.52 for ``vec``; on the 1000 exposures of
+    the paper bag at most 6e-4 (relative error of ``info`` 1e-9). The kernel's status must be 0
+    (no fallback) on every generic exposure.
+    """
+    ctx, theta_lin = _random_context(seed)
+    with kernels.reference_only():
+        meas = est._measurements(ctx, theta_lin)
+        info_ref, vec_ref = est._pair_information(ctx, meas)
+    fast_info, fast_vec = np.empty((3, 3)), np.empty(3)
+    status = _c.information(
+        ctx.ref.stars.measured_unit, ctx.other.stars.measured_unit, ctx.q_nom_xyzw,
+        meas.theta_lin_rad, ctx.noise_ref.sigma_rad, m.NOISE_MODELS.index(ctx.noise_ref.model),
+        ctx.noise_other.sigma_rad, m.NOISE_MODELS.index(ctx.noise_other.model),
+        meas.ref_index, meas.other_index, meas.r_meas, meas.s_hat, meas.h,
+        meas.linear_measurement, fast_info, fast_vec)
+    assert status == 0
+    info, vec = est._pair_information(ctx, meas)
+    np.testing.assert_array_equal(info, fast_info)        # the call site runs the kernel
+    np.testing.assert_array_equal(vec, fast_vec)
+    g, x = _reference_solve(ctx, meas)
+    lam = np.linalg.eigvalsh(g)
+    scale = INFO_CONDITION_FACTOR * (EPS * lam[-1] / lam[0]) ** 2
+    np.testing.assert_allclose(info, info_ref, rtol=0.0,
+                               atol=scale * float(np.max(np.abs(info_ref))))
+    np.testing.assert_allclose(
+        vec, vec_ref, rtol=0.0,
+        atol=scale * float(np.linalg.norm(x[:, :3]) * np.linalg.norm(x[:, 3])))
+
+
+@needs_kernel
+def test_information_falls_back_to_the_reference_when_cholesky_breaks_down():
+    ctx, theta_lin = _random_context(7)
+    meas = est._measurements(ctx, theta_lin)
+    info, vec = np.empty((3, 3)), np.empty(3)
+    status = _c.information(
+        ctx.ref.stars.measured_unit, ctx.other.stars.measured_unit, ctx.q_nom_xyzw,
+        meas.theta_lin_rad, float("nan"), 0, ctx.noise_other.sigma_rad, 0, meas.ref_index,
+        meas.other_index, meas.r_meas, meas.s_hat, meas.h, meas.linear_measurement, info, vec)
+    assert status == 1
+    bad = ExposureContext(ctx.ref, ctx.other, ctx.q_nom_xyzw,
+                          NoiseModel(3 * AS, float("nan"), "isotropic"), ctx.noise_other,
+                          ctx.pairing)
+    fast = est._pair_information(bad, meas)
+    with kernels.reference_only():
+        ref = est._pair_information(bad, meas)
+    np.testing.assert_array_equal(fast[0], ref[0])        # both NaN, from the same code
+    np.testing.assert_array_equal(fast[1], ref[1])
+
+
+@needs_kernel
+def test_kernel_rejects_wrong_shapes_and_star_indices():
+    ctx, theta_lin = _random_context(11)
+    s1, s2 = ctx.ref.stars, ctx.other.stars
+    i, j = m.pair_indices(s1.count, s2.count, "all")
+    n = len(i)
+
+    def outs():
+        return (np.empty(n), np.empty((n, 3)), np.empty(n), np.empty(n), np.empty((n, 3)),
+                np.empty((n, 3)))
+    with pytest.raises(ValueError, match="ref_cat"):
+        _c.build(s1.measured_unit, s2.catalog_unit[:0], s2.measured_unit, s2.catalog_unit,
+                 ctx.q_nom_xyzw, theta_lin, 1e-5, i, j, *outs())
+    with pytest.raises(ValueError, match="h: dimension 0"):
+        o = list(outs())
+        o[1] = np.empty((n + 1, 3))
+        _c.build(s1.measured_unit, s1.catalog_unit, s2.measured_unit, s2.catalog_unit,
+                 ctx.q_nom_xyzw, theta_lin, 1e-5, i, j, *o)
+    with pytest.raises(ValueError, match="not a star index"):
+        _c.build(s1.measured_unit, s1.catalog_unit, s2.measured_unit, s2.catalog_unit,
+                 ctx.q_nom_xyzw, theta_lin, 1e-5, i, j + s2.count, *outs())
+    with pytest.raises(ValueError, match="q_nom"):
+        _c.build(s1.measured_unit, s1.catalog_unit, s2.measured_unit, s2.catalog_unit,
+                 ctx.q_nom_xyzw[:3], theta_lin, 1e-5, i, j, *outs())
+    meas = est._measurements(ctx, theta_lin)
+    with pytest.raises(ValueError, match="not a star index"):
+        _c.information(s1.measured_unit, s2.measured_unit, ctx.q_nom_xyzw, theta_lin, 1e-6, 0,
+                       1e-6, 0, meas.ref_index - s1.count - 1, meas.other_index, meas.r_meas,
+                       meas.s_hat, meas.h, meas.linear_measurement, np.empty((3, 3)),
+                       np.empty(3))
+    with pytest.raises(ValueError, match="model"):
+        _c.information(s1.measured_unit, s2.measured_unit, ctx.q_nom_xyzw, theta_lin, 1e-6, 2,
+                       1e-6, 0, meas.ref_index, meas.other_index, meas.r_meas, meas.s_hat,
+                       meas.h, meas.linear_measurement, np.empty((3, 3)), np.empty(3))
+    with pytest.raises(ValueError, match="noise model"):
+        bad = ExposureContext(ctx.ref, ctx.other, ctx.q_nom_xyzw,
+                              NoiseModel(3 * AS, 1e-6, "gaussian"), ctx.noise_other)
+        est._pair_information(bad, meas)
+
+
+def _paper_contexts(n, pairing):
+    scn = load_scenario("paper", overrides={"seed": 5})
+    s1, s2 = scn.simulator("st1"), scn.simulator("st2")
+    noise = (assumed_noise(scn.tracker("st1")), assumed_noise(scn.tracker("st2")))
+    q_nom = scn.nominal_relative_attitude_xyzw("st1", "st2")
+    return [ExposureContext(s1.exposure(k), s2.exposure(k), q_nom, noise[0], noise[1], pairing)
+            for k in range(n)]
+
+
+#: pairing -> relative tolerance on (θ̂, published ellipsoid, vertices of the set)
+HYBRID_RTOL = {"all": (1e-10, 1e-9, 1e-9), "paper": (1e-6, 1e-5, 1e-7)}
+
+
+@pytest.mark.parametrize("pairing", sorted(HYBRID_RTOL))
+def test_hybrid_on_the_paper_scenario_matches_the_reference_run(pairing):
+    """The default estimator over 100 paper exposures, compiled vs reference: the same pairs
+    used, rejected and inconsistent and the same inflations at every exposure (exact); θ̂, the
+    published ellipsoid and the set's vertices within :data:`HYBRID_RTOL` of their largest entry.
+
+    These are the reference's own rounding floor, not the kernel's error: the reference run
+    against itself with the columns of ``F`` reversed (the same information in exact
+    arithmetic), 300 exposures, moves θ̂ by 4.9e-10″ (``all``) and 1.1e-6″ (``paper``); compiled
+    vs reference, the same run: 5.0e-10″ and 7.8e-7″. Under ``paper`` pairing ``G`` (30 × 30)
+    has rank 5, so the ``(u κ)²`` spurious part of the solve (see the test above) is larger.
+    Observed here (100 exposures): ``all`` θ̂ 2.2e-12, ellipsoid 7.6e-12, vertices 4.4e-11;
+    ``paper`` θ̂ 4.0e-8, ellipsoid 2.3e-7, vertices 8.2e-10.
+    """
+    ctxs = _paper_contexts(100, pairing)
+    runs = []
+    for reference in (False, True):
+        e = est.make_estimator("hybrid", np.radians(0.5))
+        with kernels.reference_only() if reference else contextlib.nullcontext():
+            reports = [e.update(c) for c in ctxs]
+        runs.append((e, [(r.pairs_used, r.pairs_rejected, r.stars_rejected,
+                          r.inconsistent_pairs, r.inflations, r.fallback) for r in reports]))
+    (fast, fast_reports), (ref, ref_reports) = runs
+    assert fast_reports == ref_reports
+    rtol_theta, rtol_shape, rtol_vertices = HYBRID_RTOL[pairing]
+    np.testing.assert_allclose(fast.theta_rad, ref.theta_rad, rtol=0.0,
+                               atol=rtol_theta * float(np.max(np.abs(ref.theta_rad))))
+    np.testing.assert_allclose(fast.shape_rad2, ref.shape_rad2, rtol=0.0,
+                               atol=rtol_shape * float(np.max(np.abs(ref.shape_rad2))))
+    v_fast, v_ref = fast.feasible_set_vertices_rad, ref.feasible_set_vertices_rad
+    assert v_fast.shape == v_ref.shape
+    np.testing.assert_allclose(v_fast, v_ref, rtol=0.0,
+                               atol=rtol_vertices * float(np.max(np.abs(v_ref))))

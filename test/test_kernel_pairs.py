@@ -178,6 +178,24 @@ def test_information_falls_back_to_the_reference_when_cholesky_breaks_down():
 
 
 @needs_kernel
+def test_information_of_no_pairs_is_the_reference_result():
+    ctx, theta_lin = _random_context(5)
+    meas = est._measurements(ctx, theta_lin)
+    none = meas.subset(np.zeros(meas.count, dtype=bool))
+    status = _c.information(
+        ctx.ref.stars.measured_unit, ctx.other.stars.measured_unit, ctx.q_nom_xyzw,
+        none.theta_lin_rad, 1e-6, 0, 1e-6, 0, none.ref_index, none.other_index, none.r_meas,
+        none.s_hat, none.h, none.linear_measurement, np.empty((3, 3)), np.empty(3))
+    assert status == 1                                    # the call site runs the reference
+    fast = est._pair_information(ctx, none)
+    with kernels.reference_only():
+        ref = est._pair_information(ctx, none)
+    np.testing.assert_array_equal(fast[0], ref[0])
+    np.testing.assert_array_equal(fast[1], ref[1])
+    np.testing.assert_array_equal(fast[0], np.zeros((3, 3)))
+
+
+@needs_kernel
 def test_kernel_rejects_wrong_shapes_and_star_indices():
     ctx, theta_lin = _random_context(11)
     s1, s2 = ctx.ref.stars, ctx.other.stars

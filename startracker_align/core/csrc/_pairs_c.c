@@ -279,8 +279,9 @@ PyDoc_STRVAR(information_doc,
 "information(ref_meas, other_meas, q_nom, theta, sigma_ref, model_ref, sigma_other,\n"
 "            model_other, ref_index, other_index, r_meas, s_hat, h, y, info, vec) -> int\n\n"
 "(H^T C^+ H, H^T C^+ y) of estimators._pair_information written into info (3, 3) and\n"
-"vec (3,). model_*: 0 isotropic, 1 polar_angles. Returns 0, or 1 when the Cholesky\n"
-"factorisation of G + eps I broke down (outputs then undefined: run the reference).");
+"vec (3,). model_*: 0 isotropic, 1 polar_angles. Returns 0, or 1 when there is no pair\n"
+"or the Cholesky factorisation of G + eps I broke down (outputs then undefined: run the\n"
+"reference).");
 
 static PyObject *pairs_information(PyObject *self, PyObject *args)
 {
@@ -320,9 +321,9 @@ static PyObject *pairs_information(PyObject *self, PyObject *args)
     const long long *ri = STA_I64(b[RIDX]), *oi = STA_I64(b[OIDX]);
     if (check_indices(ri, n, m1, "ref_index") != 0 ||
         check_indices(oi, n, m2, "other_index") != 0) goto fail;
-    if (n == 0) {
-        PyErr_SetString(PyExc_ValueError, "information needs at least one pair");
-        goto fail;
+    if (n == 0) {               /* G = 0: the reference's own path (LU fails, pinv: zeros) */
+        release_all(b, NBUF);
+        return PyLong_FromLong(1);
     }
 
     /* one block for G (N x N), A = [F^T H, F^T y] (N x 4) and the star factors */

@@ -415,9 +415,18 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
                       ) -> tuple[FloatArray, FloatArray]:
     """``(Hᵀ C⁺ H, Hᵀ C⁺ y)`` with ``C = F Fᵀ`` the pair-noise covariance.
 
-    ``F`` ``(n, 2(m1+m2))`` has full column rank for generic geometry, so for vectors in its range
-    (``H`` is: a rigid rotation of the P1 stars mimics θ) ``C⁺ = F G⁻² Fᵀ``, ``G = Fᵀ F``: two
-    solves of a 2(m1+m2)-square system (one LU) instead of an SVD of ``F``.
+    For vectors in the range of ``F`` ``(n, 2(m1+m2))`` (``H`` is: a rigid rotation of the P1
+    stars mimics θ) ``C⁺ = F (G⁺)² Fᵀ``, ``G = Fᵀ F``, computed as ``F (G + εI)⁻² Fᵀ`` (the
+    same within ``ε/σ²`` relative on that range): two solves of a 2(m1+m2)-square system (one
+    LU) instead of an SVD of ``F``.
+
+    ``G`` is singular for every geometry: a common rotation of all stars (``δr = ω × r̃``,
+    ``δs = ω × ŝ``) leaves every ``r̃·ŝ`` unchanged, so ``F`` has a null space of dimension 3
+    at least (rank 27 of 30 on the paper scenario under ``all``, 5 of 30 under ``paper``).
+    ``Fᵀ [H, y]`` has no component there in exact arithmetic, but its rounding has one, which
+    the solve divides by ``ε``: the result carries a relative rounding floor of order
+    ``(u κ)²`` (``κ ≈ 1e12``, the condition number of ``G + εI``); observed about 1e-9 per
+    exposure under ``all`` (test/test_kernel_pairs.py).
 
     Compiled (``core/csrc/_pairs_c.c`` ``information()``): ``G`` and ``Fᵀ [H, y]`` accumulated
     from the 4 nonzeros of each row of ``F``, a Cholesky solve (``G + εI`` is SPD); when the

@@ -293,11 +293,11 @@ def test_the_kernel_checks_its_buffers():
 
 def _estimator_runs(name, n_exposures):
     """Per exposure (θ̂, P, vertices) of estimator ``name`` on the paper scenario, reference
-    backend and compiled backend."""
+    backend of the MVEE and compiled (the other kernels compiled in both runs)."""
     ctxs, _ = _run("paper", 7, n_exposures, "all")
     runs = []
     for use_reference in (True, False):
-        with kernels.reference_only() if use_reference else contextlib.nullcontext():
+        with kernels.reference_only("mvee_c") if use_reference else contextlib.nullcontext():
             est = make_estimator(name, R0)
             out = []
             for c in ctxs:

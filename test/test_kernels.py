@@ -51,3 +51,18 @@ def test_environment_variable_with_a_wrong_value_fails_at_import_with_a_clear_er
     assert done.returncode != 0
     assert "STARTRACKER_ALIGN_KERNELS must be 'compiled' or 'reference', got 'fast'" in \
         done.stderr
+
+
+def test_reference_only_of_one_kernel_leaves_the_others_compiled() -> None:
+    before = {name: kernels.get(name) for name in kernels.KERNEL_NAMES}
+    with kernels.reference_only('mvee_c'):
+        assert kernels.get('mvee_c') is None
+        assert {n: kernels.get(n) for n in kernels.KERNEL_NAMES if n != 'mvee_c'} == \
+            {n: m for n, m in before.items() if n != 'mvee_c'}
+    assert {name: kernels.get(name) for name in kernels.KERNEL_NAMES} == before
+
+
+def test_reference_only_of_an_unknown_kernel_is_an_error() -> None:
+    with pytest.raises(ValueError, match=r"unknown kernels \['fast_c'\]"):
+        with kernels.reference_only('fast_c'):
+            pass

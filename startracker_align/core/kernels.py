@@ -12,8 +12,8 @@ Backend choice, one place:
   (:func:`status` says which and why; the alignment node reports it in its start-up log);
 * ``STARTRACKER_ALIGN_KERNELS=reference`` in the environment: numpy everywhere (debugging,
   the side-by-side benchmarks);
-* :func:`reference_only` (a context manager): numpy everywhere inside the block (tests compare
-  the two paths in one process).
+* :func:`reference_only` (a context manager): numpy inside the block, for every kernel or the
+  named ones (tests compare the two paths in one process).
 
 Call sites ask :func:`get` for the module (``None``: use the reference) once per call; the cost
 is one dictionary lookup.
@@ -97,10 +97,16 @@ def all_compiled() -> bool:
 
 
 @contextlib.contextmanager
-def reference_only() -> Iterator[None]:
-    """Run the numpy references inside the block (then restore the previous choice)."""
+def reference_only(*names: str) -> Iterator[None]:
+    """Run the numpy references of the kernels ``names`` (default: all) inside the block, then
+    restore the previous choice. Naming one kernel isolates it: an estimator run compares that
+    kernel alone against its reference, the others compiled in both runs."""
+    unknown = sorted(set(names) - set(KERNEL_NAMES))
+    if unknown:
+        raise ValueError(f"unknown kernels {unknown}; expected some of {list(KERNEL_NAMES)}")
     saved = dict(_ACTIVE)
-    _activate(KernelBackend.REFERENCE)
+    for name in names or KERNEL_NAMES:
+        _ACTIVE[name] = None
     try:
         yield
     finally:

@@ -81,6 +81,7 @@ from typing import Any, Mapping, Protocol, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from . import kernels
 from .measurement import NOISE_MODELS, tangent_covariances
 from .rotations import (left_jacobian, matrix_to_quat, quat_conjugate,
                         quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_matrix, skew,
@@ -432,6 +433,28 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
     if validate:                             # (names are unique: they are dict keys)
         for t in inputs:
             _check_tracker(t)
+    sol, _ = _solve_exposure(inputs, bounds, weight_alignment, reject_outliers)
+    rejected = {t.name: t.measured_unit.shape[0] - sol.stars_used[t.name] for t in inputs}
+    stamp = exposures[reference].stamp_ns if stamp_ns is None else int(stamp_ns)
+    return FusedAttitude(int(stamp), reference, sol.q_ref_in_icrf_xyzw, sol.covariance_rad2,
+                         sol.stars_used, rejected)
+
+
+def _solve_exposure(inputs: Sequence[TrackerStars], bounds: Sequence[float],
+                    weight_alignment: bool, reject_outliers: bool
+                    ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
+    """The solution of :func:`fuse_exposure` after its outlier screen, and the kept stars
+    ``(n,)`` (stacked in input order); ``inputs`` taken as valid, their ``keep`` not read.
+
+    Two implementations of one computation: the compiled kernel ``attitude_c``
+    (``core/csrc/_attitude_c.c``) when :mod:`~startracker_align.core.kernels` enables it,
+    else the numpy code below (:class:`_PreparedTrackers` and the vectorised screen), which is
+    the kernel's reference. Both are tested against each other and against
+    :func:`fuse_exposure_reference` (``test/test_kernel_attitude.py``).
+    """
+    kc = kernels.get("attitude_c")
+    if kc is not None:
+        return _solve_exposure_compiled(kc, inputs, bounds, weight_alignment, reject_outliers)
     prep = _PreparedTrackers.build(inputs)
     keep = np.ones(len(prep.tracker), dtype=bool)
     sol = prep.solve(keep, weight_alignment)
@@ -451,10 +474,49 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
             break
         keep[i] = False
         sol = prep.solve(keep, weight_alignment)
-    rejected = {t.name: t.measured_unit.shape[0] - sol.stars_used[t.name] for t in inputs}
-    stamp = exposures[reference].stamp_ns if stamp_ns is None else int(stamp_ns)
-    return FusedAttitude(int(stamp), reference, sol.q_ref_in_icrf_xyzw, sol.covariance_rad2,
-                         sol.stars_used, rejected)
+    return sol, keep
+
+
+_KERNEL_CONSTANTS: FloatArray = np.array([MIN_SPREAD, OUTLIER_GATE_SIGMA, CONVERGED_RAD,
+                                          float(MAX_ITERATIONS)])
+"""The module's constants in the order the kernel takes them."""
+_KERNEL_OK, _KERNEL_TOO_FEW_STARS = 0, 1
+_NOISE_MODEL_CODE: dict[str, int] = {"isotropic": 0, "polar_angles": 1}
+
+
+def _solve_exposure_compiled(kc: Any, inputs: Sequence[TrackerStars], bounds: Sequence[float],
+                             weight_alignment: bool, reject_outliers: bool
+                             ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
+    """:func:`_solve_exposure` by the kernel: the inputs stacked into contiguous float64 /
+    int64 arrays once, one C call (preparation, solution, screen), the outputs preallocated."""
+    counts = [len(t.measured_unit) for t in inputs]
+    n = sum(counts)
+    measured = np.ascontiguousarray(
+        np.concatenate([t.measured_unit for t in inputs]).reshape(n, 3), dtype=np.float64)
+    catalog = np.ascontiguousarray(
+        np.concatenate([t.catalog_unit for t in inputs]).reshape(n, 3), dtype=np.float64)
+    start = np.cumsum([0] + counts, dtype=np.int64)
+    q_rel = np.array([t.q_rel_xyzw for t in inputs], dtype=np.float64).reshape(-1, 4)
+    sigma = np.array([t.sigma_rad for t in inputs], dtype=np.float64)
+    model = np.array([_NOISE_MODEL_CODE[t.noise_model] for t in inputs], dtype=np.int64)
+    c_align = np.array([t.alignment_covariance_rad2 for t in inputs],
+                       dtype=np.float64).reshape(-1, 3, 3)
+    bound = np.array(bounds, dtype=np.float64)
+    keep = np.ones(n, dtype=np.int64)
+    q, cov, cov_stars, cov_align = np.empty(4), np.empty((3, 3)), np.empty((3, 3)), \
+        np.empty((3, 3))
+    status, iterations, _ = kc.fuse(measured, catalog, start, q_rel, sigma, model, c_align,
+                                    bound, weight_alignment, reject_outliers,
+                                    _KERNEL_CONSTANTS, keep, q, cov, cov_stars, cov_align)
+    kept = keep.astype(bool)
+    used = {t.name: int(np.count_nonzero(kept[start[j]:start[j + 1]]))
+            for j, t in enumerate(inputs)}
+    if status == _KERNEL_TOO_FEW_STARS:
+        raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, got "
+                         f"{sum(used.values())} ({used})")
+    if status != _KERNEL_OK:        # what np.linalg.inv raises in the reference
+        raise np.linalg.LinAlgError("Singular matrix")
+    return AttitudeSolution(q, cov, cov_stars, cov_align, used, int(iterations)), kept
 
 
 def fuse_exposure_reference(reference: str, exposures: Mapping[str, TrackerExposure],

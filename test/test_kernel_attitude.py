@@ -123,7 +123,8 @@ def _assert_close(got, ref, rtol):
 
 def _assert_equivalent(inputs, bounds, weight_alignment, reject_outliers):
     """The two backends agree: kept stars and iterations exactly, numbers within the scaled
-    tolerance (module doc). Returns the numpy solution, or ``None`` if both refused."""
+    tolerance (module doc). Returns the numpy ``(solution, kept stars, rtol)``, or ``None`` if
+    both refused."""
     try:
         with kernels.reference_only():
             attitude._solve_exposure(inputs, bounds, weight_alignment, reject_outliers)
@@ -145,7 +146,7 @@ def _assert_equivalent(inputs, bounds, weight_alignment, reject_outliers):
     else:
         np.testing.assert_array_equal(got.covariance_alignment_rad2, 0.0)
     assert got.q_ref_in_icrf_xyzw[3] >= 0.0
-    return ref
+    return ref, keep_ref, rtol
 
 
 def test_the_compiled_attitude_kernel_is_active_in_this_install():
@@ -181,9 +182,9 @@ def test_fuse_exposure_compiled_equals_its_readable_reference(seed):
     got = fuse_exposure(*args)
     assert got.stars_used == ref.stars_used and got.stars_rejected == ref.stars_rejected
     inputs, bounds = attitude._exposure_inputs("st1", exposures, noise, estimates)
-    with kernels.reference_only():
-        _, keep = attitude._solve_exposure(inputs, bounds, True, True)
-    rtol = 1e-12 + KAPPA_FACTOR * EPS * _condition(inputs, keep, True)
+    checked = _assert_equivalent(inputs, bounds, True, True)
+    assert checked is not None
+    rtol = checked[2]
     _assert_close(got.q_ref_in_icrf_xyzw, ref.q_ref_in_icrf_xyzw, rtol)
     _assert_close(got.covariance_rad2, ref.covariance_rad2, rtol)
 
@@ -198,7 +199,7 @@ def _engine_inputs(scenario, n, misid_rate):
     recorded = []
 
     def record(reference, exposures, noise, estimates, *args, **kwargs):
-        recorded.append(attitude._exposure_inputs(reference, exposures, noise, estimates))
+        recorded.append((reference, dict(exposures), dict(noise), dict(estimates)))
         return fuse_exposure(reference, exposures, noise, estimates, *args, **kwargs)
 
     mp = pytest.MonkeyPatch()
@@ -219,12 +220,22 @@ def _engine_inputs(scenario, n, misid_rate):
 def test_compiled_equals_numpy_on_the_paper_scenarios_as_the_engine_feeds_them(scenario):
     """From the first exposure (alignment unknown: ``C_t`` large, ``I + M_t C_t`` worst
     conditioned) to the converged estimate; misidentified stars at 0.5 per exposure so the
-    screen rejects some."""
+    screen rejects some. Both levels: the solution from the prepared inputs, and
+    :func:`fuse_exposure` end to end (the kernel forms ``C_t = J_l P J_lᵀ`` itself)."""
     rejected = 0
-    for inputs, bounds in _engine_inputs(scenario, 60, 0.5):
-        ref = _assert_equivalent(inputs, bounds, True, True)
-        assert ref is not None
+    for args in _engine_inputs(scenario, 60, 0.5):
+        inputs, bounds = attitude._exposure_inputs(*args)
+        checked = _assert_equivalent(inputs, bounds, True, True)
+        assert checked is not None
+        ref, _, rtol = checked
         rejected += sum(len(t.measured_unit) for t in inputs) - sum(ref.stars_used.values())
+        with kernels.reference_only():
+            numpy_out = fuse_exposure(*args, validate=False)
+        compiled_out = fuse_exposure(*args, validate=False)
+        assert compiled_out.stars_rejected == numpy_out.stars_rejected
+        assert compiled_out.stars_used == numpy_out.stars_used
+        _assert_close(compiled_out.q_ref_in_icrf_xyzw, numpy_out.q_ref_in_icrf_xyzw, rtol)
+        _assert_close(compiled_out.covariance_rad2, numpy_out.covariance_rad2, rtol)
     assert rejected >= 10          # the screen was exercised (about 30 misidentified stars)
 
 
@@ -261,29 +272,37 @@ def test_the_screen_can_reject_down_to_too_few_stars_and_says_so_on_both_paths()
     assert msgs[0] == msgs[1]
 
 
-def test_the_kernel_checks_shapes_exactly():
+def test_the_kernel_checks_its_arguments_exactly():
     kc = kernels.get("attitude_c")
     n = 3
     good = dict(measured=np.zeros((n, 3)), catalog=np.zeros((n, 3)),
                 start=np.array([0, n], dtype=np.int64), q_rel=np.array([[0.0, 0, 0, 1]]),
-                sigma=np.ones(1), model=np.zeros(1, dtype=np.int64), c=np.zeros((1, 3, 3)),
-                bound=np.ones(1))
-    outs = (np.ones(n, dtype=np.int64), np.empty(4), np.empty((3, 3)), np.empty((3, 3)),
-            np.empty((3, 3)))
+                theta=np.zeros((1, 3)), cov=np.zeros((1, 3, 3)), sigma=np.ones(1),
+                model=np.zeros(1, dtype=np.int64), bound=np.ones(1),
+                keep=np.ones(n, dtype=np.int64), used=np.empty(1, dtype=np.int64))
+    outs = (np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)))
 
     def call(**change):
         a = {**good, **change}
-        return kc.fuse(a["measured"], a["catalog"], a["start"], a["q_rel"], a["sigma"],
-                       a["model"], a["c"], a["bound"], True, True,
-                       attitude._KERNEL_CONSTANTS, *outs)
+        return kc.fuse(a["measured"], a["catalog"], a["start"], a["q_rel"], a["theta"],
+                       a["cov"], a["sigma"], a["model"], a["bound"], True, True,
+                       attitude._KERNEL_CONSTANTS, a["keep"], a["used"], *outs)
 
-    with pytest.raises(ValueError, match="catalog"):
-        call(catalog=np.zeros((n + 1, 3)))
-    with pytest.raises(ValueError, match="start"):
-        call(start=np.array([0, n + 1], dtype=np.int64))
-    with pytest.raises(ValueError, match="c_align"):
-        call(c=np.zeros((2, 3, 3)))
-    with pytest.raises(ValueError, match="dtype"):
-        call(sigma=np.ones(1, dtype=np.float32))
+    for change, match in [({"catalog": np.zeros((n + 1, 3))}, "catalog"),
+                          ({"start": np.array([0, n + 1], dtype=np.int64)}, "start"),
+                          ({"cov": np.zeros((2, 3, 3))}, "cov"),
+                          ({"theta": np.zeros(3)}, "theta"),
+                          ({"sigma": np.ones(1, dtype=np.float32)}, "dtype"),
+                          ({"model": np.array([2], dtype=np.int64)}, "model"),
+                          ({"keep": np.full(n, 2, dtype=np.int64)}, "keep"),
+                          ({"used": np.empty(2, dtype=np.int64)}, "used")]:
+        with pytest.raises(ValueError, match=match):
+            call(**change)
     with pytest.raises(TypeError, match="contiguous"):
         call(measured=np.zeros((3, 6))[:, ::2])
+    with pytest.raises(TypeError, match="writable"):
+        ro = np.empty(4)
+        ro.flags.writeable = False
+        kc.fuse(*[good[k] for k in ("measured", "catalog", "start", "q_rel", "theta", "cov",
+                                    "sigma", "model", "bound")], True, True,
+                attitude._KERNEL_CONSTANTS, good["keep"], good["used"], ro, *outs[1:])

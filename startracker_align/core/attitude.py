@@ -429,12 +429,19 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
     Raises:
         ValueError: as :func:`fuse_attitude`; a tracker without noise model or estimate.
     """
-    inputs, bounds = _exposure_inputs(reference, exposures, noise, estimates)
+    kc = kernels.get("attitude_c")
+    if validate or kc is None:
+        inputs, bounds = _exposure_inputs(reference, exposures, noise, estimates)
     if validate:                             # (names are unique: they are dict keys)
         for t in inputs:
             _check_tracker(t)
-    sol, _ = _solve_exposure(inputs, bounds, weight_alignment, reject_outliers)
-    rejected = {t.name: t.measured_unit.shape[0] - sol.stars_used[t.name] for t in inputs}
+    if kc is not None:
+        # the kernel takes the estimates as they are (J_l in C): no TrackerStars per exposure
+        sol = _fuse_exposure_compiled(kc, reference, exposures, noise, estimates,
+                                      weight_alignment, reject_outliers)
+    else:
+        sol, _ = _solve_exposure(inputs, bounds, weight_alignment, reject_outliers)
+    rejected = {name: exp.stars.count - sol.stars_used[name] for name, exp in exposures.items()}
     stamp = exposures[reference].stamp_ns if stamp_ns is None else int(stamp_ns)
     return FusedAttitude(int(stamp), reference, sol.q_ref_in_icrf_xyzw, sol.covariance_rad2,
                          sol.stars_used, rejected)
@@ -482,41 +489,95 @@ _KERNEL_CONSTANTS: FloatArray = np.array([MIN_SPREAD, OUTLIER_GATE_SIGMA, CONVER
 """The module's constants in the order the kernel takes them."""
 _KERNEL_OK, _KERNEL_TOO_FEW_STARS = 0, 1
 _NOISE_MODEL_CODE: dict[str, int] = {"isotropic": 0, "polar_angles": 1}
+"""The kernel's code of each noise model (``model`` argument)."""
 
 
 def _solve_exposure_compiled(kc: Any, inputs: Sequence[TrackerStars], bounds: Sequence[float],
                              weight_alignment: bool, reject_outliers: bool
                              ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
-    """:func:`_solve_exposure` by the kernel: the inputs stacked into contiguous float64 /
-    int64 arrays once, one C call (preparation, solution, screen), the outputs preallocated."""
-    counts = [len(t.measured_unit) for t in inputs]
-    n = sum(counts)
-    measured = np.ascontiguousarray(
-        np.concatenate([t.measured_unit for t in inputs]).reshape(n, 3), dtype=np.float64)
-    catalog = np.ascontiguousarray(
-        np.concatenate([t.catalog_unit for t in inputs]).reshape(n, 3), dtype=np.float64)
-    start = np.cumsum([0] + counts, dtype=np.int64)
-    q_rel = np.array([t.q_rel_xyzw for t in inputs], dtype=np.float64).reshape(-1, 4)
-    sigma = np.array([t.sigma_rad for t in inputs], dtype=np.float64)
-    model = np.array([_NOISE_MODEL_CODE[t.noise_model] for t in inputs], dtype=np.int64)
-    c_align = np.array([t.alignment_covariance_rad2 for t in inputs],
-                       dtype=np.float64).reshape(-1, 3, 3)
-    bound = np.array(bounds, dtype=np.float64)
+    """:func:`_solve_exposure` by the kernel (``C_t`` already mapped: ``θ = 0``, ``J_l = I``)."""
+    zeros = np.zeros((len(inputs), 3))
+    return _run_kernel(kc, [t.name for t in inputs], [t.measured_unit for t in inputs],
+                       [t.catalog_unit for t in inputs], [t.q_rel_xyzw for t in inputs], zeros,
+                       [t.alignment_covariance_rad2 for t in inputs],
+                       [t.sigma_rad for t in inputs], [t.noise_model for t in inputs], bounds,
+                       weight_alignment, reject_outliers)
+
+
+def _fuse_exposure_compiled(kc: Any, reference: str, exposures: Mapping[str, TrackerExposure],
+                            noise: Mapping[str, NoiseLike],
+                            estimates: Mapping[str, AlignmentEstimate], weight_alignment: bool,
+                            reject_outliers: bool) -> AttitudeSolution:
+    """:func:`fuse_exposure`'s solution by the kernel, from the engine's objects directly:
+    what :func:`_exposure_inputs` gathers (same order, same errors), with ``C_t =
+    J_l(θ̂) P J_l(θ̂)ᵀ`` formed in C."""
+    if reference not in exposures:
+        raise ValueError(f"no exposure of the reference tracker {reference!r}")
+    measured, catalog, q_rel, theta, cov = [], [], [], [], []
+    sigma, model, bound = [], [], []
+    for name, exp in exposures.items():
+        if name not in noise:
+            raise ValueError(f"no noise model for tracker {name!r}")
+        if name == reference:
+            q_rel.append(_IDENTITY_XYZW)
+            theta.append(_ZERO_3)
+            cov.append(_ZERO_33)
+        else:
+            if name not in estimates:
+                raise ValueError(f"no alignment estimate for tracker {name!r}")
+            est = estimates[name]
+            q_rel.append(est.relative_attitude_xyzw)
+            theta.append(est.misalignment_rotvec_rad)
+            cov.append(est.covariance_rad2)
+        nm = noise[name]
+        measured.append(exp.stars.measured_unit)
+        catalog.append(exp.stars.catalog_unit)
+        sigma.append(nm.sigma_rad)
+        model.append(nm.model)
+        bound.append(nm.bound_rad)
+    return _run_kernel(kc, list(exposures), measured, catalog, q_rel, theta, cov, sigma, model,
+                       bound, weight_alignment, reject_outliers)[0]
+
+
+_IDENTITY_XYZW: FloatArray = np.array([0.0, 0.0, 0.0, 1.0])
+_ZERO_3: FloatArray = np.zeros(3)
+_ZERO_33: FloatArray = np.zeros((3, 3))
+
+
+def _run_kernel(kc: Any, names: list[str], measured: Sequence[FloatArray],
+                catalog: Sequence[FloatArray], q_rel: Sequence[FloatArray],
+                theta: Sequence[FloatArray] | FloatArray, cov: Sequence[FloatArray],
+                sigma: Sequence[float], model: Sequence[str], bound: Sequence[float],
+                weight_alignment: bool, reject_outliers: bool
+                ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
+    """One call of ``attitude_c.fuse``: the per-tracker inputs stacked into contiguous float64 /
+    int64 arrays, the outputs preallocated; ``(solution, kept stars (n,))``. Per tracker:
+    ``(m_t, 3)`` measured and catalogue vectors, ``q_rel`` ``(4,)``, ``θ̂`` ``(3,)`` and ``P``
+    ``(3, 3)`` (the kernel forms ``C_t = sym(J_l(θ̂) P J_l(θ̂)ᵀ)``), σ, model, bound."""
+    counts = [len(m) for m in measured]
+    n, n_tr = sum(counts), len(names)
+    start = np.zeros(n_tr + 1, dtype=np.int64)
+    np.cumsum(counts, out=start[1:])
     keep = np.ones(n, dtype=np.int64)
-    q, cov, cov_stars, cov_align = np.empty(4), np.empty((3, 3)), np.empty((3, 3)), \
-        np.empty((3, 3))
-    status, iterations, _ = kc.fuse(measured, catalog, start, q_rel, sigma, model, c_align,
-                                    bound, weight_alignment, reject_outliers,
-                                    _KERNEL_CONSTANTS, keep, q, cov, cov_stars, cov_align)
-    kept = keep.astype(bool)
-    used = {t.name: int(np.count_nonzero(kept[start[j]:start[j + 1]]))
-            for j, t in enumerate(inputs)}
+    used = np.empty(n_tr, dtype=np.int64)
+    q, c, c_stars, c_align = np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    status, iterations, _ = kc.fuse(
+        np.concatenate(measured, dtype=np.float64).reshape(n, 3),
+        np.concatenate(catalog, dtype=np.float64).reshape(n, 3), start,
+        np.array(q_rel, dtype=np.float64).reshape(n_tr, 4),
+        np.array(theta, dtype=np.float64).reshape(n_tr, 3),
+        np.array(cov, dtype=np.float64).reshape(n_tr, 3, 3),
+        np.array(sigma, dtype=np.float64), np.array([_NOISE_MODEL_CODE[m] for m in model]),
+        np.array(bound, dtype=np.float64), weight_alignment, reject_outliers,
+        _KERNEL_CONSTANTS, keep, used, q, c, c_stars, c_align)
+    stars_used = dict(zip(names, used.tolist()))
     if status == _KERNEL_TOO_FEW_STARS:
         raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, got "
-                         f"{sum(used.values())} ({used})")
+                         f"{int(used.sum())} ({stars_used})")
     if status != _KERNEL_OK:        # what np.linalg.inv raises in the reference
         raise np.linalg.LinAlgError("Singular matrix")
-    return AttitudeSolution(q, cov, cov_stars, cov_align, used, int(iterations)), kept
+    return (AttitudeSolution(q, c, c_stars, c_align, stars_used, int(iterations)),
+            keep.astype(bool))
 
 
 def fuse_exposure_reference(reference: str, exposures: Mapping[str, TrackerExposure],

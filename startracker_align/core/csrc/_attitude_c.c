@@ -234,6 +234,31 @@ static void rotvec_to_matrix(const double *t, double *r)
     quat_to_matrix(q, r);
 }
 
+/* C = sym(J_l(theta) P J_l(theta)^T), the alignment covariance of the left error of q_rel
+ * (_exposure_inputs; left_jacobian: J_l = I + c1 [theta]x + c2 [theta]x^2, series below 1e-5).
+ * theta = 0 gives J_l = I exactly, so an already mapped, symmetric P comes back unchanged. */
+static void left_error_covariance(const double *theta, const double *p, double *c)
+{
+    double a = sqrt(theta[0] * theta[0] + theta[1] * theta[1] + theta[2] * theta[2]);
+    double c1, c2;
+    if (a < 1e-5) {
+        c1 = 0.5 - a * a / 24.0;
+        c2 = 1.0 / 6.0 - a * a / 120.0;
+    } else {
+        c1 = (1.0 - cos(a)) / (a * a);
+        c2 = (a - sin(a)) / (a * a * a);
+    }
+    double k[9] = {0.0, -theta[2], theta[1], theta[2], 0.0, -theta[0], -theta[1], theta[0], 0.0};
+    double kk[9], jl[9], tmp[9];
+    mul3(k, k, kk);
+    for (int j = 0; j < 9; j++) {
+        jl[j] = ((j % 4 == 0) ? 1.0 : 0.0) + c1 * k[j] + c2 * kk[j];
+    }
+    mul3(jl, p, tmp);
+    mul3_t(tmp, jl, c);
+    sym3(c);
+}
+
 /* the canonical unit quaternion of the rotation matrix r (matrix_to_quat: Shepperd) */
 static void matrix_to_quat(const double *r, double *q)
 {
@@ -329,7 +354,7 @@ typedef struct {
     Py_ssize_t n, n_trackers;
     const double *catalog;          /* (n, 3) r_i, icrf */
     const long long *start;         /* (T + 1,) */
-    const double *c_align;          /* (T, 3, 3) C_t */
+    double *c_align;                /* (T, 3, 3) C_t */
     double *body;                   /* (n, 3) b_i = R_t b~_i */
     double *sig_ref;                /* (n, 3, 3) R_t Sigma_i R_t^T */
     double *weight;                 /* (n,) w_i = 2 / tr Sigma_i */
@@ -346,11 +371,13 @@ typedef struct {
     long long iterations;
 } att_solution;
 
-/* _PreparedTrackers.build: b_i, Sigma_i (tangent_covariances) in <ref> axes, w_i. */
+/* _PreparedTrackers.build: C_t; b_i, Sigma_i (tangent_covariances) in <ref> axes, w_i. */
 static void prepare(att_problem *p, const double *measured, const double *q_rel,
-                    const double *sigma, const long long *model)
+                    const double *theta, const double *cov, const double *sigma,
+                    const long long *model)
 {
     for (Py_ssize_t t = 0; t < p->n_trackers; t++) {
+        left_error_covariance(theta + 3 * t, cov + 9 * t, p->c_align + 9 * t);
         double rot[9];
         quat_to_matrix(q_rel + 4 * t, rot);
         for (long long i = p->start[t]; i < p->start[t + 1]; i++) {
@@ -645,16 +672,21 @@ static int screen(att_problem *p, long long *keep, const double *bound, int weig
     return status;
 }
 
-#define N_ARGS 14
+/* the arguments of fuse(), in order (weight_alignment, reject_outliers follow "bound") */
+enum {
+    A_MEASURED, A_CATALOG, A_START, A_Q_REL, A_THETA, A_COV, A_SIGMA, A_MODEL, A_BOUND,
+    A_CONSTANTS, A_KEEP, A_USED, A_Q_OUT, A_COV_OUT, A_COV_STARS_OUT, A_COV_ALIGN_OUT, N_ARGS
+};
 
 static PyObject *fuse(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *obj[N_ARGS];
     int weight_alignment, reject_outliers;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOppOOOOOO", &obj[0], &obj[1], &obj[2], &obj[3],
-                          &obj[4], &obj[5], &obj[6], &obj[7], &weight_alignment,
-                          &reject_outliers, &obj[8], &obj[9], &obj[10], &obj[11], &obj[12],
-                          &obj[13])) {
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOppOOOOOOO", &obj[0], &obj[1], &obj[2], &obj[3],
+                          &obj[4], &obj[5], &obj[6], &obj[7], &obj[8], &weight_alignment,
+                          &reject_outliers, &obj[9], &obj[10], &obj[11], &obj[12], &obj[13],
+                          &obj[14], &obj[15])) {
         return NULL;
     }
     sta_buffer buf[N_ARGS];
@@ -663,38 +695,41 @@ static PyObject *fuse(PyObject *self, PyObject *args)
     }
     PyObject *result = NULL;
     double *work = NULL;
-    Py_ssize_t sh_meas[2] = {-1, 3}, sh_cat[2] = {-1, 3}, sh_start[1] = {-1};
-    if (sta_get_f64(obj[0], &buf[0], "measured", 2, sh_meas, 0) != 0) {
+    int *c_nonzero = NULL;
+    Py_ssize_t sh_meas[2] = {-1, 3}, sh_start[1] = {-1};
+    if (sta_get_f64(obj[A_MEASURED], &buf[A_MEASURED], "measured", 2, sh_meas, 0) != 0
+            || sta_get_i64(obj[A_START], &buf[A_START], "start", 1, sh_start, 0) != 0) {
         goto done;
     }
-    Py_ssize_t n = sh_meas[0];
-    sh_cat[0] = n;
-    if (sta_get_f64(obj[1], &buf[1], "catalog", 2, sh_cat, 0) != 0
-            || sta_get_i64(obj[2], &buf[2], "start", 1, sh_start, 0) != 0) {
-        goto done;
-    }
-    Py_ssize_t n_tr = sh_start[0] - 1;
+    Py_ssize_t n = sh_meas[0], n_tr = sh_start[0] - 1;
     if (n_tr < 1) {
         PyErr_SetString(PyExc_ValueError, "start must have at least 2 entries");
         goto done;
     }
-    Py_ssize_t sh_q[2] = {n_tr, 4}, sh_t[1] = {n_tr}, sh_c[3] = {n_tr, 3, 3};
-    Py_ssize_t sh_keep[1] = {n}, sh_4[1] = {4}, sh_33a[2] = {3, 3}, sh_33b[2] = {3, 3};
-    Py_ssize_t sh_33c[2] = {3, 3}, sh_const[1] = {4};
-    if (sta_get_f64(obj[3], &buf[3], "q_rel", 2, sh_q, 0) != 0
-            || sta_get_f64(obj[4], &buf[4], "sigma", 1, sh_t, 0) != 0
-            || sta_get_i64(obj[5], &buf[5], "model", 1, sh_t, 0) != 0
-            || sta_get_f64(obj[6], &buf[6], "c_align", 3, sh_c, 0) != 0
-            || sta_get_f64(obj[7], &buf[7], "bound", 1, sh_t, 0) != 0
-            || sta_get_f64(obj[8], &buf[8], "constants", 1, sh_const, 0) != 0
-            || sta_get_i64(obj[9], &buf[9], "keep", 1, sh_keep, 1) != 0
-            || sta_get_f64(obj[10], &buf[10], "q_out", 1, sh_4, 1) != 0
-            || sta_get_f64(obj[11], &buf[11], "cov_out", 2, sh_33a, 1) != 0
-            || sta_get_f64(obj[12], &buf[12], "cov_stars_out", 2, sh_33b, 1) != 0
-            || sta_get_f64(obj[13], &buf[13], "cov_align_out", 2, sh_33c, 1) != 0) {
+    Py_ssize_t sh_cat[2] = {n, 3}, sh_q[2] = {n_tr, 4}, sh_th[2] = {n_tr, 3};
+    Py_ssize_t sh_c[3] = {n_tr, 3, 3}, sh_t1[1] = {n_tr}, sh_t2[1] = {n_tr}, sh_t3[1] = {n_tr};
+    Py_ssize_t sh_t4[1] = {n_tr}, sh_const[1] = {4}, sh_keep[1] = {n}, sh_4[1] = {4};
+    Py_ssize_t sh_33a[2] = {3, 3}, sh_33b[2] = {3, 3}, sh_33c[2] = {3, 3};
+    if (sta_get_f64(obj[A_CATALOG], &buf[A_CATALOG], "catalog", 2, sh_cat, 0) != 0
+            || sta_get_f64(obj[A_Q_REL], &buf[A_Q_REL], "q_rel", 2, sh_q, 0) != 0
+            || sta_get_f64(obj[A_THETA], &buf[A_THETA], "theta", 2, sh_th, 0) != 0
+            || sta_get_f64(obj[A_COV], &buf[A_COV], "cov", 3, sh_c, 0) != 0
+            || sta_get_f64(obj[A_SIGMA], &buf[A_SIGMA], "sigma", 1, sh_t1, 0) != 0
+            || sta_get_i64(obj[A_MODEL], &buf[A_MODEL], "model", 1, sh_t2, 0) != 0
+            || sta_get_f64(obj[A_BOUND], &buf[A_BOUND], "bound", 1, sh_t3, 0) != 0
+            || sta_get_f64(obj[A_CONSTANTS], &buf[A_CONSTANTS], "constants", 1, sh_const,
+                           0) != 0
+            || sta_get_i64(obj[A_KEEP], &buf[A_KEEP], "keep", 1, sh_keep, 1) != 0
+            || sta_get_i64(obj[A_USED], &buf[A_USED], "used", 1, sh_t4, 1) != 0
+            || sta_get_f64(obj[A_Q_OUT], &buf[A_Q_OUT], "q_out", 1, sh_4, 1) != 0
+            || sta_get_f64(obj[A_COV_OUT], &buf[A_COV_OUT], "cov_out", 2, sh_33a, 1) != 0
+            || sta_get_f64(obj[A_COV_STARS_OUT], &buf[A_COV_STARS_OUT], "cov_stars_out", 2,
+                           sh_33b, 1) != 0
+            || sta_get_f64(obj[A_COV_ALIGN_OUT], &buf[A_COV_ALIGN_OUT], "cov_align_out", 2,
+                           sh_33c, 1) != 0) {
         goto done;
     }
-    const long long *start = STA_I64(buf[2]);
+    const long long *start = STA_I64(buf[A_START]);
     if (start[0] != 0 || start[n_tr] != n) {
         PyErr_SetString(PyExc_ValueError, "start must run from 0 to the number of stars");
         goto done;
@@ -705,48 +740,69 @@ static PyObject *fuse(PyObject *self, PyObject *args)
             goto done;
         }
     }
-    const double *cst = STA_F64(buf[8]);
+    const long long *model = STA_I64(buf[A_MODEL]);
+    for (Py_ssize_t t = 0; t < n_tr; t++) {
+        if (model[t] != 0 && model[t] != 1) {
+            PyErr_SetString(PyExc_ValueError, "model must be 0 (isotropic) or 1 (polar_angles)");
+            goto done;
+        }
+    }
+    const double *cst = STA_F64(buf[A_CONSTANTS]);
     if (!(cst[3] >= 1.0 && cst[3] <= 1000.0)) {
         PyErr_SetString(PyExc_ValueError, "constants[3] (MAX_ITERATIONS) must be in [1, 1000]");
         goto done;
     }
     att_const k_ = {cst[0], cst[1], cst[2], (long long)cst[3]};
-    /* one block of work space: body (3n), sig_ref (9n), weight (n), M_t, K_t (9T each) */
-    size_t n_doubles = (size_t)(13 * n + 18 * n_tr + 1);
-    work = malloc(n_doubles * sizeof(double));
-    int *c_nonzero = malloc((size_t)(n_tr + 1) * sizeof(int));
+    long long *keep = STA_I64(buf[A_KEEP]);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (keep[i] != 0 && keep[i] != 1) {
+            PyErr_SetString(PyExc_ValueError, "keep must hold 0 or 1");
+            goto done;
+        }
+    }
+    /* one block of work space: body (3n), sig_ref (9n), weight (n), M_t, K_t, C_t (9T each) */
+    work = malloc((size_t)(13 * n + 27 * n_tr + 1) * sizeof(double));
+    c_nonzero = malloc((size_t)(n_tr + 1) * sizeof(int));
     if (work == NULL || c_nonzero == NULL) {
-        free(c_nonzero);
         PyErr_NoMemory();
         goto done;
     }
-    att_problem p = {n, n_tr, STA_F64(buf[1]), start, STA_F64(buf[6]), work, work + 3 * n,
-                     work + 12 * n, work + 13 * n, work + 13 * n + 9 * n_tr, c_nonzero, 0};
-    prepare(&p, STA_F64(buf[0]), STA_F64(buf[3]), STA_F64(buf[4]), STA_I64(buf[5]));
-    long long *keep = STA_I64(buf[9]);
+    att_problem p = {n, n_tr, STA_F64(buf[A_CATALOG]), start, work + 13 * n + 18 * n_tr, work,
+                     work + 3 * n, work + 12 * n, work + 13 * n, work + 13 * n + 9 * n_tr,
+                     c_nonzero, 0};
     att_solution sol;
     long long n_rejected = 0;
     int status;
     Py_BEGIN_ALLOW_THREADS
+    prepare(&p, STA_F64(buf[A_MEASURED]), STA_F64(buf[A_Q_REL]), STA_F64(buf[A_THETA]),
+            STA_F64(buf[A_COV]), STA_F64(buf[A_SIGMA]), model);
     status = solve(&p, keep, weight_alignment, &k_, &sol);
     if (status == ATT_OK && reject_outliers) {
-        status = screen(&p, keep, STA_F64(buf[7]), weight_alignment, &k_, &sol, &n_rejected);
+        status = screen(&p, keep, STA_F64(buf[A_BOUND]), weight_alignment, &k_, &sol,
+                        &n_rejected);
     }
     Py_END_ALLOW_THREADS
-    free(c_nonzero);
     if (status < 0) {
         PyErr_NoMemory();
         goto done;
     }
+    long long *used = STA_I64(buf[A_USED]);
+    for (Py_ssize_t t = 0; t < n_tr; t++) {
+        used[t] = 0;
+        for (long long i = start[t]; i < start[t + 1]; i++) {
+            used[t] += keep[i];
+        }
+    }
     if (status == ATT_OK) {
-        memcpy(STA_F64(buf[10]), sol.q, 4 * sizeof(double));
-        memcpy(STA_F64(buf[11]), sol.cov, 9 * sizeof(double));
-        memcpy(STA_F64(buf[12]), sol.cov_stars, 9 * sizeof(double));
-        memcpy(STA_F64(buf[13]), sol.cov_align, 9 * sizeof(double));
+        memcpy(STA_F64(buf[A_Q_OUT]), sol.q, 4 * sizeof(double));
+        memcpy(STA_F64(buf[A_COV_OUT]), sol.cov, 9 * sizeof(double));
+        memcpy(STA_F64(buf[A_COV_STARS_OUT]), sol.cov_stars, 9 * sizeof(double));
+        memcpy(STA_F64(buf[A_COV_ALIGN_OUT]), sol.cov_align, 9 * sizeof(double));
     }
     result = Py_BuildValue("iLL", status, status == ATT_OK ? sol.iterations : 0LL, n_rejected);
 done:
     free(work);
+    free(c_nonzero);
     for (int i = 0; i < N_ARGS; i++) {
         sta_release(&buf[i]);
     }
@@ -755,11 +811,13 @@ done:
 
 static PyMethodDef methods[] = {
     {"fuse", fuse, METH_VARARGS,
-     "fuse(measured (n,3), catalog (n,3), start (T+1,) int64, q_rel (T,4), sigma (T,),\n"
-     "     model (T,) int64 (0 isotropic, 1 polar_angles), c_align (T,3,3), bound (T,),\n"
-     "     weight_alignment, reject_outliers, constants (4,) [MIN_SPREAD, OUTLIER_GATE_SIGMA,\n"
-     "     CONVERGED_RAD, MAX_ITERATIONS], keep (n,) int64 in/out, q_out (4,), cov_out (3,3),\n"
-     "     cov_stars_out (3,3), cov_align_out (3,3)) -> (status, iterations, n_rejected)\n"
+     "fuse(measured (n,3), catalog (n,3), start (T+1,) int64, q_rel (T,4), theta (T,3),\n"
+     "     cov (T,3,3), sigma (T,), model (T,) int64 (0 isotropic, 1 polar_angles),\n"
+     "     bound (T,), weight_alignment, reject_outliers, constants (4,) [MIN_SPREAD,\n"
+     "     OUTLIER_GATE_SIGMA, CONVERGED_RAD, MAX_ITERATIONS], keep (n,) int64 in/out,\n"
+     "     used (T,) int64 out, q_out (4,), cov_out (3,3), cov_stars_out (3,3),\n"
+     "     cov_align_out (3,3)) -> (status, iterations, n_rejected)\n"
+     "C_t = sym(J_l(theta_t) cov_t J_l(theta_t)^T) (theta = 0: cov_t as it is).\n"
      "status 0: solved; 1: fewer than two non-parallel stars; 2: a singular 3x3 matrix.\n"
      "The fused attitude of one exposure with its outlier screen (core/attitude.py)."},
     {NULL, NULL, 0, NULL}

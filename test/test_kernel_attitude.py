@@ -116,6 +116,18 @@ def _condition(inputs, keep, weight_alignment):
     return float(np.linalg.cond(lam)) + kappa_k
 
 
+def _refinement_has_work(inputs, keep, weight_alignment):
+    """Whether Gauss–Newton moves the Wahba start: some kept star belongs to a tracker with a
+    non-zero alignment covariance. If none does, the start is already the optimum, the first
+    step is the start's rounding (~eps · κ(Λ) rad, near ``CONVERGED_RAD`` = 1e-13 rad for
+    κ ≳ 500) and the iteration count (1 or 2) is decided by rounding — not a generic input."""
+    if not weight_alignment:
+        return False
+    start = np.cumsum([0] + [len(t.measured_unit) for t in inputs])
+    return any(np.any(t.alignment_covariance_rad2 != 0.0) and keep[start[j]:start[j + 1]].any()
+               for j, t in enumerate(inputs))
+
+
 def _assert_close(got, ref, rtol):
     """``|got − ref| <= rtol · max|ref|`` elementwise (the scale of the array)."""
     np.testing.assert_allclose(got, ref, rtol=0, atol=rtol * float(np.max(np.abs(ref))))
@@ -136,7 +148,10 @@ def _assert_equivalent(inputs, bounds, weight_alignment, reject_outliers):
     (ref, keep_ref), (got, keep_got) = _both(inputs, bounds, weight_alignment, reject_outliers)
     np.testing.assert_array_equal(keep_got, keep_ref)
     assert got.stars_used == ref.stars_used
-    assert got.iterations == ref.iterations
+    if _refinement_has_work(inputs, keep_ref, weight_alignment):
+        assert got.iterations == ref.iterations
+    else:           # the start is the optimum: the count is its rounding against CONVERGED_RAD
+        assert abs(got.iterations - ref.iterations) <= 1
     rtol = 1e-12 + KAPPA_FACTOR * EPS * _condition(inputs, keep_ref, weight_alignment)
     _assert_close(got.q_ref_in_icrf_xyzw, ref.q_ref_in_icrf_xyzw, rtol)
     _assert_close(got.covariance_rad2, ref.covariance_rad2, rtol)

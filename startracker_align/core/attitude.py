@@ -65,6 +65,11 @@ Outliers. Stars flagged ``False`` in a tracker's ``keep`` mask are left out. :fu
 exceeds ``bound_t + OUTLIER_GATE_SIGMA · sqrt(λmax(C_t) + λmax(C_e))`` is dropped and the
 solution repeated, until none does (a misidentified star is degrees off).
 
+Implementations: :func:`fuse_attitude` / :func:`fuse_exposure_reference` are the readable
+form; :func:`fuse_exposure` runs either the numpy fast path (:class:`_PreparedTrackers`) or the
+compiled kernel ``core/csrc/_attitude_c.c`` (``core.kernels``), which starts Gauss–Newton from
+Davenport's q-method instead of the SVD (same optimum; why, in the C file's header).
+
 From an estimator to ``C_t`` (:func:`estimate_covariance_rad2`): the hybrid estimator publishes
 the GLS centre, so its GLS covariance is used; every other estimator's ``shape_rad2`` is read as
 a 3-σ region, ``C = P / χ²₃(0.9973)`` (exact for ``gls``, ``rls``, ``naive``, ``wahba``, whose
@@ -76,6 +81,7 @@ of ``q_rel`` is ``J_l(θ̂) C J_l(θ̂)ᵀ`` (``Exp(θ̂ + δ) ≈ Exp(J_l δ) E
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import itertools
 from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
@@ -406,10 +412,19 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
                   reject_outliers: bool = True, *, validate: bool = True) -> FusedAttitude:
     """Fused attitude of one matched exposure (what ``AlignmentEngine`` publishes).
 
-    The same solution and outlier screen as :func:`fuse_exposure_reference` (which repeats
-    :func:`fuse_attitude`, validation included, per rejected star), with the inputs prepared
-    once (:class:`_PreparedTrackers`) and the screen vectorised over all stars: equal to it
-    within rounding (tested).
+    The same solution and outlier screen as :func:`fuse_exposure_reference` (the readable
+    specification: :func:`fuse_attitude`, validation included, repeated per rejected star), in
+    one of two fast implementations, chosen by :mod:`~startracker_align.core.kernels`:
+
+    * ``compiled`` (default when built): the kernel ``attitude_c``
+      (``core/csrc/_attitude_c.c``), preparation, solution and the whole screen in one C call;
+    * ``reference``: the numpy path (:func:`_solve_exposure`: inputs prepared once by
+      :class:`_PreparedTrackers`, the screen vectorised over all stars) — the kernel's
+      reference, equal to :func:`fuse_exposure_reference` bit for bit in the covariance.
+
+    All three keep and reject the same stars; their numbers agree within rounding scaled by
+    the conditioning of the exposure (``test/test_kernel_attitude.py`` says how much). The
+    engine, hence the node and ``process``, run this function: the same path, the same bits.
 
     Args:
         reference: ``<ref>``; must be a key of ``exposures``.
@@ -556,8 +571,7 @@ def _run_kernel(kc: Any, names: list[str], measured: Sequence[FloatArray],
     ``(3, 3)`` (the kernel forms ``C_t = sym(J_l(θ̂) P J_l(θ̂)ᵀ)``), σ, model, bound."""
     counts = [len(m) for m in measured]
     n, n_tr = sum(counts), len(names)
-    start = np.zeros(n_tr + 1, dtype=np.int64)
-    np.cumsum(counts, out=start[1:])
+    start = np.array([0, *itertools.accumulate(counts)], dtype=np.int64)  # (T + 1,)
     keep = np.ones(n, dtype=np.int64)
     used = np.empty(n_tr, dtype=np.int64)
     q, c, c_stars, c_align = np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
@@ -587,7 +601,8 @@ def fuse_exposure_reference(reference: str, exposures: Mapping[str, TrackerExpos
                             reject_outliers: bool = True) -> FusedAttitude:
     """The readable form of :func:`fuse_exposure` (same arguments, same result within
     rounding): the outlier screen of the module doc around :func:`fuse_attitude`, tracker by
-    tracker. Kept as the reference the fast path is tested against; not used by the engine."""
+    tracker. The specification both fast paths of :func:`fuse_exposure` (numpy and compiled)
+    are tested against; not used by the engine, and not switched by ``core.kernels``."""
     inputs, bounds = _exposure_inputs(reference, exposures, noise, estimates)
     initial = [t.count for t in (e.stars for e in exposures.values())]
     sol = fuse_attitude(inputs, weight_alignment)

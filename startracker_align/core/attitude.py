@@ -65,6 +65,11 @@ Outliers. Stars flagged ``False`` in a tracker's ``keep`` mask are left out. :fu
 exceeds ``bound_t + OUTLIER_GATE_SIGMA · sqrt(λmax(C_t) + λmax(C_e))`` is dropped and the
 solution repeated, until none does (a misidentified star is degrees off).
 
+Implementations: :func:`fuse_attitude` / :func:`fuse_exposure_reference` are the readable
+form; :func:`fuse_exposure` runs either the numpy fast path (:class:`_PreparedTrackers`) or the
+compiled kernel ``core/csrc/_attitude_c.c`` (``core.kernels``), which starts Gauss–Newton from
+Davenport's q-method instead of the SVD (same optimum; why, in the C file's header).
+
 From an estimator to ``C_t`` (:func:`estimate_covariance_rad2`): the hybrid estimator publishes
 the GLS centre, so its GLS covariance is used; every other estimator's ``shape_rad2`` is read as
 a 3-σ region, ``C = P / χ²₃(0.9973)`` (exact for ``gls``, ``rls``, ``naive``, ``wahba``, whose
@@ -76,11 +81,13 @@ of ``q_rel`` is ``J_l(θ̂) C J_l(θ̂)ᵀ`` (``Exp(θ̂ + δ) ≈ Exp(J_l δ) E
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import itertools
 from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
+from . import kernels
 from .measurement import NOISE_MODELS, tangent_covariances
 from .rotations import (left_jacobian, matrix_to_quat, quat_conjugate,
                         quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_matrix, skew,
@@ -405,10 +412,19 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
                   reject_outliers: bool = True, *, validate: bool = True) -> FusedAttitude:
     """Fused attitude of one matched exposure (what ``AlignmentEngine`` publishes).
 
-    The same solution and outlier screen as :func:`fuse_exposure_reference` (which repeats
-    :func:`fuse_attitude`, validation included, per rejected star), with the inputs prepared
-    once (:class:`_PreparedTrackers`) and the screen vectorised over all stars: equal to it
-    within rounding (tested).
+    The same solution and outlier screen as :func:`fuse_exposure_reference` (the readable
+    specification: :func:`fuse_attitude`, validation included, repeated per rejected star), in
+    one of two fast implementations, chosen by :mod:`~startracker_align.core.kernels`:
+
+    * ``compiled`` (default when built): the kernel ``attitude_c``
+      (``core/csrc/_attitude_c.c``), preparation, solution and the whole screen in one C call;
+    * ``reference``: the numpy path (:func:`_solve_exposure`: inputs prepared once by
+      :class:`_PreparedTrackers`, the screen vectorised over all stars) — the kernel's
+      reference, equal to :func:`fuse_exposure_reference` bit for bit in the covariance.
+
+    All three keep and reject the same stars; their numbers agree within rounding scaled by
+    the conditioning of the exposure (``test/test_kernel_attitude.py`` says how much). The
+    engine, hence the node and ``process``, run this function: the same path, the same bits.
 
     Args:
         reference: ``<ref>``; must be a key of ``exposures``.
@@ -428,10 +444,39 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
     Raises:
         ValueError: as :func:`fuse_attitude`; a tracker without noise model or estimate.
     """
-    inputs, bounds = _exposure_inputs(reference, exposures, noise, estimates)
+    kc = kernels.get("attitude_c")
+    if validate or kc is None:
+        inputs, bounds = _exposure_inputs(reference, exposures, noise, estimates)
     if validate:                             # (names are unique: they are dict keys)
         for t in inputs:
             _check_tracker(t)
+    if kc is not None:
+        # the kernel takes the estimates as they are (J_l in C): no TrackerStars per exposure
+        sol = _fuse_exposure_compiled(kc, reference, exposures, noise, estimates,
+                                      weight_alignment, reject_outliers)
+    else:
+        sol, _ = _solve_exposure(inputs, bounds, weight_alignment, reject_outliers)
+    rejected = {name: exp.stars.count - sol.stars_used[name] for name, exp in exposures.items()}
+    stamp = exposures[reference].stamp_ns if stamp_ns is None else int(stamp_ns)
+    return FusedAttitude(int(stamp), reference, sol.q_ref_in_icrf_xyzw, sol.covariance_rad2,
+                         sol.stars_used, rejected)
+
+
+def _solve_exposure(inputs: Sequence[TrackerStars], bounds: Sequence[float],
+                    weight_alignment: bool, reject_outliers: bool
+                    ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
+    """The solution of :func:`fuse_exposure` after its outlier screen, and the kept stars
+    ``(n,)`` (stacked in input order); ``inputs`` taken as valid, their ``keep`` not read.
+
+    Two implementations of one computation: the compiled kernel ``attitude_c``
+    (``core/csrc/_attitude_c.c``) when :mod:`~startracker_align.core.kernels` enables it,
+    else the numpy code below (:class:`_PreparedTrackers` and the vectorised screen), which is
+    the kernel's reference. Both are tested against each other and against
+    :func:`fuse_exposure_reference` (``test/test_kernel_attitude.py``).
+    """
+    kc = kernels.get("attitude_c")
+    if kc is not None:
+        return _solve_exposure_compiled(kc, inputs, bounds, weight_alignment, reject_outliers)
     prep = _PreparedTrackers.build(inputs)
     keep = np.ones(len(prep.tracker), dtype=bool)
     sol = prep.solve(keep, weight_alignment)
@@ -451,10 +496,102 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
             break
         keep[i] = False
         sol = prep.solve(keep, weight_alignment)
-    rejected = {t.name: t.measured_unit.shape[0] - sol.stars_used[t.name] for t in inputs}
-    stamp = exposures[reference].stamp_ns if stamp_ns is None else int(stamp_ns)
-    return FusedAttitude(int(stamp), reference, sol.q_ref_in_icrf_xyzw, sol.covariance_rad2,
-                         sol.stars_used, rejected)
+    return sol, keep
+
+
+_KERNEL_CONSTANTS: FloatArray = np.array([MIN_SPREAD, OUTLIER_GATE_SIGMA, CONVERGED_RAD,
+                                          float(MAX_ITERATIONS)])
+"""The module's constants in the order the kernel takes them."""
+_KERNEL_OK, _KERNEL_TOO_FEW_STARS = 0, 1
+_NOISE_MODEL_CODE: dict[str, int] = {"isotropic": 0, "polar_angles": 1}
+"""The kernel's code of each noise model (``model`` argument)."""
+
+
+def _solve_exposure_compiled(kc: Any, inputs: Sequence[TrackerStars], bounds: Sequence[float],
+                             weight_alignment: bool, reject_outliers: bool
+                             ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
+    """:func:`_solve_exposure` by the kernel (``C_t`` already mapped: ``θ = 0``, ``J_l = I``)."""
+    zeros = np.zeros((len(inputs), 3))
+    return _run_kernel(kc, [t.name for t in inputs], [t.measured_unit for t in inputs],
+                       [t.catalog_unit for t in inputs], [t.q_rel_xyzw for t in inputs], zeros,
+                       [t.alignment_covariance_rad2 for t in inputs],
+                       [t.sigma_rad for t in inputs], [t.noise_model for t in inputs], bounds,
+                       weight_alignment, reject_outliers)
+
+
+def _fuse_exposure_compiled(kc: Any, reference: str, exposures: Mapping[str, TrackerExposure],
+                            noise: Mapping[str, NoiseLike],
+                            estimates: Mapping[str, AlignmentEstimate], weight_alignment: bool,
+                            reject_outliers: bool) -> AttitudeSolution:
+    """:func:`fuse_exposure`'s solution by the kernel, from the engine's objects directly:
+    what :func:`_exposure_inputs` gathers (same order, same errors), with ``C_t =
+    J_l(θ̂) P J_l(θ̂)ᵀ`` formed in C."""
+    if reference not in exposures:
+        raise ValueError(f"no exposure of the reference tracker {reference!r}")
+    measured, catalog, q_rel, theta, cov = [], [], [], [], []
+    sigma, model, bound = [], [], []
+    for name, exp in exposures.items():
+        if name not in noise:
+            raise ValueError(f"no noise model for tracker {name!r}")
+        if name == reference:
+            q_rel.append(_IDENTITY_XYZW)
+            theta.append(_ZERO_3)
+            cov.append(_ZERO_33)
+        else:
+            if name not in estimates:
+                raise ValueError(f"no alignment estimate for tracker {name!r}")
+            est = estimates[name]
+            q_rel.append(est.relative_attitude_xyzw)
+            theta.append(est.misalignment_rotvec_rad)
+            cov.append(est.covariance_rad2)
+        nm = noise[name]
+        measured.append(exp.stars.measured_unit)
+        catalog.append(exp.stars.catalog_unit)
+        sigma.append(nm.sigma_rad)
+        model.append(nm.model)
+        bound.append(nm.bound_rad)
+    return _run_kernel(kc, list(exposures), measured, catalog, q_rel, theta, cov, sigma, model,
+                       bound, weight_alignment, reject_outliers)[0]
+
+
+_IDENTITY_XYZW: FloatArray = np.array([0.0, 0.0, 0.0, 1.0])
+_ZERO_3: FloatArray = np.zeros(3)
+_ZERO_33: FloatArray = np.zeros((3, 3))
+
+
+def _run_kernel(kc: Any, names: list[str], measured: Sequence[FloatArray],
+                catalog: Sequence[FloatArray], q_rel: Sequence[FloatArray],
+                theta: Sequence[FloatArray] | FloatArray, cov: Sequence[FloatArray],
+                sigma: Sequence[float], model: Sequence[str], bound: Sequence[float],
+                weight_alignment: bool, reject_outliers: bool
+                ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
+    """One call of ``attitude_c.fuse``: the per-tracker inputs stacked into contiguous float64 /
+    int64 arrays, the outputs preallocated; ``(solution, kept stars (n,))``. Per tracker:
+    ``(m_t, 3)`` measured and catalogue vectors, ``q_rel`` ``(4,)``, ``θ̂`` ``(3,)`` and ``P``
+    ``(3, 3)`` (the kernel forms ``C_t = sym(J_l(θ̂) P J_l(θ̂)ᵀ)``), σ, model, bound."""
+    counts = [len(m) for m in measured]
+    n, n_tr = sum(counts), len(names)
+    start = np.array([0, *itertools.accumulate(counts)], dtype=np.int64)  # (T + 1,)
+    keep = np.ones(n, dtype=np.int64)
+    used = np.empty(n_tr, dtype=np.int64)
+    q, c, c_stars, c_align = np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    status, iterations, _ = kc.fuse(
+        np.concatenate(measured, dtype=np.float64).reshape(n, 3),
+        np.concatenate(catalog, dtype=np.float64).reshape(n, 3), start,
+        np.array(q_rel, dtype=np.float64).reshape(n_tr, 4),
+        np.array(theta, dtype=np.float64).reshape(n_tr, 3),
+        np.array(cov, dtype=np.float64).reshape(n_tr, 3, 3),
+        np.array(sigma, dtype=np.float64), np.array([_NOISE_MODEL_CODE[m] for m in model]),
+        np.array(bound, dtype=np.float64), weight_alignment, reject_outliers,
+        _KERNEL_CONSTANTS, keep, used, q, c, c_stars, c_align)
+    stars_used = dict(zip(names, used.tolist()))
+    if status == _KERNEL_TOO_FEW_STARS:
+        raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, got "
+                         f"{int(used.sum())} ({stars_used})")
+    if status != _KERNEL_OK:        # what np.linalg.inv raises in the reference
+        raise np.linalg.LinAlgError("Singular matrix")
+    return (AttitudeSolution(q, c, c_stars, c_align, stars_used, int(iterations)),
+            keep.astype(bool))
 
 
 def fuse_exposure_reference(reference: str, exposures: Mapping[str, TrackerExposure],
@@ -464,7 +601,8 @@ def fuse_exposure_reference(reference: str, exposures: Mapping[str, TrackerExpos
                             reject_outliers: bool = True) -> FusedAttitude:
     """The readable form of :func:`fuse_exposure` (same arguments, same result within
     rounding): the outlier screen of the module doc around :func:`fuse_attitude`, tracker by
-    tracker. Kept as the reference the fast path is tested against; not used by the engine."""
+    tracker. The specification both fast paths of :func:`fuse_exposure` (numpy and compiled)
+    are tested against; not used by the engine, and not switched by ``core.kernels``."""
     inputs, bounds = _exposure_inputs(reference, exposures, noise, estimates)
     initial = [t.count for t in (e.stars for e in exposures.values())]
     sol = fuse_attitude(inputs, weight_alignment)

@@ -13,6 +13,7 @@ from startracker_align.core.attitude import (AlignmentEstimate, TrackerStars,
                                              estimate_covariance_rad2, fuse_attitude,
                                              fuse_exposure, fuse_exposure_reference,
                                              rotvec_error_rad, wahba_svd)
+from startracker_align.core import kernels
 from startracker_align.core.config import AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine
 from startracker_align.core.estimators import (COVARIANCE_ELLIPSOID_SCALE, ExposureContext,
@@ -304,6 +305,13 @@ def _assert_close_relative(got, ref, rtol=1e-12):
        reject_outliers=st.booleans())
 def test_fuse_exposure_equals_its_readable_reference_within_1e_12(
         seed, weight_alignment, reject_outliers):
+    """The numpy fast path (``kernels.reference_only()``) against the readable form; the
+    compiled kernel against both: ``test_kernel_attitude.py`` (tolerance scaled by κ)."""
+    with kernels.reference_only():
+        _fast_path_equals_the_readable_reference(seed, weight_alignment, reject_outliers)
+
+
+def _fast_path_equals_the_readable_reference(seed, weight_alignment, reject_outliers):
     exposures, noise, estimates = _random_exposure(seed)
     args = ("st1", exposures, noise, estimates, None, weight_alignment, reject_outliers)
     try:

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from startracker_align.benchmarks import accuracy as bench
 
 
@@ -84,3 +86,74 @@ def test_bag_throughput_failed_targets():
         f"{target:.0f})",
         "staged engine pass (all/hybrid) ends at the end-to-end estimate",
     ]
+
+
+def _has_baseline_history():
+    from startracker_align.benchmarks import throughput
+
+    root = throughput.source_root()
+    return throughput._git(root, "cat-file", "-e",
+                           f"{throughput.BASELINE_COMMIT}^{{commit}}").returncode == 0
+
+
+def test_bag_throughput_prints_the_release_baseline_side_by_side(tmp_path, monkeypatch, capsys):
+    """``bench --bags`` on a tiny bag: release 0.1.0 (from the git history) and this version
+    both process the bag the current ``simulate`` wrote, every exposure, and the table shows
+    both rates and their ratio for pairings all and paper (no timing asserted)."""
+    from startracker_align.benchmarks import throughput
+
+    monkeypatch.setattr(throughput, "scalar_update_cost_us", lambda: {})
+    out_dir = tmp_path / "out"
+    assert throughput.main(["--exposures", "10", "--no-pin", "--profile-top", "3",
+                            "--out", str(out_dir)]) == 0
+    out = capsys.readouterr().out
+    base = json.loads((out_dir / "bench_bags.json").read_text())["baseline"]
+    if not _has_baseline_history():
+        assert not base["available"]
+        assert "0.1.0 baseline skipped: " in out
+        return
+    assert base["available"] and base["bag"] == "current simulate"
+    assert [r["pairing"] for r in base["rows"]] == ["all", "paper"]
+    for r in base["rows"]:
+        assert r["estimator_baseline"] == r["estimator_now"] == "hybrid"
+        assert r["frames_baseline"] == r["frames_now"] == {"st2": 10}
+        assert r["ratio"] == pytest.approx(r["now_per_s"] / r["baseline_per_s"], rel=1e-12)
+        assert f"| {r['pairing']} | hybrid / hybrid | {r['baseline_per_s']:.0f} | " in out
+    assert "### `process` 0.1.0 (5b30178) vs now: same bag (current simulate)" in out
+    assert "### Where the time of `process` goes (µs per exposure, each stage alone)" in out
+
+
+def test_bag_throughput_baseline_falls_back_to_the_release_simulate(tmp_path, monkeypatch):
+    """When 0.1.0 cannot use the current bag, both versions read a bag of 0.1.0's simulate."""
+    from startracker_align.benchmarks import throughput
+
+    if not _has_baseline_history():
+        pytest.skip("no git history of release 0.1.0 here")
+    monkeypatch.setattr(throughput, "_reads_every_exposure", lambda run, n: False)
+    bag = tmp_path / "now_bag"
+    throughput.time_simulate(10, "mcap", bag)
+    base = throughput.baseline(bag, 10, tmp_path / "work", lambda text: None, repeats=1,
+                               pairings=("paper",))
+    assert base["available"]
+    assert base["bag"].startswith("0.1.0 simulate (")
+    assert (tmp_path / "work" / "paper_0.1.0_simulate" / "metadata.yaml").is_file()
+    (row,) = base["rows"]
+    assert row["frames_baseline"] == row["frames_now"] == {"st2": 10}
+
+
+def test_bag_throughput_baseline_skipped_without_git_history(tmp_path, monkeypatch):
+    """Outside a git checkout the baseline is skipped with one clear line, not an error."""
+    from startracker_align.benchmarks import throughput
+
+    monkeypatch.setattr(throughput, "source_root", lambda: tmp_path)
+    base = throughput.baseline(tmp_path / "no_bag", 10, tmp_path / "work", lambda text: None)
+    assert base == {"available": False,
+                    "reason": f"{tmp_path} is not a git checkout (no .git)"}
+    assert throughput.baseline_report(base) == [
+        f"0.1.0 baseline skipped: {tmp_path} is not a git checkout (no .git)"]
+    results = {"process": [], "decoders_identical": True, "stages": [], "baseline": base}
+    assert throughput.failed_targets(results) == []
+    results["baseline"] = {"available": True, "rows": [
+        {"pairing": "all", "estimator_now": "hybrid", "ratio": 12.0},
+        {"pairing": "paper", "estimator_now": "hybrid", "ratio": 4.0}]}
+    assert throughput.failed_targets(results) == ["process paper/hybrid vs 0.1.0: 4.00× < 10×"]

@@ -6,6 +6,7 @@
     --out DIR          where bench_bags.json and bench_bags_profile.txt go (default bench_out)
     --profile-top K    functions listed from the cProfile of ``process`` (default 20)
     --no-pin           do not pin the process to one CPU core
+    --no-baseline      do not run release 0.1.0 side by side
 
 What is measured (wall time of this process, pinned to one core with ``sched_setaffinity``
 unless ``--no-pin``, the one that was idle longest just before; the machine may be shared, so
@@ -26,6 +27,12 @@ the figures are what this run saw):
   receive time) -- and the rest (``EngineFeed`` dispatch, the loop, result bookkeeping) as the
   end-to-end time minus the four stages. The staged engine pass must end with exactly the
   estimate of the end-to-end run (checked: it is the same computation).
+* release 0.1.0 side by side (:func:`baseline`): its ``process`` (commit 5b30178, unpacked from
+  the git history with ``git archive``) and this version's, each in its own interpreter of the
+  same venv with PYTHONPATH = its tree, on the same bag, pairing ``all`` and ``paper`` with
+  each version's default estimator: exposures/s of both and the ratio (target >= 10x). If
+  0.1.0 cannot read the current ``simulate``'s bag, both read a bag of 0.1.0's ``simulate``.
+  Without git history (an install from a wheel or sdist) the baseline is skipped with one line.
 * the per-scalar-update cost of the observers (``core.observers.guaranteed_step``, the hot
   loop, and the numpy API), as the main benchmark prints it
   (:func:`startracker_align.benchmarks.update_cost.scalar_update_cost_us`).
@@ -46,7 +53,9 @@ import os
 from pathlib import Path
 import pstats
 import shutil
+import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from typing import Any
@@ -311,6 +320,212 @@ def _same_estimate(a: PairUpdate | None, b: PairUpdate | None) -> bool:
 
 
 # --------------------------------------------------------------------------------------------
+# the release 0.1.0 baseline, side by side
+# --------------------------------------------------------------------------------------------
+
+#: The release the throughput targets are relative to, and its commit.
+BASELINE_NAME = '0.1.0'
+BASELINE_COMMIT = '5b30178'
+#: Pairings of the side-by-side comparison (each version's default estimator).
+BASELINE_PAIRINGS: tuple[str, ...] = ('all', 'paper')
+#: Runs of each version per pairing; the shortest is reported.
+BASELINE_REPEATS = 2
+#: Target throughput ratio now / 0.1.0 (issue 11), both pairings.
+TARGET_RATIO = 10.0
+
+#: Run in a fresh interpreter for each version (PYTHONPATH = that version's tree): times its
+#: own ``process_bag`` (imports excluded, best of ``repeats``) under its own
+#: ``config/alignment.yaml`` with ``pairing`` replaced. Written against the API both versions
+#: share (``AlignmentConfig.from_yaml``, ``process_bag(bag, cfg, decoder)``, ``PairUpdate``).
+_DRIVER = r'''
+import dataclasses, json, sys, time
+import startracker_align
+from startracker_align.core.config import AlignmentConfig
+try:
+    from startracker_align.offline.process import process_bag
+except ImportError:  # release 0.1.0: offline is one module
+    from startracker_align.offline import process_bag
+bag, params, repeats, pairings = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4:]
+base = AlignmentConfig.from_yaml(params)
+out = {'package': startracker_align.__file__, 'runs': []}
+for pairing in pairings:
+    cfg = dataclasses.replace(base, pairing=pairing)
+    best = float('inf')
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = process_bag(bag, cfg, 'builtin')
+        best = min(best, time.perf_counter() - t0)
+    out['runs'].append({
+        'pairing': pairing, 'estimator': cfg.estimator, 'seconds': best,
+        'messages': res.messages, 'frames': {n: u.frames for n, u in res.final.items()},
+        'misalignment_rotvec_rad': {n: [float(x) for x in u.misalignment_rotvec_rad]
+                                    for n, u in res.final.items()},
+    })
+print(json.dumps(out))
+'''
+
+
+class BaselineUnavailable(Exception):
+    """The 0.1.0 baseline cannot be built here (no git history, commit missing, ...)."""
+
+
+def source_root() -> Path:
+    """The directory holding this ``startracker_align`` package (a git checkout or not)."""
+    import startracker_align
+
+    return Path(startracker_align.__file__).resolve().parent.parent
+
+
+def _git(root: Path, *args: str) -> subprocess.CompletedProcess[bytes]:
+    return subprocess.run(['git', '-C', str(root), *args], capture_output=True, check=False)
+
+
+def extract_release(root: Path, commit: str, dest: Path) -> Path:
+    """``git archive`` of ``commit`` of the checkout at ``root`` unpacked into ``dest``.
+
+    Raises:
+        BaselineUnavailable: no git, ``root`` is not in a git checkout, or the commit is not in
+            its history (a shallow clone, an sdist or wheel install).
+    """
+    if shutil.which('git') is None:
+        raise BaselineUnavailable('git is not installed')
+    if _git(root, 'rev-parse', '--git-dir').returncode != 0:
+        raise BaselineUnavailable(f'{root} is not a git checkout (no .git)')
+    if _git(root, 'cat-file', '-e', f'{commit}^{{commit}}').returncode != 0:
+        raise BaselineUnavailable(f'commit {commit} is not in the git history of {root} '
+                                  '(shallow clone?)')
+    archive = _git(root, 'archive', '--format=tar', commit)
+    if archive.returncode != 0:
+        raise BaselineUnavailable(f'git archive {commit} failed: '
+                                  f"{archive.stderr.decode(errors='replace').strip()}")
+    dest.mkdir(parents=True)
+    with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+        tar.extractall(dest, filter='data')
+    return dest
+
+
+def _tree_env(tree: Path) -> dict[str, str]:
+    """This environment with ``PYTHONPATH`` = ``tree`` only (so that ``startracker_align``
+    resolves there, not to the editable install or a caller's PYTHONPATH)."""
+    env = dict(os.environ)
+    env['PYTHONPATH'] = str(tree)
+    env.pop('STARTRACKER_ALIGN_KERNELS', None)
+    return env
+
+
+def run_version(tree: Path, bag: Path, params: Path, pairings: tuple[str, ...],
+                repeats: int) -> dict[str, Any]:
+    """The :data:`_DRIVER` of the version in ``tree`` on ``bag`` (same interpreter, same venv,
+    same CPU mask as this process).
+
+    Raises:
+        RuntimeError: the driver failed (its stderr's last line) or imported another tree.
+    """
+    proc = subprocess.run(
+        [sys.executable, '-c', _DRIVER, str(bag), str(params), str(repeats), *pairings],
+        env=_tree_env(tree), cwd=str(tree), capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ['(no output)'])[-1]
+        raise RuntimeError(f'process of {tree.name} failed on {bag.name}: {last}')
+    out: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
+    if not Path(out['package']).resolve().is_relative_to(tree.resolve()):
+        raise RuntimeError(f"{tree.name}: imported {out['package']}, not the tree's package")
+    return out
+
+
+def simulate_with(tree: Path, exposures: int, out: Path) -> Path:
+    """Bag ``out`` of ``exposures`` exposures of the paper scenario written by the ``simulate``
+    command of the version in ``tree``."""
+    duration_s = exposures * load_scenario('paper').period_ns / 1e9
+    proc = subprocess.run(
+        [sys.executable, '-m', 'startracker_align.cli', 'simulate', '--duration',
+         repr(duration_s), '--out', str(out)],
+        env=_tree_env(tree), cwd=str(tree), capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        last = (proc.stderr.strip().splitlines() or ['(no output)'])[-1]
+        raise RuntimeError(f'simulate of {tree.name} failed: {last}')
+    return out
+
+
+def _reads_every_exposure(run: dict[str, Any], exposures: int) -> bool:
+    return all(frames == exposures for r in run['runs'] for frames in r['frames'].values()) \
+        and all(r['frames'] for r in run['runs'])
+
+
+def baseline(bag: Path, exposures: int, workdir: Path, log: Callable[[str], None],
+             repeats: int = BASELINE_REPEATS,
+             pairings: tuple[str, ...] = BASELINE_PAIRINGS) -> dict[str, Any]:
+    """``process`` of release 0.1.0 and of this version side by side on the same bag.
+
+    Release 0.1.0 is unpacked from the git history (:data:`BASELINE_COMMIT`) into ``workdir``;
+    each version runs in its own interpreter (this one's executable, PYTHONPATH = its tree)
+    under its own ``config/alignment.yaml`` and default estimator. If 0.1.0 cannot read the
+    current ``simulate``'s ``bag`` (fails, or uses fewer exposures than there are), both read a
+    bag written by 0.1.0's own ``simulate`` instead.
+
+    Returns:
+        ``{'available': False, 'reason': ...}`` when the baseline cannot be built, else
+        ``{'available': True, 'bag': 'current simulate' | '0.1.0 simulate', 'rows': [...]}``
+        with a row per pairing: ``pairing``, ``estimator_baseline``, ``estimator_now``,
+        ``baseline_per_s``, ``now_per_s``, ``ratio``, ``frames_baseline``, ``frames_now``.
+    """
+    root = source_root()
+    try:
+        old = extract_release(root, BASELINE_COMMIT, workdir / f'release_{BASELINE_NAME}')
+    except BaselineUnavailable as exc:
+        return {'available': False, 'reason': str(exc)}
+    now_tree = root
+    log(f'baseline: process of {BASELINE_NAME} ({BASELINE_COMMIT}) on the current bag')
+    bag_source = 'current simulate'
+    try:
+        before = run_version(old, bag, old / 'config' / 'alignment.yaml', pairings, repeats)
+        usable = _reads_every_exposure(before, exposures)
+        why = f'{BASELINE_NAME} used fewer exposures than the bag holds'
+    except RuntimeError as exc:
+        usable, why = False, str(exc)
+    if not usable:
+        log(f'baseline: {why}; both versions read a bag of {BASELINE_NAME} simulate')
+        bag = simulate_with(old, exposures, workdir / f'paper_{BASELINE_NAME}_simulate')
+        bag_source = f'{BASELINE_NAME} simulate ({why})'
+        before = run_version(old, bag, old / 'config' / 'alignment.yaml', pairings, repeats)
+    log('baseline: process of this version on the same bag')
+    from startracker_align.demo import config_path
+
+    after = run_version(now_tree, bag, Path(config_path('alignment.yaml')), pairings, repeats)
+    rows = []
+    for b, a in zip(before['runs'], after['runs']):
+        rows.append({
+            'pairing': a['pairing'], 'estimator_baseline': b['estimator'],
+            'estimator_now': a['estimator'],
+            'baseline_per_s': exposures / b['seconds'], 'now_per_s': exposures / a['seconds'],
+            'ratio': b['seconds'] / a['seconds'],
+            'frames_baseline': b['frames'], 'frames_now': a['frames'],
+        })
+    return {'available': True, 'bag': bag_source, 'commit': BASELINE_COMMIT, 'rows': rows}
+
+
+def baseline_report(base: dict[str, Any] | None) -> list[str]:
+    """The side-by-side table of :func:`baseline` (or the line saying why it was skipped)."""
+    if base is None:
+        return [f'{BASELINE_NAME} baseline: not run (--no-baseline)']
+    if not base['available']:
+        return [f"{BASELINE_NAME} baseline skipped: {base['reason']}"]
+    lines = [f'### `process` {BASELINE_NAME} ({base["commit"]}) vs now: same bag '
+             f"({base['bag']}), same machine, same run", '',
+             f'| pairing | estimator {BASELINE_NAME} / now | {BASELINE_NAME} exposures/s | '
+             f'now exposures/s | ratio | target (≥ {TARGET_RATIO:.0f}×) |',
+             '|---|---|---|---|---|---|']
+    for r in base['rows']:
+        verdict = 'PASS' if r['ratio'] >= TARGET_RATIO else 'FAIL'
+        lines.append(f"| {r['pairing']} | {r['estimator_baseline']} / {r['estimator_now']} | "
+                     f"{r['baseline_per_s']:.0f} | {r['now_per_s']:.0f} | {r['ratio']:.2f}× | "
+                     f'{verdict} |')
+    lines += ['', f'(each version in its own interpreter, PYTHONPATH = its tree, same venv; '
+                  f'`process_bag` alone, imports excluded, shortest of {BASELINE_REPEATS} runs)']
+    return lines
+
+
+# --------------------------------------------------------------------------------------------
 # report
 # --------------------------------------------------------------------------------------------
 
@@ -320,9 +535,10 @@ def _day(rate: float) -> str:
     return f'{seconds / 60:.1f} min' if seconds < 5400 else f'{seconds / 3600:.2f} h'
 
 
-def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], None]
-        ) -> dict[str, Any]:
-    """Every measurement; returns the JSON-able results."""
+def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], None],
+        with_baseline: bool = True) -> dict[str, Any]:
+    """Every measurement; returns the JSON-able results (``'baseline'``: :func:`baseline`,
+    ``None`` without ``with_baseline``)."""
 
     results: dict[str, Any] = {'exposures': exposures, 'simulate': [], 'process': [],
                                'stages': [], 'read_by_storage': {}}
@@ -393,6 +609,8 @@ def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], No
                                                                    'builtin')]),
         })
 
+    results['baseline'] = baseline(bag, exposures, workdir, log) if with_baseline else None
+
     log('observers: per-scalar-update cost')
     results['scalar_update_us'] = scalar_update_cost_us()
 
@@ -419,6 +637,11 @@ def failed_targets(results: dict[str, Any]) -> list[str]:
               f"({r['exposures_per_s']:.0f} exposures/s < {TARGET_EXPOSURES_PER_S:.0f})"
               for r in results['process']
               if r['pairing'] == 'all' and r['exposures_per_s'] < TARGET_EXPOSURES_PER_S]
+    base = results.get('baseline')
+    if base and base['available']:
+        failed += [f"process {r['pairing']}/{r['estimator_now']} vs {BASELINE_NAME}: "
+                   f"{r['ratio']:.2f}× < {TARGET_RATIO:.0f}×"
+                   for r in base['rows'] if r['ratio'] < TARGET_RATIO]
     return failed + [what for what, ok in checks(results) if not ok]
 
 
@@ -440,6 +663,7 @@ def report(results: dict[str, Any], pinning: str) -> str:
         lines.append(f"| process | {r['pairing']} | {r['estimator']} | {r['decoder']} | "
                      f'{rate:.0f} | {1e6 / rate:.0f} | {_day(rate)} | '
                      f"{verdict if r['pairing'] == 'all' else '–'} |")
+    lines += [''] + baseline_report(results.get('baseline'))
     lines += ['', '### Where the time of `process` goes (µs per exposure, each stage alone)', '',
               '| pairing | estimator | bag read | deserialise | adapters | engine | '
               'EngineFeed + loop | total |', '|---|---|---|---|---|---|---|---|']
@@ -487,6 +711,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--profile-top', type=int, default=20, metavar='K',
                    help='functions listed from the profile (default 20)')
     p.add_argument('--no-pin', action='store_true', help='do not pin to one CPU core')
+    p.add_argument('--no-baseline', action='store_true',
+                   help=f'skip the side-by-side run of release {BASELINE_NAME}')
     p.add_argument('--check', action='store_true', help='exit 1 when a target row FAILs')
     return p
 
@@ -504,7 +730,8 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(tempfile.mkdtemp(prefix='startracker_align-bench_bags-'))
     try:
         with one_core(not args.no_pin) as pinning:
-            results = run(args.exposures, workdir, args.profile_top, log)
+            results = run(args.exposures, workdir, args.profile_top, log,
+                          with_baseline=not args.no_baseline)
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
     print(report(results, pinning))

@@ -20,7 +20,7 @@ Clouds of more than ``max_stars_per_frame`` points are refused by the adapter be
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,6 +32,8 @@ from msg_adapters import (
     quaternion_stamped_to_numpy,
     star_cloud_stamp_ns,
 )
+from msg_adapters.batch import pointcloud2_batch, quaternion_stamped_batch
+from startracker_align.core.types import FloatArray
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
 from startracker_align.core.reasons import DropReason
@@ -123,6 +125,12 @@ class EngineFeed:
         except AdapterError as exc:
             self._refuse(tracker, 'attitude', exc)
             return self._output([])
+        return self.attitude_values(tracker, stamp_ns, q_xyzw, receive_ns)
+
+    def attitude_values(self, tracker: str, stamp_ns: int, q_xyzw: FloatArray,
+                        receive_ns: int | None = None) -> FeedOutput:
+        """:meth:`attitude` after the adapter: ``(stamp_ns, q_xyzw)`` as
+        ``quaternion_stamped_to_numpy`` returned them."""
         return self._output(self.engine.add_attitude(tracker, stamp_ns, q_xyzw, receive_ns))
 
     def stars(self, tracker: str, msg: Any, receive_ns: int | None = None) -> FeedOutput:
@@ -137,8 +145,58 @@ class EngineFeed:
         except AdapterError as exc:
             self._refuse(tracker, 'stars', exc)
             return self._output([])
+        return self.stars_values(tracker, stamp_ns, arrays, receive_ns)
+
+    def stars_values(self, tracker: str, stamp_ns: int, arrays: StarArrays,
+                     receive_ns: int | None = None) -> FeedOutput:
+        """:meth:`stars` after the adapter: the stamp and the adapter's star arrays."""
         return self._output(self.engine.add_stars(tracker, stamp_ns, star_frame(arrays),
                                                   receive_ns))
+
+    def many(self, items: Sequence[tuple[str, str, Any, int | None]]) -> list[FeedOutput]:
+        """Feed many messages in order, read by the batch adapters (``msg_adapters.batch``):
+        the same outcome per message as :meth:`attitude` / :meth:`stars` one by one.
+
+        Args:
+            items: ``(kind, tracker, msg, receive_ns)`` in arrival order, ``kind`` being
+                ``'attitude'`` or ``'stars'``.
+
+        Returns:
+            The :class:`FeedOutput` of every item, in order.
+
+        The messages of each ``(kind, tracker)`` are read at once; a message the batch proves
+        valid goes to the engine with the batch's values (those the per-message adapter would
+        return), any other is fed through :meth:`attitude` / :meth:`stars` (the per-message
+        adapter refuses it with its own error, or accepts it). The engine sees the messages
+        in ``items`` order either way. ``max_stars_per_frame`` is the engine's at the call
+        (:attr:`engine` must not be replaced during it).
+        """
+        groups: dict[tuple[str, str], list[int]] = {}
+        for i, (kind, tracker, _, _) in enumerate(items):
+            if kind not in ('attitude', 'stars'):
+                raise ValueError(f"item {i}: kind {kind!r}, expected 'attitude' or 'stars'")
+            groups.setdefault((kind, tracker), []).append(i)
+        values: list[Any] = [None] * len(items)
+        max_points = self.engine.cfg.max_stars_per_frame
+        for (kind, tracker), idx in groups.items():
+            msgs = [items[i][2] for i in idx]
+            read: Sequence[Any]
+            if kind == 'attitude':
+                read = quaternion_stamped_batch(msgs, expected_frame_id=ATTITUDE_FRAME_ID)
+            else:
+                read = pointcloud2_batch(msgs, expected_frame_id=tracker, max_points=max_points)
+            for i, v in zip(idx, read):
+                values[i] = v
+        out = []
+        for (kind, tracker, msg, receive_ns), v in zip(items, values):
+            if v is None:
+                out.append((self.attitude if kind == 'attitude' else self.stars)(
+                    tracker, msg, receive_ns))
+            elif kind == 'attitude':
+                out.append(self.attitude_values(tracker, v[0], v[1], receive_ns))
+            else:
+                out.append(self.stars_values(tracker, v[0], v[1], receive_ns))
+        return out
 
     def _output(self, updates: list[PairUpdate]) -> FeedOutput:
         """The updates and every fused attitude the engine holds: taken after every message

@@ -15,6 +15,7 @@ import csv
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 import io
+import itertools
 import json
 import os
 from pathlib import Path
@@ -34,7 +35,11 @@ from startracker_align.core.atomic import atomic_path
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import AlignmentConfig
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
-from startracker_align.feed import EngineFeed, FeedOutput
+from startracker_align.feed import EngineFeed
+
+#: Tracker messages read, decoded and adapted at a time by :func:`process_bag` (bounds the
+#: memory of a batch; large enough that the per-call numpy overhead is spread thin).
+BATCH_MESSAGES = 512
 
 #: Columns of the ``--history`` CSV, one row per estimate update.
 HISTORY_COLUMNS: tuple[str, ...] = (
@@ -137,22 +142,25 @@ def process_bag(
         _check_tracker_topics(bag.topics, cfg)
         engine = AlignmentEngine(cfg)
         feed = EngineFeed(engine)
-        route: dict[str, tuple[Callable[..., FeedOutput], str]] = {}
+        route: dict[str, tuple[str, str]] = {}
         for name in cfg.all_trackers:
-            route[f'/{name}/attitude'] = (feed.attitude, name)
-            route[f'/{name}/stars'] = (feed.stars, name)
+            route[f'/{name}/attitude'] = ('attitude', name)
+            route[f'/{name}/stars'] = ('stars', name)
         total = sum(bag.message_counts.get(t, 0) for t in route)
-        for i, m in enumerate(bag.messages([t for t in route if t in bag.topics])):
-            handler, name = route[m.topic]
-            msg = decode(m.msgtype, m.cdr_bytes)
-            out = handler(name, msg, m.log_time_ns)
-            for update in out.updates:
-                result.history.append(update)
-                result.final[update.tracker] = update
-            result.attitudes.extend(out.attitudes)
-            result.messages = i + 1
-            if progress is not None and i % 256 == 0:
-                progress(i + 1, total)
+        messages = iter(bag.messages([t for t in route if t in bag.topics]))
+        # BATCH_MESSAGES at a time through the batch adapters (EngineFeed.many: the same
+        # outcome per message as one by one, fewer numpy calls); the engine sees them in order
+        while chunk := list(itertools.islice(messages, BATCH_MESSAGES)):
+            items = [(*route[m.topic], decode(m.msgtype, m.cdr_bytes), m.log_time_ns)
+                     for m in chunk]
+            for out in feed.many(items):
+                for update in out.updates:
+                    result.history.append(update)
+                    result.final[update.tracker] = update
+                result.attitudes.extend(out.attitudes)
+            result.messages += len(chunk)
+            if progress is not None:
+                progress(result.messages, total)
         if progress is not None:
             progress(result.messages, total)
     result.counters = {t: dict(c) for t, c in engine.counters.items() if c}

@@ -21,12 +21,13 @@ the figures are what this run saw):
   (the default) and, for comparison, rclpy's deserialiser; one run each, the shorter of two
   for the configurations whose stages are timed.
 * where the time of ``process`` goes: each stage alone over the same messages, in the same
-  order -- bag read (:meth:`BagReader.messages`), deserialisation, the msg_adapters
-  (``quaternion_stamped_to_numpy`` / ``pointcloud2_to_stars``, as :class:`EngineFeed` calls
-  them), the engine (:class:`AlignmentEngine` fed the adapters' arrays with the log time as
-  receive time) -- and the rest (``EngineFeed`` dispatch, the loop, result bookkeeping) as the
-  end-to-end time minus the four stages. The staged engine pass must end with exactly the
-  estimate of the end-to-end run (checked: it is the same computation).
+  order -- bag read (:meth:`BagReader.messages`), deserialisation, the msg_adapters (the
+  batch adapters ``quaternion_stamped_batch`` / ``pointcloud2_batch`` as ``process`` calls them
+  through :meth:`EngineFeed.many`; the per-message adapters of the live node are timed too and
+  printed under the table), the engine (:class:`AlignmentEngine` fed the adapters' arrays with
+  the log time as receive time) -- and the rest (``EngineFeed`` dispatch, the loop, result
+  bookkeeping) as the end-to-end time minus the four stages. The staged engine pass must end
+  with exactly the estimate of the end-to-end run (checked: it is the same computation).
 * release 0.1.0 side by side (:func:`baseline`): its ``process`` (commit 5b30178, unpacked from
   the git history with ``git archive``) and this version's, each in its own interpreter of the
   same venv with PYTHONPATH = its tree, on the same bag, pairing ``all`` and ``paper`` with
@@ -73,7 +74,8 @@ from msg_adapters import (
 )
 from startracker_align.benchmarks.update_cost import scalar_update_cost_us
 from startracker_align.feed import ATTITUDE_FRAME_ID, star_frame
-from startracker_align.offline.process import OfflineResult, process_bag
+from msg_adapters.batch import pointcloud2_batch, quaternion_stamped_batch
+from startracker_align.offline.process import BATCH_MESSAGES, OfflineResult, process_bag
 from startracker_align.offline.simulate import write_scenario_bag
 
 #: Exposures in the benchmark bag by default (5 minutes of the paper scenario at 10 Hz).
@@ -240,15 +242,41 @@ def time_decode(msgs: list[BagMessage], decoder: str) -> tuple[float, list[Any]]
     return _best(decode_all, CHEAP_STAGE_REPEATS)
 
 
-def time_adapters(msgs: list[BagMessage], decoded: list[Any], cfg: AlignmentConfig
-                  ) -> tuple[float, list[tuple[Any, ...]]]:
-    """The msg_adapters alone, called as :class:`EngineFeed` calls them (best of
-    :data:`CHEAP_STAGE_REPEATS`).
+def time_adapters(msgs: list[BagMessage], decoded: list[Any], cfg: AlignmentConfig,
+                  batch: bool = True) -> tuple[float, list[tuple[Any, ...]]]:
+    """The msg_adapters alone (best of :data:`CHEAP_STAGE_REPEATS`): with ``batch``, the batch
+    adapters as ``process`` calls them (:meth:`EngineFeed.many`, :data:`BATCH_MESSAGES` at a
+    time), else the per-message adapters as the live node's :class:`EngineFeed` calls them.
 
     Returns the time and the engine's inputs in bag order:
     ``(kind, tracker, stamp_ns, q_xyzw | StarFrame, log_time_ns)``.
     """
     max_points = cfg.max_stars_per_frame
+
+    def adapt_batches() -> list[tuple[Any, ...]]:
+        out: list[tuple[Any, ...]] = []
+        for start in range(0, len(msgs), BATCH_MESSAGES):
+            chunk = range(start, min(start + BATCH_MESSAGES, len(msgs)))
+            groups: dict[str, list[int]] = {}
+            for i in chunk:
+                groups.setdefault(msgs[i].topic, []).append(i)
+            values: dict[int, Any] = {}
+            for topic, idx in groups.items():
+                batch_msgs = [decoded[i] for i in idx]
+                read: list[Any]
+                if topic.endswith('/attitude'):
+                    read = list(quaternion_stamped_batch(batch_msgs, ATTITUDE_FRAME_ID))
+                else:
+                    read = list(pointcloud2_batch(batch_msgs, _tracker(topic), max_points))
+                values.update(zip(idx, read))
+            for i in chunk:
+                m, v = msgs[i], values[i]
+                if v is None:
+                    raise RuntimeError(f'message {i} of the benchmark bag is not batch-valid')
+                kind = 'attitude' if m.topic.endswith('/attitude') else 'stars'
+                value = v[1] if kind == 'attitude' else star_frame(v[1])
+                out.append((kind, _tracker(m.topic), v[0], value, m.log_time_ns))
+        return out
 
     def adapt_all() -> list[tuple[Any, ...]]:
         out = []
@@ -263,7 +291,7 @@ def time_adapters(msgs: list[BagMessage], decoded: list[Any], cfg: AlignmentConf
                 out.append(('stars', tracker, star_cloud_stamp_ns(msg), stars, m.log_time_ns))
         return out
 
-    return _best(adapt_all, CHEAP_STAGE_REPEATS)
+    return _best(adapt_batches if batch else adapt_all, CHEAP_STAGE_REPEATS)
 
 
 def time_engine(cfg: AlignmentConfig, adapted: list[tuple[Any, ...]]
@@ -565,6 +593,8 @@ def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], No
     decode_s, decoded = time_decode(msgs, 'builtin')
     results['decode_rclpy_us'] = time_decode(msgs, 'rclpy')[0] / exposures * 1e6
     adapters_s, adapted = time_adapters(msgs, decoded, paper_config())
+    results['adapters_live_us'] = time_adapters(msgs, decoded, paper_config(),
+                                                batch=False)[0] / exposures * 1e6
     del msgs, decoded
 
     finals: dict[tuple[str, str, str], PairUpdate] = {}
@@ -681,6 +711,9 @@ def report(results: dict[str, Any], pinning: str) -> str:
                  'means too small to measure.)')
     lines.append('')
     reads = ', '.join(f'{k} {v:.0f} µs/exposure' for k, v in results['read_by_storage'].items())
+    if 'adapters_live_us' in results:
+        lines.append(f"adapters one message at a time (the live node's path) instead of "
+                     f"process's batches: {results['adapters_live_us']:.0f} µs/exposure")
     lines.append(f"deserialise with rclpy instead of the built-in reader: "
                  f"{results['decode_rclpy_us']:.0f} µs/exposure; bag read alone (open "
                  f'included): {reads}.')

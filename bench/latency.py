@@ -26,6 +26,10 @@ publication sequence number). Publish times are ``time.time_ns()`` taken right b
 gets round to the callback). "to node publish" is the same up to the node's ``source_timestamp``
 of the last output (without the return trip).
 
+First exposure after start: the latency of exposure ``k0`` (the first one published, for every
+pair: the largest), against one exposure period -- a compile or warm-up pause of the node on its
+first message shows here; "warm-up max" is the largest latency over the warm-up exposures.
+
 Dropped exposures: exposures published (per pair) minus updates received for them. CPU: the
 alignment node's ``utime + stime`` from ``/proc/<pid>/stat`` over the measured window (after the
 warm-up), in % of one core; the script's own CPU over the same window is printed too (it runs
@@ -97,6 +101,12 @@ class CaseResult:
     script_cpu_percent: float
     node_drops: dict[str, str]
     window_s: float
+    #: latency of the first exposure after start (every pair's), ms; None if not received
+    first_ms: float | None = None
+    #: largest latency over the warm-up exposures (the first ``--warmup`` seconds), ms
+    warmup_max_ms: float | None = None
+    #: "to node publish" of the first exposure after start, ms
+    first_to_node_ms: float | None = None
 
 
 def parse_cases(text: str) -> list[Case]:
@@ -129,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--node-nice', type=int, default=None, metavar='N',
                    help='run the node with this nice value (negative values need root): on a '
                         'shared machine, shows what the node does when it gets a core')
+    p.add_argument('--domain-id', type=int, default=None, metavar='N',
+                   help='ROS domain to use (default: a free one of 101..232, probed)')
     p.add_argument('--profile', type=Path, default=None, metavar='DIR',
                    help='run the node under cProfile, write DIR/<case>.prof and print the top '
                         'functions')
@@ -174,8 +186,9 @@ def stop(process: subprocess.Popen, timeout_s: float = 15.0) -> int:
         return process.wait()
 
 
-def open_free_domain() -> tuple[int, Any]:
-    """A context on a domain where no other participant shows up within 0.5 s."""
+def open_free_domain(domain_id: int | None = None) -> tuple[int, Any]:
+    """A context on ``domain_id``, or on a domain where no other participant shows up within
+    0.5 s."""
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -183,6 +196,11 @@ def open_free_domain() -> tuple[int, Any]:
     from rclpy.signals import SignalHandlerOptions
 
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if domain_id is not None:
+        context = Context()
+        rclpy.init(context=context, domain_id=domain_id,
+                   signal_handler_options=SignalHandlerOptions.NO)
+        return domain_id, context
     for domain_id in random.sample(list(DOMAIN_IDS), 8):
         context = Context()
         rclpy.init(context=context, domain_id=domain_id,
@@ -205,7 +223,8 @@ def open_free_domain() -> tuple[int, Any]:
 # -- one case ---------------------------------------------------------------------------------
 
 def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
-             profile_dir: Path | None, nice: int | None = None) -> CaseResult:
+             profile_dir: Path | None, nice: int | None = None,
+             domain: int | None = None) -> CaseResult:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import QuaternionStamped
     from rclpy.executors import SingleThreadedExecutor
@@ -232,7 +251,7 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
     period_ns = scenario.period_ns
     sims = {t: TrackerSimulator(scenario, t) for t in names}
 
-    domain_id, context = open_free_domain()
+    domain_id, context = open_free_domain(domain)
     node = Node('latency_bench', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
@@ -336,6 +355,9 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
     stamps_measured = {k * period_ns for k in range(k0 + n_warm, k0 + n_total)}
     stamps_all = {k * period_ns for k in range(k0, k0 + n_total)}
     latency, to_node = [], []
+    first: list[float] = []
+    first_to_node: list[float] = []
+    warm: list[float] = []
     received = {}
     for name in cfg.trackers:
         got = 0
@@ -344,6 +366,11 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
                 continue
             got += 1
             if rec.stamp_ns not in stamps_measured:
+                sent = publish_ns[(name, rec.stamp_ns)]
+                warm.append((max(r for r, _ in rec.times.values()) - sent) * 1e-6)
+                if rec.stamp_ns == k0 * period_ns:
+                    first.append(warm[-1])
+                    first_to_node.append((max(s for _, s in rec.times.values()) - sent) * 1e-6)
                 continue
             sent = publish_ns[(name, rec.stamp_ns)]
             latency.append((max(r for r, _ in rec.times.values()) - sent) * 1e-6)
@@ -358,7 +385,9 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
                 if k.startswith(('drops.', 'reference_drops.'))) or 'none'
     return CaseResult(case, {n: n_total for n in cfg.trackers}, received, latency, to_node,
                       100.0 * (cpu1 - cpu0) / window_s, 100.0 * (script1 - script0) / window_s,
-                      node_drops, window_s)
+                      node_drops, window_s, max(first) if len(first) == len(cfg.trackers)
+                      else None, max(warm, default=None),
+                      max(first_to_node) if len(first_to_node) == len(cfg.trackers) else None)
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -370,11 +399,16 @@ def percentile(values: Sequence[float], q: float) -> float:
     return ordered[rank - 1]
 
 
+def _ms(value: float | None) -> str:
+    return '–' if value is None else f'{value:.2f}'
+
+
 def table(results: Sequence[CaseResult]) -> str:
     head = ('| case | exposures published per pair | updates received (per pair) | dropped | '
             'latency p50 / p99 / max, ms | to node publish p50 / p99, ms | '
-            'node CPU, % of one core | script CPU, % |')
-    lines = [head, '|' + '---|' * 8]
+            'node CPU, % of one core | script CPU, % | first exposure, ms (period) | '
+            'first exposure to node publish, ms | warm-up max, ms |')
+    lines = [head, '|' + '---|' * 11]
     for r in results:
         published = sum(r.published.values())
         received = sum(r.received.values())
@@ -385,7 +419,9 @@ def table(results: Sequence[CaseResult]) -> str:
             f'{published - received} | {percentile(lat, 50):.2f} / {percentile(lat, 99):.2f} / '
             f'{max(lat, default=math.nan):.2f} | {percentile(r.to_node_ms, 50):.2f} / '
             f'{percentile(r.to_node_ms, 99):.2f} | {r.node_cpu_percent:.1f} | '
-            f'{r.script_cpu_percent:.1f} |')
+            f'{r.script_cpu_percent:.1f} | {_ms(r.first_ms)} ({1e3 / r.case.rate_hz:g}'
+            f"{'' if r.first_ms is None or r.first_ms <= 1e3 / r.case.rate_hz else ': LONGER'}"
+            f') | {_ms(r.first_to_node_ms)} | {_ms(r.warmup_max_ms)} |')
     return '\n'.join(lines)
 
 
@@ -434,7 +470,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = []
     for case in ns.cases:
         print(f'{case.label}: {ns.warmup:g} s warm-up + {ns.duration:g} s ...', flush=True)
-        r = run_case(case, ns.duration, ns.warmup, ns.out, ns.profile, ns.node_nice)
+        r = run_case(case, ns.duration, ns.warmup, ns.out, ns.profile, ns.node_nice,
+                     ns.domain_id)
         results.append(r)
         print(f'  node drop counters: {r.node_drops or "(no diagnostics received)"}')
         if ns.profile is not None:

@@ -90,8 +90,9 @@ def numpy_to_marker_array(
     hull = _marker(header, ns, HULL_ID, Marker.TRIANGLE_LIST)
     hull.pose = Pose(orientation=Quaternion(w=1.0))
     hull.scale = Vector3(x=1.0, y=1.0, z=1.0)
-    hull.points = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-                   for p in tri.reshape(-1, 3)]
+    # tolist(): Python floats of the whole array in one call (the same values as float() of
+    # each element); indexing numpy scalars point by point cost half of this loop
+    hull.points = [Point(x=x, y=y, z=z) for x, y, z in tri.reshape(-1, 3).tolist()]
     estimate = _marker(header, ns, ESTIMATE_ID, Marker.SPHERE)
     estimate.pose = Pose(position=centre, orientation=Quaternion(w=1.0))
     d = float(estimate_diameter_m)

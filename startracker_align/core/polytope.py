@@ -53,6 +53,7 @@ from numpy.typing import NDArray
 from scipy.optimize import linprog
 from scipy.spatial import HalfspaceIntersection, QhullError
 
+from . import kernels
 from .types import FloatArray
 
 MAX_FACETS: int = 120
@@ -128,15 +129,30 @@ class FeasiblePolytope:
 
     def centroid(self) -> FloatArray:
         """``(3,)`` mean of the vertices (inside the set)."""
+        _c = kernels.get("polytope_c")
+        if _c is not None:
+            out = np.empty(3)
+            _c.centroid(_contiguous(self.vertices), out)
+            return out
         return np.asarray(self.vertices.mean(axis=0), dtype=np.float64)
 
     def radius_about(self, point_rad: FloatArray) -> float:
         """``max_θ |θ − point|`` over the set (attained at a vertex), rad."""
+        _c = kernels.get("polytope_c")
+        if _c is not None:
+            return float(_c.radius_about(_contiguous(self.vertices),
+                                         _contiguous(point_rad).reshape(3)))
         d = self.vertices - np.asarray(point_rad, dtype=np.float64)
         return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
 
     def support_range(self, rows: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``(min, max)`` ``(n,)`` of ``h θ`` over the set for each row ``h`` of ``(n, 3)``."""
+        _c = kernels.get("polytope_c")
+        if _c is not None:
+            h = _contiguous(rows).reshape(-1, 3)
+            lo, hi = np.empty(h.shape[0]), np.empty(h.shape[0])
+            _c.support_range(h, _contiguous(self.vertices), lo, hi)
+            return lo, hi
         hv = np.asarray(rows, dtype=np.float64) @ self.vertices.T
         return hv.min(axis=1), hv.max(axis=1)
 
@@ -173,7 +189,18 @@ class FeasiblePolytope:
         """The set ∩ ``{θ | a_i θ <= b_i}`` (rows ``(n, 3)``, any norm but non-zero).
 
         Raises :class:`EmptySetError` when nothing is left (``self`` is unchanged).
+        The compiled kernel (``_polytope_c``, when built) does the clipping, pruning and Euler
+        check in one call with the reference's arithmetic; the rare Qhull, cap and grid paths
+        stay the numpy code below.
         """
+        _c = kernels.get("polytope_c")
+        if _c is not None:
+            return self._intersect_compiled(_c, normals, offsets, max_facets)
+        return self._intersect_reference(normals, offsets, max_facets)
+
+    def _intersect_reference(self, normals: FloatArray, offsets: FloatArray,
+                             max_facets: int) -> "FeasiblePolytope":
+        """:meth:`intersect` in numpy (the reference of the compiled kernel)."""
         a = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         beta = np.asarray(offsets, dtype=np.float64).reshape(-1)
         norm = np.linalg.norm(a, axis=1)
@@ -190,6 +217,37 @@ class FeasiblePolytope:
             big_a, big_b, v = _clip(big_a, big_b, v, a[i], float(beta[i]), tol)
         big_a, big_b, v, inc = _prune_with_incidence(big_a, big_b, v)
         if not _euler_ok(big_a, big_b, v, inc):
+            v = _enumerate(big_a, big_b, v.mean(axis=0))
+            big_a, big_b, v = _prune(big_a, big_b, v)
+        if big_b.shape[0] > max_facets:
+            big_a, big_b, v = _cap(big_a, big_b, v, max_facets)
+        return FeasiblePolytope(big_a, big_b, v)
+
+    def _intersect_compiled(self, _c: Any, normals: FloatArray, offsets: FloatArray,
+                            max_facets: int) -> "FeasiblePolytope":
+        """:meth:`intersect` by the compiled kernel; its status says which path follows."""
+        rows = _contiguous(normals).reshape(-1, 3)
+        beta = _contiguous(offsets).reshape(-1)
+        if beta.shape[0] != rows.shape[0]:
+            raise ValueError(f"intersect: {rows.shape[0]} rows but {beta.shape[0]} offsets")
+        a0, b0, v0 = _contiguous(self.normals), _contiguous(self.offsets), \
+            _contiguous(self.vertices)
+        cap_f = a0.shape[0] + rows.shape[0]
+        cap_v = 2 * cap_f + v0.shape[0] + 16        # V = 2F − 4 for a simple polytope
+        while True:
+            out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))
+            status, m, n = _c.intersect(a0, b0, v0, rows, beta, out_a, out_b, out_v)
+            if status != _c.ST_CAPACITY:
+                break
+            cap_f, cap_v = max(cap_f, m), max(2 * cap_v, n)
+        if status == _c.ST_UNCHANGED:
+            return self
+        if status == _c.ST_EMPTY:
+            raise EmptySetError("a half-space leaves no interior point of the set")
+        if status == _c.ST_REFERENCE:
+            return self._intersect_reference(normals, offsets, max_facets)
+        big_a, big_b, v = out_a[:m], out_b[:m], out_v[:n]
+        if status == _c.ST_EULER_FAILED:
             v = _enumerate(big_a, big_b, v.mean(axis=0))
             big_a, big_b, v = _prune(big_a, big_b, v)
         if big_b.shape[0] > max_facets:
@@ -222,6 +280,11 @@ class FeasiblePolytope:
 
 
 # -- geometry kernels -------------------------------------------------------------------------
+def _contiguous(x: FloatArray) -> FloatArray:
+    """``x`` as a C-contiguous float64 array (no copy when it is one already)."""
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
 def _tolerance(v: FloatArray) -> float:
     """Slack below which a vertex counts as on a plane (rad)."""
     c = v.mean(axis=0)

@@ -1,0 +1,1014 @@
+/*
+ * _polytope_c.c -- compiled kernel of core/polytope.py (FeasiblePolytope): one call does the
+ * whole of `intersect` (normalise the half-spaces, prefilter, deepest-first sequential `_clip`
+ * with `_dedupe`, then `_prune_with_incidence` and `_euler_ok`); the rare paths (Qhull after a
+ * failed Euler check, the facet cap, the grid `_dedupe` of more than 64 new vertices) stay in
+ * Python, which this kernel tells by its status. Also the queries `support_range`,
+ * `radius_about`, `centroid` and the fast path of `widened`.
+ *
+ * Bit-identical to the numpy reference on x86-64 (numpy's OpenBLAS, Haswell/SkylakeX kernels):
+ * every floating-point result is formed by the same operations in the same order as the
+ * reference's numpy/OpenBLAS calls, with fma() where those kernels fuse (measured, see
+ * test/test_kernel_polytope.py):
+ *   - `x @ y.T` with both sides >= 2 rows (OpenBLAS dgemm, K = 3): fma(x2, y2, fma(x1, y1, x0 y0));
+ *   - `x @ y` with y a vector (dgemv):                               fma(x2, y2, fma(x0, y0, x1 y1));
+ *   - np.linalg.solve (dgesv = getf2 + two trsv, 3 x 3, one right-hand side) and
+ *     np.linalg.det (getrf, then sign * exp(sum log |u_ii|)): lu3/solve3/det3 below;
+ *   - np.linalg.norm of a row (add.reduce of 3 squares): (s0 + s1) + s2;
+ *   - mean over rows (axis 0): sequential sum, then / N; einsum("ij,ij->i"): (p0 + p2) + p1.
+ * A BLAS with other kernels (another CPU) rounds differently; the reference then differs from
+ * itself across machines as much as from this kernel.
+ *
+ * No global mutable state; memory is malloc'ed once per call (grown geometrically when a clip
+ * adds more vertices than foreseen) and freed on every path.
+ */
+#include "kernel_common.h"
+
+#include <float.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+/* the constants of core/polytope.py (checked against it by the test) */
+#define INCIDENCE_RTOL 1e-10
+#define POSITION_RTOL 1e-13
+#define DETERMINANT_MIN 1e-9
+#define DEDUPE_GRID_MIN 64          /* _dedupe: more rows than this with n_fixed == 0 -> grid */
+
+/* status of intersect */
+#define ST_UNCHANGED 0      /* no half-space cuts: return self */
+#define ST_DONE 1           /* outputs = pruned facets and vertices, Euler's check passed */
+#define ST_EULER_FAILED 2   /* outputs = pruned facets and (unchanged) vertices: Qhull next */
+#define ST_EMPTY 3          /* a half-space leaves no interior point (EmptySetError) */
+#define ST_REFERENCE 4      /* a path this kernel does not take (grid dedupe): use numpy */
+#define ST_CAPACITY 5       /* outputs too small: sizes needed in (m_out, n_out) */
+
+/* -- arithmetic in the reference's rounding order ------------------------------------------- */
+
+/* One element of `x @ y.T` (dgemm, K = 3). */
+static inline double dot_mm(const double *x, const double *y)
+{
+    return fma(x[2], y[2], fma(x[1], y[1], x[0] * y[0]));
+}
+
+/* One element of `x @ y` for a vector y (dgemv). */
+static inline double dot_mv(const double *x, const double *y)
+{
+    return fma(x[2], y[2], fma(x[0], y[0], x[1] * y[1]));
+}
+
+/* LU of the row-major 3 x 3 `m` as OpenBLAS getf2 does it on numpy's column-major copy:
+ * c[col][row], partial pivoting by the first maximal |entry|, multipliers scaled by the
+ * reciprocal pivot. Returns LAPACK's info (0, or 1 + the first zero pivot). */
+static int lu3(const double *m, double c[3][3], int piv[2])
+{
+    int info = 0;
+    for (int i = 0; i < 3; i++) {
+        for (int j = 0; j < 3; j++) {
+            c[j][i] = m[3 * i + j];
+        }
+    }
+    /* column 0 */
+    int p = 0;
+    double best = fabs(c[0][0]);
+    for (int i = 1; i < 3; i++) {
+        if (fabs(c[0][i]) > best) {
+            best = fabs(c[0][i]);
+            p = i;
+        }
+    }
+    piv[0] = p;
+    double t = c[0][p];
+    if (t != 0.0) {
+        if (fabs(t) >= DBL_MIN) {
+            double r = 1.0 / t;
+            if (p != 0) {
+                double s = c[0][0];
+                c[0][0] = c[0][p];
+                c[0][p] = s;
+            }
+            c[0][1] *= r;
+            c[0][2] *= r;
+        }
+    } else {
+        info = 1;
+    }
+    /* column 1 */
+    if (piv[0] != 0) {
+        double s = c[1][0];
+        c[1][0] = c[1][piv[0]];
+        c[1][piv[0]] = s;
+    }
+    {
+        double t0 = c[0][1] * c[1][0];
+        double t1 = c[0][2] * c[1][0];
+        c[1][1] = c[1][1] - t0;
+        c[1][2] = c[1][2] - t1;
+    }
+    p = fabs(c[1][2]) > fabs(c[1][1]) ? 2 : 1;
+    piv[1] = p;
+    t = c[1][p];
+    if (t != 0.0) {
+        if (fabs(t) >= DBL_MIN) {
+            double r = 1.0 / t;
+            if (p != 1) {
+                for (int k = 0; k < 2; k++) {
+                    double s = c[k][1];
+                    c[k][1] = c[k][2];
+                    c[k][2] = s;
+                }
+            }
+            c[1][2] *= r;
+        }
+    } else if (!info) {
+        info = 2;
+    }
+    /* column 2 */
+    for (int i = 0; i < 2; i++) {
+        int ip = piv[i];
+        if (ip != i) {
+            double s = c[2][i];
+            c[2][i] = c[2][ip];
+            c[2][ip] = s;
+        }
+    }
+    {
+        double d = c[0][1] * c[2][0];
+        c[2][1] = c[2][1] - d;
+        double g = fma(c[1][2], c[2][1], c[0][2] * c[2][0]);
+        c[2][2] = c[2][2] - g;
+    }
+    if (c[2][2] == 0.0 && !info) {
+        info = 3;
+    }
+    return info;
+}
+
+/* np.linalg.solve of one 3 x 3 system (dgesv after lu3: row swaps, unit-lower then upper
+ * trsv by axpy). */
+static void solve3(double c[3][3], const int piv[2], const double *rhs, double *x)
+{
+    double b[3] = {rhs[0], rhs[1], rhs[2]};
+    for (int i = 0; i < 2; i++) {
+        int ip = piv[i];
+        if (ip != i) {
+            double s = b[i];
+            b[i] = b[ip];
+            b[ip] = s;
+        }
+    }
+    b[1] = fma(-b[0], c[0][1], b[1]);
+    b[2] = fma(-b[0], c[0][2], b[2]);
+    b[2] = fma(-b[1], c[1][2], b[2]);
+    b[2] /= c[2][2];
+    b[0] = fma(-b[2], c[2][0], b[0]);
+    b[1] = fma(-b[2], c[2][1], b[1]);
+    b[1] /= c[1][1];
+    b[0] = fma(-b[1], c[1][0], b[0]);
+    b[0] /= c[0][0];
+    x[0] = b[0];
+    x[1] = b[1];
+    x[2] = b[2];
+}
+
+/* np.linalg.det from the same LU: sign * exp(sum of log |u_ii|), 0 when singular. */
+static double det3(double c[3][3], const int piv[2], int info)
+{
+    if (info != 0) {
+        return 0.0;
+    }
+    double sign = ((piv[0] != 0) + (piv[1] != 1)) % 2 ? -1.0 : 1.0;
+    double logdet = 0.0;
+    for (int i = 0; i < 3; i++) {
+        double u = c[i][i];
+        if (u < 0.0) {
+            sign = -sign;
+            u = -u;
+        }
+        logdet += log(u);
+    }
+    return sign * exp(logdet);
+}
+
+/* _tolerance(v) of `n` rows (n >= 1). */
+static double tolerance(const double *v, Py_ssize_t n)
+{
+    double c[3] = {v[0], v[1], v[2]};
+    for (Py_ssize_t i = 1; i < n; i++) {
+        for (int k = 0; k < 3; k++) {
+            c[k] += v[3 * i + k];
+        }
+    }
+    for (int k = 0; k < 3; k++) {
+        c[k] = c[k] / (double)n;
+    }
+    double r2max = -INFINITY;
+    double amax = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double d0 = v[3 * i] - c[0], d1 = v[3 * i + 1] - c[1], d2 = v[3 * i + 2] - c[2];
+        double r2 = (d0 * d0 + d2 * d2) + d1 * d1;   /* einsum's order */
+        if (r2 > r2max || isnan(r2)) {
+            r2max = isnan(r2max) ? r2max : r2;
+        }
+        for (int k = 0; k < 3; k++) {
+            double a = fabs(v[3 * i + k]);
+            if (a > amax || isnan(a)) {
+                amax = isnan(amax) ? amax : a;
+            }
+        }
+    }
+    double radius = sqrt(r2max);
+    return INCIDENCE_RTOL * radius + POSITION_RTOL * amax;
+}
+
+/* -- the working polytope of one intersect call --------------------------------------------- */
+
+typedef struct {
+    Py_ssize_t cap_f;       /* facet capacity (m + n): also the row stride of `slack` */
+    Py_ssize_t cap_v;       /* vertex capacity (grown by ws_reserve) */
+    Py_ssize_t nf, nv;      /* current counts */
+    double *a;              /* (cap_f, 3) unit normals */
+    double *b;              /* (cap_f,) offsets */
+    double *v;              /* (cap_v, 3) vertices */
+    double *slack;          /* (cap_v, cap_f) fl(v_i . a_j) - b_j as the reference's gemm */
+    /* per-vertex scratch */
+    double *s;              /* (cap_v,) v_i . n - beta of the current cut (gemv) */
+    signed char *side;      /* (cap_v,) +1 out, -1 inside, 0 on the plane */
+    uint64_t *bits;         /* (cap_v, words) incidence bitsets */
+    Py_ssize_t words;
+    /* new vertices of one clip */
+    Py_ssize_t cap_new;
+    double *nw;             /* (cap_new, 3) */
+    unsigned char *dup;     /* (cap_new,) */
+} workspace;
+
+static void ws_free(workspace *w)
+{
+    free(w->a);
+    free(w->b);
+    free(w->v);
+    free(w->slack);
+    free(w->s);
+    free(w->side);
+    free(w->bits);
+    free(w->nw);
+    free(w->dup);
+}
+
+/* Vertex capacity >= need (contents kept). Returns 0 or -1 (MemoryError set). */
+static int ws_reserve(workspace *w, Py_ssize_t need)
+{
+    if (need <= w->cap_v) {
+        return 0;
+    }
+    Py_ssize_t cap = w->cap_v > 0 ? w->cap_v : 16;
+    while (cap < need) {
+        cap *= 2;
+    }
+    double *v = realloc(w->v, (size_t)cap * 3 * sizeof(double));
+    if (v) {
+        w->v = v;
+    }
+    double *sl = v ? realloc(w->slack, (size_t)cap * (size_t)w->cap_f * sizeof(double)) : NULL;
+    if (sl) {
+        w->slack = sl;
+    }
+    double *s = sl ? realloc(w->s, (size_t)cap * sizeof(double)) : NULL;
+    if (s) {
+        w->s = s;
+    }
+    signed char *side = s ? realloc(w->side, (size_t)cap) : NULL;
+    if (side) {
+        w->side = side;
+    }
+    uint64_t *bits = side ? realloc(w->bits, (size_t)cap * (size_t)w->words * 8) : NULL;
+    if (bits) {
+        w->bits = bits;
+    }
+    if (!bits) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    w->cap_v = cap;
+    return 0;
+}
+
+static int ws_reserve_new(workspace *w, Py_ssize_t need)
+{
+    if (need <= w->cap_new) {
+        return 0;
+    }
+    Py_ssize_t cap = w->cap_new > 0 ? w->cap_new : 16;
+    while (cap < need) {
+        cap *= 2;
+    }
+    double *nw = realloc(w->nw, (size_t)cap * 3 * sizeof(double));
+    if (nw) {
+        w->nw = nw;
+    }
+    unsigned char *dup = nw ? realloc(w->dup, (size_t)cap) : NULL;
+    if (!dup) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    w->dup = dup;
+    w->cap_new = cap;
+    return 0;
+}
+
+/* Slack of vertex row i against facets [j0, nf). */
+static void slack_row(workspace *w, Py_ssize_t i, Py_ssize_t j0)
+{
+    const double *vi = w->v + 3 * i;
+    double *row = w->slack + i * w->cap_f;
+    for (Py_ssize_t j = j0; j < w->nf; j++) {
+        row[j] = dot_mm(vi, w->a + 3 * j) - w->b[j];
+    }
+}
+
+/* Incidence bitsets |slack| <= tol of every vertex (facets [0, nf)). */
+static void incidence_bits(workspace *w, double tol)
+{
+    for (Py_ssize_t i = 0; i < w->nv; i++) {
+        uint64_t *bi = w->bits + i * w->words;
+        const double *row = w->slack + i * w->cap_f;
+        memset(bi, 0, (size_t)w->words * 8);
+        for (Py_ssize_t j = 0; j < w->nf; j++) {
+            if (fabs(row[j]) <= tol) {
+                bi[j >> 6] |= (uint64_t)1 << (j & 63);
+            }
+        }
+    }
+}
+
+static inline int popcount64(uint64_t x)
+{
+    int c = 0;
+    while (x) {
+        x &= x - 1;
+        c++;
+    }
+    return c;
+}
+
+/* First set bit of x (x != 0). */
+static inline int lowbit64(uint64_t x)
+{
+    int k = 0;
+    while (!(x & 1)) {
+        x >>= 1;
+        k++;
+    }
+    return k;
+}
+
+/* _clip by n theta <= beta. Returns 0 (done or no cut), 1 (empty), 2 (reference path), -1
+ * (MemoryError). */
+static int clip(workspace *w, const double *n, double beta, double tol)
+{
+    Py_ssize_t nv = w->nv, n_out = 0, n_in = 0;
+    for (Py_ssize_t i = 0; i < nv; i++) {
+        double s = dot_mv(w->v + 3 * i, n) - beta;
+        w->s[i] = s;
+        w->side[i] = s > tol ? 1 : (s < -tol ? -1 : 0);
+        n_out += s > tol;
+        n_in += s < -tol;
+    }
+    if (n_out == 0) {
+        return 0;
+    }
+    if (n_in == 0) {
+        return 1;
+    }
+    incidence_bits(w, tol);
+    /* the crossing edges: inside i (ascending) x outside o (ascending) sharing >= 2 facets */
+    Py_ssize_t k = 0;
+    for (Py_ssize_t i = 0; i < nv; i++) {
+        if (w->side[i] != -1) {
+            continue;
+        }
+        const uint64_t *bi = w->bits + i * w->words;
+        for (Py_ssize_t o = 0; o < nv; o++) {
+            if (w->side[o] != 1) {
+                continue;
+            }
+            const uint64_t *bo = w->bits + o * w->words;
+            int shared = 0;
+            for (Py_ssize_t q = 0; q < w->words && shared < 2; q++) {
+                shared += popcount64(bi[q] & bo[q]);
+            }
+            if (shared < 2) {
+                continue;
+            }
+            /* f1, f2: the first two shared facets (argmax of the boolean rows) */
+            Py_ssize_t f[2];
+            int got = 0;
+            for (Py_ssize_t q = 0; q < w->words && got < 2; q++) {
+                uint64_t x = bi[q] & bo[q];
+                while (x && got < 2) {
+                    int bit = lowbit64(x);
+                    f[got++] = q * 64 + bit;
+                    x &= x - 1;
+                }
+            }
+            if (ws_reserve_new(w, k + 1) != 0) {
+                return -1;
+            }
+            double mat[9], rhs[3], c[3][3];
+            int piv[2];
+            memcpy(mat, w->a + 3 * f[0], 3 * sizeof(double));
+            memcpy(mat + 3, w->a + 3 * f[1], 3 * sizeof(double));
+            memcpy(mat + 6, n, 3 * sizeof(double));
+            rhs[0] = w->b[f[0]];
+            rhs[1] = w->b[f[1]];
+            rhs[2] = beta;
+            int info = lu3(mat, c, piv);
+            double det = det3(c, piv, info);
+            double *x = w->nw + 3 * k;
+            if (fabs(det) > DETERMINANT_MIN) {
+                solve3(c, piv, rhs, x);
+            } else {                        /* near-parallel planes: on the edge */
+                const double *u = w->v + 3 * i, *ww = w->v + 3 * o;
+                double su = w->s[i], sw = w->s[o];
+                double t = su / (su - sw);
+                for (int q = 0; q < 3; q++) {
+                    x[q] = u[q] + t * (ww[q] - u[q]);
+                }
+            }
+            k++;
+        }
+    }
+    /* _dedupe(vstack([on, new]), tol, len(on)) */
+    Py_ssize_t n_on = nv - n_out - n_in;
+    Py_ssize_t total = n_on + k;
+    Py_ssize_t n_fixed_floor = n_on > 1 ? n_on : 1;
+    memset(w->dup, 0, (size_t)(k > 0 ? k : 0));
+    if (total > n_fixed_floor) {
+        if (total > DEDUPE_GRID_MIN && n_on == 0) {
+            return 2;
+        }
+        for (Py_ssize_t q = 0; q < k; q++) {
+            const double *x = w->nw + 3 * q;
+            int dup = 0;
+            for (Py_ssize_t i = 0; i < nv && !dup; i++) {       /* the vertices on the plane */
+                if (w->side[i] != 0) {
+                    continue;
+                }
+                const double *y = w->v + 3 * i;
+                double d = fmax(fmax(fabs(y[0] - x[0]), fabs(y[1] - x[1])), fabs(y[2] - x[2]));
+                dup = d <= tol;
+            }
+            for (Py_ssize_t r = 0; r < q && !dup; r++) {          /* earlier new ones */
+                const double *y = w->nw + 3 * r;
+                double d = fmax(fmax(fabs(y[0] - x[0]), fabs(y[1] - x[1])), fabs(y[2] - x[2]));
+                dup = d <= tol;
+            }
+            w->dup[q] = (unsigned char)dup;
+        }
+    }
+    /* vertices: v[~out] in order, then the fresh ones; the new facet last */
+    Py_ssize_t kept = 0;
+    for (Py_ssize_t i = 0; i < nv; i++) {
+        if (w->side[i] == 1) {
+            continue;
+        }
+        if (kept != i) {
+            memcpy(w->v + 3 * kept, w->v + 3 * i, 3 * sizeof(double));
+            memcpy(w->slack + kept * w->cap_f, w->slack + i * w->cap_f,
+                   (size_t)w->nf * sizeof(double));
+        }
+        kept++;
+    }
+    Py_ssize_t fresh = 0;
+    for (Py_ssize_t q = 0; q < k; q++) {
+        fresh += !w->dup[q];
+    }
+    if (ws_reserve(w, kept + fresh) != 0) {
+        return -1;
+    }
+    Py_ssize_t j_new = w->nf;
+    memcpy(w->a + 3 * j_new, n, 3 * sizeof(double));
+    w->b[j_new] = beta;
+    w->nf = j_new + 1;
+    for (Py_ssize_t i = 0; i < kept; i++) {
+        slack_row(w, i, j_new);
+    }
+    Py_ssize_t r = kept;
+    for (Py_ssize_t q = 0; q < k; q++) {
+        if (w->dup[q]) {
+            continue;
+        }
+        memcpy(w->v + 3 * r, w->nw + 3 * q, 3 * sizeof(double));
+        slack_row(w, r, 0);
+        r++;
+    }
+    w->nv = r;
+    return 0;
+}
+
+/* _prune_with_incidence then _euler_ok on the workspace; writes the kept facets to
+ * (out_a, out_b). Returns 1 when Euler's check passed, 0 when not, -1 on MemoryError. */
+static int prune_and_check(workspace *w, double *out_a, double *out_b, Py_ssize_t *m_out)
+{
+    Py_ssize_t nv = w->nv, nf = w->nf;
+    double tol = tolerance(w->v, nv);
+    incidence_bits(w, tol);
+    int rc = -1;
+    Py_ssize_t *count = malloc((size_t)(nf > 0 ? nf : 1) * sizeof(Py_ssize_t));
+    double *key = malloc((size_t)(nf > 0 ? nf : 1) * sizeof(double));
+    Py_ssize_t *order = malloc((size_t)(nf > 0 ? nf : 1) * sizeof(Py_ssize_t));
+    unsigned char *keep = malloc((size_t)(nf > 0 ? nf : 1));
+    Py_ssize_t *colmap = malloc((size_t)(nf > 0 ? nf : 1) * sizeof(Py_ssize_t));
+    uint64_t *kb = malloc((size_t)(nv > 0 ? nv : 1) * (size_t)w->words * 8);
+    if (!count || !key || !order || !keep || !colmap || !kb) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t j = 0; j < nf; j++) {
+        count[j] = 0;
+        key[j] = 0.0;
+        for (Py_ssize_t i = 0; i < nv; i++) {
+            if ((w->bits[i * w->words + (j >> 6)] >> (j & 63)) & 1) {
+                double q = (double)(i + 1);
+                count[j]++;
+                key[j] += q * q;            /* exact: integers far below 2^53 */
+            }
+        }
+        keep[j] = count[j] >= 3;
+        order[j] = j;
+    }
+    /* stable argsort of the keys (insertion sort: nf is small) */
+    for (Py_ssize_t p = 1; p < nf; p++) {
+        Py_ssize_t x = order[p], q = p;
+        while (q > 0 && key[order[q - 1]] > key[x]) {
+            order[q] = order[q - 1];
+            q--;
+        }
+        order[q] = x;
+    }
+    for (Py_ssize_t p = 0; p + 1 < nf; p++) {
+        Py_ssize_t ja = order[p], jb = order[p + 1];
+        if (key[ja] != key[jb]) {
+            continue;
+        }
+        Py_ssize_t j0 = ja < jb ? ja : jb, j1 = ja < jb ? jb : ja;
+        int same = 1;
+        for (Py_ssize_t i = 0; i < nv && same; i++) {
+            const uint64_t *bi = w->bits + i * w->words;
+            same = ((bi[j0 >> 6] >> (j0 & 63)) & 1) == ((bi[j1 >> 6] >> (j1 & 63)) & 1);
+        }
+        if (same) {
+            keep[j1] = 0;
+        }
+    }
+    Py_ssize_t m = 0;
+    for (Py_ssize_t j = 0; j < nf; j++) {
+        if (keep[j]) {
+            memcpy(out_a + 3 * m, w->a + 3 * j, 3 * sizeof(double));
+            out_b[m] = w->b[j];
+            colmap[m] = j;
+            m++;
+        }
+    }
+    *m_out = m;
+    /* _euler_ok on the kept columns */
+    Py_ssize_t kw = (m + 63) / 64;
+    kw = kw > 0 ? kw : 1;
+    int simple = 1;
+    for (Py_ssize_t i = 0; i < nv; i++) {
+        uint64_t *dst = kb + i * kw;
+        const uint64_t *src = w->bits + i * w->words;
+        memset(dst, 0, (size_t)kw * 8);
+        int degree = 0;
+        for (Py_ssize_t jj = 0; jj < m; jj++) {
+            Py_ssize_t j = colmap[jj];
+            if ((src[j >> 6] >> (j & 63)) & 1) {
+                dst[jj >> 6] |= (uint64_t)1 << (jj & 63);
+                degree++;
+            }
+        }
+        simple &= degree == 3;
+    }
+    int cols_ok = 1;
+    for (Py_ssize_t jj = 0; jj < m; jj++) {
+        cols_ok &= count[colmap[jj]] >= 3;
+    }
+    if (simple) {
+        rc = nv == 2 * m - 4 && cols_ok;
+    } else {
+        Py_ssize_t edges = 0;
+        for (Py_ssize_t i = 0; i < nv; i++) {
+            for (Py_ssize_t q = i + 1; q < nv; q++) {
+                int shared = 0;
+                for (Py_ssize_t t = 0; t < kw && shared < 2; t++) {
+                    shared += popcount64(kb[i * kw + t] & kb[q * kw + t]);
+                }
+                edges += shared >= 2;
+            }
+        }
+        rc = nv - edges + m == 2 && cols_ok;
+    }
+done:
+    free(count);
+    free(key);
+    free(order);
+    free(keep);
+    free(colmap);
+    free(kb);
+    return rc;
+}
+
+/* intersect(normals (m,3), offsets (m,), vertices (N,3), rows (n,3), beta (n,),
+ *           out_normals (F,3), out_offsets (F,), out_vertices (V,3)) -> (status, m', N')
+ * See the ST_* codes; on ST_CAPACITY (m', N') are the sizes needed. */
+static PyObject *py_intersect(PyObject *self, PyObject *args)
+{
+    PyObject *o[8];
+    if (!PyArg_ParseTuple(args, "OOOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
+                          &o[7])) {
+        return NULL;
+    }
+    sta_buffer buf[8];
+    for (int q = 0; q < 8; q++) {
+        buf[q].held = 0;
+    }
+    workspace w;
+    memset(&w, 0, sizeof(w));
+    double *an = NULL, *bn = NULL, *depth = NULL;
+    Py_ssize_t *order = NULL;
+    PyObject *result = NULL;
+    Py_ssize_t sa[2] = {-1, 3}, sb[1] = {-1}, sv[2] = {-1, 3}, sr[2] = {-1, 3}, sbeta[1] = {-1};
+    Py_ssize_t soa[2] = {-1, 3}, sob[1] = {-1}, sov[2] = {-1, 3};
+    if (sta_get_f64(o[0], &buf[0], "normals", 2, sa, 0) != 0) {
+        goto fail;
+    }
+    sb[0] = sa[0];
+    if (sta_get_f64(o[1], &buf[1], "offsets", 1, sb, 0) != 0
+        || sta_get_f64(o[2], &buf[2], "vertices", 2, sv, 0) != 0
+        || sta_get_f64(o[3], &buf[3], "rows", 2, sr, 0) != 0) {
+        goto fail;
+    }
+    sbeta[0] = sr[0];
+    if (sta_get_f64(o[4], &buf[4], "beta", 1, sbeta, 0) != 0
+        || sta_get_f64(o[5], &buf[5], "out_normals", 2, soa, 1) != 0) {
+        goto fail;
+    }
+    sob[0] = soa[0];
+    if (sta_get_f64(o[6], &buf[6], "out_offsets", 1, sob, 1) != 0
+        || sta_get_f64(o[7], &buf[7], "out_vertices", 2, sov, 1) != 0) {
+        goto fail;
+    }
+    Py_ssize_t m = sa[0], nv0 = sv[0], n = sr[0];
+    if (nv0 < 1 || m < 1) {
+        PyErr_SetString(PyExc_ValueError, "intersect: expected at least one vertex and facet");
+        goto fail;
+    }
+    const double *A0 = STA_F64(buf[0]), *B0 = STA_F64(buf[1]), *V0 = STA_F64(buf[2]);
+    const double *R = STA_F64(buf[3]), *BE = STA_F64(buf[4]);
+    int status = ST_UNCHANGED;
+    Py_ssize_t m_out = 0, n_out = 0;
+    size_t nn = (size_t)(n > 0 ? n : 1);
+    an = malloc(nn * 3 * sizeof(double));
+    bn = malloc(nn * sizeof(double));
+    depth = malloc(nn * sizeof(double));
+    order = malloc(nn * sizeof(Py_ssize_t));
+    if (!an || !bn || !depth || !order) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    /* a[ok] / norm[ok], beta[ok] / norm[ok] */
+    Py_ssize_t n_ok = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double *x = R + 3 * i;
+        double norm = sqrt((x[0] * x[0] + x[1] * x[1]) + x[2] * x[2]);
+        if (norm > 0.0) {
+            for (int q = 0; q < 3; q++) {
+                an[3 * n_ok + q] = x[q] / norm;
+            }
+            bn[n_ok] = BE[i] / norm;
+            n_ok++;
+        }
+    }
+    /* depth = max_v a v - beta (a @ V.T: dgemm when both sides have >= 2 rows) */
+    int mm = n_ok >= 2 && nv0 >= 2;
+    double tol = tolerance(V0, nv0);
+    Py_ssize_t n_cut = 0;
+    for (Py_ssize_t i = 0; i < n_ok; i++) {
+        const double *x = an + 3 * i;
+        double hi = -INFINITY;
+        for (Py_ssize_t j = 0; j < nv0; j++) {
+            double h = mm ? dot_mm(x, V0 + 3 * j) : dot_mv(V0 + 3 * j, x);
+            if (h > hi || isnan(h)) {
+                hi = isnan(hi) ? hi : h;
+            }
+        }
+        depth[i] = hi - bn[i];
+        if (depth[i] > tol) {
+            order[n_cut++] = i;
+        }
+    }
+    if (n_cut == 0) {
+        goto out;
+    }
+    /* deepest first, ties by index (stable argsort of -depth) */
+    for (Py_ssize_t p = 1; p < n_cut; p++) {
+        Py_ssize_t x = order[p], q = p;
+        while (q > 0 && -depth[order[q - 1]] > -depth[x]) {
+            order[q] = order[q - 1];
+            q--;
+        }
+        order[q] = x;
+    }
+    w.cap_f = m + n_cut;
+    w.words = (w.cap_f + 63) / 64;
+    w.a = malloc((size_t)w.cap_f * 3 * sizeof(double));
+    w.b = malloc((size_t)w.cap_f * sizeof(double));
+    if (!w.a || !w.b || ws_reserve(&w, 2 * nv0 + 16) != 0) {
+        if (!PyErr_Occurred()) {
+            PyErr_NoMemory();
+        }
+        goto fail;
+    }
+    memcpy(w.a, A0, (size_t)m * 3 * sizeof(double));
+    memcpy(w.b, B0, (size_t)m * sizeof(double));
+    memcpy(w.v, V0, (size_t)nv0 * 3 * sizeof(double));
+    w.nf = m;
+    w.nv = nv0;
+    for (Py_ssize_t i = 0; i < nv0; i++) {
+        slack_row(&w, i, 0);
+    }
+    for (Py_ssize_t p = 0; p < n_cut; p++) {
+        Py_ssize_t i = order[p];
+        int rc = clip(&w, an + 3 * i, bn[i], tol);
+        if (rc < 0) {
+            goto fail;
+        }
+        if (rc == 1) {
+            status = ST_EMPTY;
+            goto out;
+        }
+        if (rc == 2) {
+            status = ST_REFERENCE;
+            goto out;
+        }
+    }
+    if (w.nv > sov[0] || w.nf > soa[0]) {
+        status = ST_CAPACITY;
+        m_out = w.nf;
+        n_out = w.nv;
+        goto out;
+    }
+    {
+        int ok = prune_and_check(&w, STA_F64(buf[5]), STA_F64(buf[6]), &m_out);
+        if (ok < 0) {
+            goto fail;
+        }
+        status = ok ? ST_DONE : ST_EULER_FAILED;
+        n_out = w.nv;
+        memcpy(STA_F64(buf[7]), w.v, (size_t)w.nv * 3 * sizeof(double));
+    }
+out:
+    result = Py_BuildValue("(inn)", status, m_out, n_out);
+fail:
+    for (int q = 0; q < 8; q++) {
+        sta_release(&buf[q]);
+    }
+    ws_free(&w);
+    free(an);
+    free(bn);
+    free(depth);
+    free(order);
+    return result;
+}
+
+/* support_range(rows (n,3), vertices (N,3), lo (n,), hi (n,)): min/max of rows @ vertices.T */
+static PyObject *py_support_range(PyObject *self, PyObject *args)
+{
+    PyObject *o[4];
+    if (!PyArg_ParseTuple(args, "OOOO", &o[0], &o[1], &o[2], &o[3])) {
+        return NULL;
+    }
+    sta_buffer buf[4];
+    for (int q = 0; q < 4; q++) {
+        buf[q].held = 0;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t sr[2] = {-1, 3}, sv[2] = {-1, 3}, slo[1] = {-1}, shi[1] = {-1};
+    if (sta_get_f64(o[0], &buf[0], "rows", 2, sr, 0) != 0
+        || sta_get_f64(o[1], &buf[1], "vertices", 2, sv, 0) != 0) {
+        goto fail;
+    }
+    slo[0] = shi[0] = sr[0];
+    if (sta_get_f64(o[2], &buf[2], "lo", 1, slo, 1) != 0
+        || sta_get_f64(o[3], &buf[3], "hi", 1, shi, 1) != 0) {
+        goto fail;
+    }
+    if (sv[0] < 1) {
+        PyErr_SetString(PyExc_ValueError, "support_range: expected at least one vertex");
+        goto fail;
+    }
+    {
+        const double *r = STA_F64(buf[0]), *v = STA_F64(buf[1]);
+        double *lo = STA_F64(buf[2]), *hi = STA_F64(buf[3]);
+        int mm = sr[0] >= 2 && sv[0] >= 2;
+        for (Py_ssize_t i = 0; i < sr[0]; i++) {
+            double l = INFINITY, h = -INFINITY;
+            for (Py_ssize_t j = 0; j < sv[0]; j++) {
+                double x = mm ? dot_mm(r + 3 * i, v + 3 * j) : dot_mv(v + 3 * j, r + 3 * i);
+                if (x < l || isnan(x)) {
+                    l = isnan(l) ? l : x;
+                }
+                if (x > h || isnan(x)) {
+                    h = isnan(h) ? h : x;
+                }
+            }
+            lo[i] = l;
+            hi[i] = h;
+        }
+    }
+    result = Py_BuildValue("");
+fail:
+    for (int q = 0; q < 4; q++) {
+        sta_release(&buf[q]);
+    }
+    return result;
+}
+
+/* radius_about(vertices (N,3), point (3,)) -> float */
+static PyObject *py_radius_about(PyObject *self, PyObject *args)
+{
+    PyObject *o[2];
+    if (!PyArg_ParseTuple(args, "OO", &o[0], &o[1])) {
+        return NULL;
+    }
+    sta_buffer buf[2] = {{.held = 0}, {.held = 0}};
+    PyObject *result = NULL;
+    Py_ssize_t sv[2] = {-1, 3}, sp[1] = {3};
+    if (sta_get_f64(o[0], &buf[0], "vertices", 2, sv, 0) != 0
+        || sta_get_f64(o[1], &buf[1], "point", 1, sp, 0) != 0) {
+        goto fail;
+    }
+    if (sv[0] < 1) {
+        PyErr_SetString(PyExc_ValueError, "radius_about: expected at least one vertex");
+        goto fail;
+    }
+    {
+        const double *v = STA_F64(buf[0]), *p = STA_F64(buf[1]);
+        double r2max = -INFINITY;
+        for (Py_ssize_t i = 0; i < sv[0]; i++) {
+            double d0 = v[3 * i] - p[0], d1 = v[3 * i + 1] - p[1], d2 = v[3 * i + 2] - p[2];
+            double r2 = (d0 * d0 + d2 * d2) + d1 * d1;   /* einsum's order */
+            if (r2 > r2max || isnan(r2)) {
+                r2max = isnan(r2max) ? r2max : r2;
+            }
+        }
+        result = PyFloat_FromDouble(sqrt(r2max));
+    }
+fail:
+    sta_release(&buf[0]);
+    sta_release(&buf[1]);
+    return result;
+}
+
+/* centroid(vertices (N,3), out (3,)): the mean over rows */
+static PyObject *py_centroid(PyObject *self, PyObject *args)
+{
+    PyObject *o[2];
+    if (!PyArg_ParseTuple(args, "OO", &o[0], &o[1])) {
+        return NULL;
+    }
+    sta_buffer buf[2] = {{.held = 0}, {.held = 0}};
+    PyObject *result = NULL;
+    Py_ssize_t sv[2] = {-1, 3}, so[1] = {3};
+    if (sta_get_f64(o[0], &buf[0], "vertices", 2, sv, 0) != 0
+        || sta_get_f64(o[1], &buf[1], "out", 1, so, 1) != 0) {
+        goto fail;
+    }
+    if (sv[0] < 1) {
+        PyErr_SetString(PyExc_ValueError, "centroid: expected at least one vertex");
+        goto fail;
+    }
+    {
+        const double *v = STA_F64(buf[0]);
+        double *c = STA_F64(buf[1]);
+        double acc[3] = {v[0], v[1], v[2]};
+        for (Py_ssize_t i = 1; i < sv[0]; i++) {
+            for (int k = 0; k < 3; k++) {
+                acc[k] += v[3 * i + k];
+            }
+        }
+        for (int k = 0; k < 3; k++) {
+            c[k] = acc[k] / (double)sv[0];
+        }
+    }
+    result = Py_BuildValue("");
+fail:
+    sta_release(&buf[0]);
+    sta_release(&buf[1]);
+    return result;
+}
+
+/* tolerance(vertices (N,3)) -> float: _tolerance (exposed for the equivalence test) */
+static PyObject *py_tolerance(PyObject *self, PyObject *args)
+{
+    PyObject *o;
+    if (!PyArg_ParseTuple(args, "O", &o)) {
+        return NULL;
+    }
+    sta_buffer buf = {.held = 0};
+    Py_ssize_t sv[2] = {-1, 3};
+    if (sta_get_f64(o, &buf, "vertices", 2, sv, 0) != 0) {
+        return NULL;
+    }
+    PyObject *result = NULL;
+    if (sv[0] < 1) {
+        PyErr_SetString(PyExc_ValueError, "tolerance: expected at least one vertex");
+    } else {
+        result = PyFloat_FromDouble(tolerance(STA_F64(buf), sv[0]));
+    }
+    sta_release(&buf);
+    return result;
+}
+
+/* solve3(mats (k,3,3), rhs (k,3), x (k,3), det (k,)): np.linalg.solve and np.linalg.det of
+ * each system (exposed for the equivalence test); x is NaN where singular. */
+static PyObject *py_solve3(PyObject *self, PyObject *args)
+{
+    PyObject *o[4];
+    if (!PyArg_ParseTuple(args, "OOOO", &o[0], &o[1], &o[2], &o[3])) {
+        return NULL;
+    }
+    sta_buffer buf[4];
+    for (int q = 0; q < 4; q++) {
+        buf[q].held = 0;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t sm[3] = {-1, 3, 3}, sr[2] = {-1, 3}, sx[2] = {-1, 3}, sd[1] = {-1};
+    if (sta_get_f64(o[0], &buf[0], "mats", 3, sm, 0) != 0) {
+        goto fail;
+    }
+    sr[0] = sx[0] = sd[0] = sm[0];
+    if (sta_get_f64(o[1], &buf[1], "rhs", 2, sr, 0) != 0
+        || sta_get_f64(o[2], &buf[2], "x", 2, sx, 1) != 0
+        || sta_get_f64(o[3], &buf[3], "det", 1, sd, 1) != 0) {
+        goto fail;
+    }
+    for (Py_ssize_t i = 0; i < sm[0]; i++) {
+        double c[3][3];
+        int piv[2];
+        int info = lu3(STA_F64(buf[0]) + 9 * i, c, piv);
+        STA_F64(buf[3])[i] = det3(c, piv, info);
+        if (info == 0) {
+            solve3(c, piv, STA_F64(buf[1]) + 3 * i, STA_F64(buf[2]) + 3 * i);
+        } else {
+            for (int q = 0; q < 3; q++) {
+                STA_F64(buf[2])[3 * i + q] = NAN;
+            }
+        }
+    }
+    result = Py_BuildValue("");
+fail:
+    for (int q = 0; q < 4; q++) {
+        sta_release(&buf[q]);
+    }
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"intersect", py_intersect, METH_VARARGS,
+     "intersect(normals, offsets, vertices, rows, beta, out_normals, out_offsets, "
+     "out_vertices) -> (status, m, n): FeasiblePolytope.intersect up to its Qhull/cap paths."},
+    {"support_range", py_support_range, METH_VARARGS,
+     "support_range(rows, vertices, lo, hi): min/max over the vertices of each row's h v."},
+    {"radius_about", py_radius_about, METH_VARARGS,
+     "radius_about(vertices, point) -> max |v - point|."},
+    {"centroid", py_centroid, METH_VARARGS, "centroid(vertices, out): mean of the rows."},
+    {"tolerance", py_tolerance, METH_VARARGS, "tolerance(vertices) -> polytope._tolerance."},
+    {"solve3", py_solve3, METH_VARARGS,
+     "solve3(mats, rhs, x, det): np.linalg.solve and det of 3 x 3 systems."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_polytope_c",
+    "Compiled kernel of core/polytope.py (FeasiblePolytope.intersect and its queries).", -1,
+    methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__polytope_c(void)
+{
+    PyObject *mod = PyModule_Create(&module);
+    if (mod == NULL) {
+        return NULL;
+    }
+    if (PyModule_AddIntConstant(mod, "ST_UNCHANGED", ST_UNCHANGED) < 0
+        || PyModule_AddIntConstant(mod, "ST_DONE", ST_DONE) < 0
+        || PyModule_AddIntConstant(mod, "ST_EULER_FAILED", ST_EULER_FAILED) < 0
+        || PyModule_AddIntConstant(mod, "ST_EMPTY", ST_EMPTY) < 0
+        || PyModule_AddIntConstant(mod, "ST_REFERENCE", ST_REFERENCE) < 0
+        || PyModule_AddIntConstant(mod, "ST_CAPACITY", ST_CAPACITY) < 0) {
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
+}

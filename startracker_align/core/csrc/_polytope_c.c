@@ -57,6 +57,53 @@ static inline double dot_mv(const double *x, const double *y)
     return fma(x[2], y[2], fma(x[0], y[0], x[1] * y[1]));
 }
 
+/* Speed without changing a bit: the slacks and depths are first formed without fma (cheap,
+ * vectorisable, no libm call), with a bound on their difference from the reference's rounded
+ * value; only a comparison that this bound leaves undecided is redone with dot_mm/dot_mv.
+ * Both roundings are within 3u S of the exact dot (S = sum |x_k y_k|, u = 2^-53), and the
+ * subtraction of the offset adds u |result| to each, so the two differ by less than
+ * 6u S + 2u |result|; ROUNDING_MARGIN (S + |result| + tol) is 36 times that (and covers the
+ * rounding of tol -+ margin). */
+#define ROUNDING_MARGIN 4e-15
+
+static inline double dot_fast(const double *x, const double *y)
+{
+    return (x[0] * y[0] + x[1] * y[1]) + x[2] * y[2];
+}
+
+static inline double abs_dot(const double *x, const double *y)
+{
+    return (fabs(x[0] * y[0]) + fabs(x[1] * y[1])) + fabs(x[2] * y[2]);
+}
+
+/* |fl(x . y) - b| <= tol with the reference's (gemm) rounding, from fast = dot_fast - b;
+ * s_bound >= sum |x_k y_k|. */
+static inline int on_plane(double fast, const double *x, const double *y, double b, double tol,
+                           double s_bound)
+{
+    double a = fabs(fast);
+    double margin = ROUNDING_MARGIN * (s_bound + a + tol);
+    if (a < tol - margin) {
+        return 1;
+    }
+    if (a > tol + margin) {
+        return 0;
+    }
+    return fabs(dot_mm(x, y) - b) <= tol;
+}
+
+/* Sign class of s = fl(x . n) - beta (gemv rounding) against +-tol: +1 (s > tol), -1
+ * (s < -tol), 0, from fast = dot_fast - beta. */
+static inline int side_of(double fast, const double *x, const double *n, double beta, double tol)
+{
+    double margin = ROUNDING_MARGIN * (abs_dot(x, n) + fabs(fast) + tol);
+    if (fabs(fabs(fast) - tol) <= margin) {
+        double s = dot_mv(x, n) - beta;
+        return s > tol ? 1 : (s < -tol ? -1 : 0);
+    }
+    return fast > tol ? 1 : (fast < -tol ? -1 : 0);
+}
+
 /* LU of the row-major 3 x 3 `m` as OpenBLAS getf2 does it on numpy's column-major copy:
  * c[col][row], partial pivoting by the first maximal |entry|, multipliers scaled by the
  * reciprocal pivot. Returns LAPACK's info (0, or 1 + the first zero pivot). */
@@ -230,12 +277,13 @@ typedef struct {
     double *a;              /* (cap_f, 3) unit normals */
     double *b;              /* (cap_f,) offsets */
     double *v;              /* (cap_v, 3) vertices */
-    double *slack;          /* (cap_v, cap_f) fl(v_i . a_j) - b_j as the reference's gemm */
+    double *slack;          /* (cap_v, cap_f) dot_fast(v_i, a_j) - b_j (see on_plane) */
     /* per-vertex scratch */
-    double *s;              /* (cap_v,) v_i . n - beta of the current cut (gemv) */
+    double *s;              /* (cap_v,) dot_fast(v_i, n) - beta of the current cut */
     signed char *side;      /* (cap_v,) +1 out, -1 inside, 0 on the plane */
     uint64_t *bits;         /* (cap_v, words) incidence bitsets */
     Py_ssize_t words;
+    double a_max;           /* max |a_jk| over the facets (bounds sum |v_k a_k| by |v|_1 a_max) */
     /* new vertices of one clip */
     Py_ssize_t cap_new;
     double *nw;             /* (cap_new, 3) */
@@ -322,7 +370,24 @@ static void slack_row(workspace *w, Py_ssize_t i, Py_ssize_t j0)
     const double *vi = w->v + 3 * i;
     double *row = w->slack + i * w->cap_f;
     for (Py_ssize_t j = j0; j < w->nf; j++) {
-        row[j] = dot_mm(vi, w->a + 3 * j) - w->b[j];
+        row[j] = dot_fast(vi, w->a + 3 * j) - w->b[j];
+    }
+}
+
+/* Incidence bits |slack| <= tol of vertex i, facets [j0, nf) (the others kept). */
+static void incidence_row(workspace *w, Py_ssize_t i, Py_ssize_t j0, double tol)
+{
+    uint64_t *bi = w->bits + i * w->words;
+    const double *row = w->slack + i * w->cap_f;
+    const double *vi = w->v + 3 * i;
+    double s_bound = ((fabs(vi[0]) + fabs(vi[1])) + fabs(vi[2])) * w->a_max * (1.0 + 1e-15);
+    for (Py_ssize_t j = j0; j < w->nf; j++) {
+        uint64_t mask = (uint64_t)1 << (j & 63);
+        if (on_plane(row[j], vi, w->a + 3 * j, w->b[j], tol, s_bound)) {
+            bi[j >> 6] |= mask;
+        } else {
+            bi[j >> 6] &= ~mask;
+        }
     }
 }
 
@@ -330,14 +395,8 @@ static void slack_row(workspace *w, Py_ssize_t i, Py_ssize_t j0)
 static void incidence_bits(workspace *w, double tol)
 {
     for (Py_ssize_t i = 0; i < w->nv; i++) {
-        uint64_t *bi = w->bits + i * w->words;
-        const double *row = w->slack + i * w->cap_f;
-        memset(bi, 0, (size_t)w->words * 8);
-        for (Py_ssize_t j = 0; j < w->nf; j++) {
-            if (fabs(row[j]) <= tol) {
-                bi[j >> 6] |= (uint64_t)1 << (j & 63);
-            }
-        }
+        memset(w->bits + i * w->words, 0, (size_t)w->words * 8);
+        incidence_row(w, i, 0, tol);
     }
 }
 
@@ -368,11 +427,12 @@ static int clip(workspace *w, const double *n, double beta, double tol)
 {
     Py_ssize_t nv = w->nv, n_out = 0, n_in = 0;
     for (Py_ssize_t i = 0; i < nv; i++) {
-        double s = dot_mv(w->v + 3 * i, n) - beta;
+        double s = dot_fast(w->v + 3 * i, n) - beta;
+        int side = side_of(s, w->v + 3 * i, n, beta, tol);
         w->s[i] = s;
-        w->side[i] = s > tol ? 1 : (s < -tol ? -1 : 0);
-        n_out += s > tol;
-        n_in += s < -tol;
+        w->side[i] = (signed char)side;
+        n_out += side == 1;
+        n_in += side == -1;
     }
     if (n_out == 0) {
         return 0;
@@ -380,7 +440,7 @@ static int clip(workspace *w, const double *n, double beta, double tol)
     if (n_in == 0) {
         return 1;
     }
-    incidence_bits(w, tol);
+    /* the incidence (tolerance `tol`) is kept up to date by the clips themselves */
     /* the crossing edges: inside i (ascending) x outside o (ascending) sharing >= 2 facets */
     Py_ssize_t k = 0;
     for (Py_ssize_t i = 0; i < nv; i++) {
@@ -429,7 +489,7 @@ static int clip(workspace *w, const double *n, double beta, double tol)
                 solve3(c, piv, rhs, x);
             } else {                        /* near-parallel planes: on the edge */
                 const double *u = w->v + 3 * i, *ww = w->v + 3 * o;
-                double su = w->s[i], sw = w->s[o];
+                double su = dot_mv(u, n) - beta, sw = dot_mv(ww, n) - beta;
                 double t = su / (su - sw);
                 for (int q = 0; q < 3; q++) {
                     x[q] = u[q] + t * (ww[q] - u[q]);
@@ -476,6 +536,7 @@ static int clip(workspace *w, const double *n, double beta, double tol)
             memcpy(w->v + 3 * kept, w->v + 3 * i, 3 * sizeof(double));
             memcpy(w->slack + kept * w->cap_f, w->slack + i * w->cap_f,
                    (size_t)w->nf * sizeof(double));
+            memcpy(w->bits + kept * w->words, w->bits + i * w->words, (size_t)w->words * 8);
         }
         kept++;
     }
@@ -490,8 +551,12 @@ static int clip(workspace *w, const double *n, double beta, double tol)
     memcpy(w->a + 3 * j_new, n, 3 * sizeof(double));
     w->b[j_new] = beta;
     w->nf = j_new + 1;
+    for (int q = 0; q < 3; q++) {
+        w->a_max = fmax(w->a_max, fabs(n[q]));
+    }
     for (Py_ssize_t i = 0; i < kept; i++) {
         slack_row(w, i, j_new);
+        incidence_row(w, i, j_new, tol);
     }
     Py_ssize_t r = kept;
     for (Py_ssize_t q = 0; q < k; q++) {
@@ -500,6 +565,8 @@ static int clip(workspace *w, const double *n, double beta, double tol)
         }
         memcpy(w->v + 3 * r, w->nw + 3 * q, 3 * sizeof(double));
         slack_row(w, r, 0);
+        memset(w->bits + r * w->words, 0, (size_t)w->words * 8);
+        incidence_row(w, r, 0, tol);
         r++;
     }
     w->nv = r;
@@ -689,12 +756,25 @@ static PyObject *py_intersect(PyObject *self, PyObject *args)
             n_ok++;
         }
     }
-    /* depth = max_v a v - beta (a @ V.T: dgemm when both sides have >= 2 rows) */
+    /* depth = max_v a v - beta (a @ V.T: dgemm when both sides have >= 2 rows); first without
+     * fma, exact only where the bound leaves `depth > tol` undecided (see on_plane) */
     int mm = n_ok >= 2 && nv0 >= 2;
     double tol = tolerance(V0, nv0);
     Py_ssize_t n_cut = 0;
     for (Py_ssize_t i = 0; i < n_ok; i++) {
         const double *x = an + 3 * i;
+        double hi_fast = -INFINITY, s_max = 0.0;
+        for (Py_ssize_t j = 0; j < nv0; j++) {
+            double h = dot_fast(x, V0 + 3 * j);
+            double sj = abs_dot(x, V0 + 3 * j);
+            hi_fast = h > hi_fast ? h : hi_fast;
+            s_max = sj > s_max ? sj : s_max;
+        }
+        double d_fast = hi_fast - bn[i];
+        double margin = ROUNDING_MARGIN * (s_max + fabs(hi_fast) + fabs(bn[i]) + tol);
+        if (isfinite(d_fast) && d_fast < tol - margin) {
+            continue;                       /* certainly satisfied by every vertex */
+        }
         double hi = -INFINITY;
         for (Py_ssize_t j = 0; j < nv0; j++) {
             double h = mm ? dot_mm(x, V0 + 3 * j) : dot_mv(V0 + 3 * j, x);
@@ -734,9 +814,14 @@ static PyObject *py_intersect(PyObject *self, PyObject *args)
     memcpy(w.v, V0, (size_t)nv0 * 3 * sizeof(double));
     w.nf = m;
     w.nv = nv0;
+    w.a_max = 0.0;
+    for (Py_ssize_t q = 0; q < 3 * m; q++) {
+        w.a_max = fmax(w.a_max, fabs(A0[q]));
+    }
     for (Py_ssize_t i = 0; i < nv0; i++) {
         slack_row(&w, i, 0);
     }
+    incidence_bits(&w, tol);
     for (Py_ssize_t p = 0; p < n_cut; p++) {
         Py_ssize_t i = order[p];
         int rc = clip(&w, an + 3 * i, bn[i], tol);

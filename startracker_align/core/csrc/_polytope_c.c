@@ -28,6 +28,9 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#if defined(__SSE2__)
+#include <emmintrin.h>      /* baseline on x86-64: two doubles per instruction, same IEEE ops */
+#endif
 
 /* the constants of core/polytope.py (checked against it by the test) */
 #define INCIDENCE_RTOL 1e-10
@@ -281,6 +284,7 @@ typedef struct {
     /* per-vertex scratch */
     double *s;              /* (cap_v,) dot_fast(v_i, n) - beta of the current cut */
     signed char *side;      /* (cap_v,) +1 out, -1 inside, 0 on the plane */
+    Py_ssize_t *outside;    /* (cap_v,) the indices of the vertices out */
     uint64_t *bits;         /* (cap_v, words) incidence bitsets */
     Py_ssize_t words;
     double a_max;           /* max |a_jk| over the facets (bounds sum |v_k a_k| by |v|_1 a_max) */
@@ -298,6 +302,7 @@ static void ws_free(workspace *w)
     free(w->slack);
     free(w->s);
     free(w->side);
+    free(w->outside);
     free(w->bits);
     free(w->nw);
     free(w->dup);
@@ -329,7 +334,11 @@ static int ws_reserve(workspace *w, Py_ssize_t need)
     if (side) {
         w->side = side;
     }
-    uint64_t *bits = side ? realloc(w->bits, (size_t)cap * (size_t)w->words * 8) : NULL;
+    Py_ssize_t *outside = side ? realloc(w->outside, (size_t)cap * sizeof(Py_ssize_t)) : NULL;
+    if (outside) {
+        w->outside = outside;
+    }
+    uint64_t *bits = outside ? realloc(w->bits, (size_t)cap * (size_t)w->words * 8) : NULL;
     if (bits) {
         w->bits = bits;
     }
@@ -381,9 +390,13 @@ static void incidence_row(workspace *w, Py_ssize_t i, Py_ssize_t j0, double tol)
     const double *row = w->slack + i * w->cap_f;
     const double *vi = w->v + 3 * i;
     double s_bound = ((fabs(vi[0]) + fabs(vi[1])) + fabs(vi[2])) * w->a_max * (1.0 + 1e-15);
+    /* |slack| > 2 tol is off the plane whenever the margin at 2 tol is below tol / 2 */
+    int quick = ROUNDING_MARGIN * (s_bound + 3.0 * tol) < 0.5 * tol;
     for (Py_ssize_t j = j0; j < w->nf; j++) {
         uint64_t mask = (uint64_t)1 << (j & 63);
-        if (on_plane(row[j], vi, w->a + 3 * j, w->b[j], tol, s_bound)) {
+        if (quick && fabs(row[j]) > 2.0 * tol) {
+            bi[j >> 6] &= ~mask;
+        } else if (on_plane(row[j], vi, w->a + 3 * j, w->b[j], tol, s_bound)) {
             bi[j >> 6] |= mask;
         } else {
             bi[j >> 6] &= ~mask;
@@ -402,23 +415,31 @@ static void incidence_bits(workspace *w, double tol)
 
 static inline int popcount64(uint64_t x)
 {
+#if defined(__GNUC__)
+    return __builtin_popcountll(x);
+#else
     int c = 0;
     while (x) {
         x &= x - 1;
         c++;
     }
     return c;
+#endif
 }
 
 /* First set bit of x (x != 0). */
 static inline int lowbit64(uint64_t x)
 {
+#if defined(__GNUC__)
+    return __builtin_ctzll(x);
+#else
     int k = 0;
     while (!(x & 1)) {
         x >>= 1;
         k++;
     }
     return k;
+#endif
 }
 
 /* _clip by n theta <= beta. Returns 0 (done or no cut), 1 (empty), 2 (reference path), -1
@@ -442,16 +463,19 @@ static int clip(workspace *w, const double *n, double beta, double tol)
     }
     /* the incidence (tolerance `tol`) is kept up to date by the clips themselves */
     /* the crossing edges: inside i (ascending) x outside o (ascending) sharing >= 2 facets */
-    Py_ssize_t k = 0;
+    Py_ssize_t k = 0, n_o = 0;
+    for (Py_ssize_t i = 0; i < nv; i++) {
+        if (w->side[i] == 1) {
+            w->outside[n_o++] = i;
+        }
+    }
     for (Py_ssize_t i = 0; i < nv; i++) {
         if (w->side[i] != -1) {
             continue;
         }
         const uint64_t *bi = w->bits + i * w->words;
-        for (Py_ssize_t o = 0; o < nv; o++) {
-            if (w->side[o] != 1) {
-                continue;
-            }
+        for (Py_ssize_t oi = 0; oi < n_o; oi++) {
+            Py_ssize_t o = w->outside[oi];
             const uint64_t *bo = w->bits + o * w->words;
             int shared = 0;
             for (Py_ssize_t q = 0; q < w->words && shared < 2; q++) {
@@ -594,13 +618,20 @@ static int prune_and_check(workspace *w, double *out_a, double *out_b, Py_ssize_
     for (Py_ssize_t j = 0; j < nf; j++) {
         count[j] = 0;
         key[j] = 0.0;
-        for (Py_ssize_t i = 0; i < nv; i++) {
-            if ((w->bits[i * w->words + (j >> 6)] >> (j & 63)) & 1) {
-                double q = (double)(i + 1);
+    }
+    for (Py_ssize_t i = 0; i < nv; i++) {
+        double q = (double)(i + 1);
+        for (Py_ssize_t t = 0; t < w->words; t++) {
+            uint64_t x = w->bits[i * w->words + t];
+            while (x) {
+                Py_ssize_t j = t * 64 + lowbit64(x);
                 count[j]++;
                 key[j] += q * q;            /* exact: integers far below 2^53 */
+                x &= x - 1;
             }
         }
+    }
+    for (Py_ssize_t j = 0; j < nf; j++) {
         keep[j] = count[j] >= 3;
         order[j] = j;
     }
@@ -634,6 +665,7 @@ static int prune_and_check(workspace *w, double *out_a, double *out_b, Py_ssize_
             memcpy(out_a + 3 * m, w->a + 3 * j, 3 * sizeof(double));
             out_b[m] = w->b[j];
             colmap[m] = j;
+            order[j] = m;                   /* now: the kept index of facet j */
             m++;
         }
     }
@@ -647,11 +679,16 @@ static int prune_and_check(workspace *w, double *out_a, double *out_b, Py_ssize_
         const uint64_t *src = w->bits + i * w->words;
         memset(dst, 0, (size_t)kw * 8);
         int degree = 0;
-        for (Py_ssize_t jj = 0; jj < m; jj++) {
-            Py_ssize_t j = colmap[jj];
-            if ((src[j >> 6] >> (j & 63)) & 1) {
-                dst[jj >> 6] |= (uint64_t)1 << (jj & 63);
-                degree++;
+        for (Py_ssize_t t = 0; t < w->words; t++) {
+            uint64_t x = src[t];
+            while (x) {
+                Py_ssize_t j = t * 64 + lowbit64(x);
+                if (keep[j]) {
+                    Py_ssize_t jj = order[j];
+                    dst[jj >> 6] |= (uint64_t)1 << (jj & 63);
+                    degree++;
+                }
+                x &= x - 1;
             }
         }
         simple &= degree == 3;
@@ -701,7 +738,7 @@ static PyObject *py_intersect(PyObject *self, PyObject *args)
     }
     workspace w;
     memset(&w, 0, sizeof(w));
-    double *an = NULL, *bn = NULL, *depth = NULL;
+    double *an = NULL, *bn = NULL, *depth = NULL, *vsoa = NULL;
     Py_ssize_t *order = NULL;
     PyObject *result = NULL;
     Py_ssize_t sa[2] = {-1, 3}, sb[1] = {-1}, sv[2] = {-1, 3}, sr[2] = {-1, 3}, sbeta[1] = {-1};
@@ -760,16 +797,76 @@ static PyObject *py_intersect(PyObject *self, PyObject *args)
      * fma, exact only where the bound leaves `depth > tol` undecided (see on_plane) */
     int mm = n_ok >= 2 && nv0 >= 2;
     double tol = tolerance(V0, nv0);
+    double v_l1 = 0.0;                      /* max |v|_1: sum |a_k v_k| <= v_l1 max |a_k| */
+    for (Py_ssize_t j = 0; j < nv0; j++) {
+        const double *y = V0 + 3 * j;
+        v_l1 = fmax(v_l1, (fabs(y[0]) + fabs(y[1])) + fabs(y[2]));
+    }
+    /* the fast maxima: vertices by coordinate (contiguous loads), four independent maxima */
+    vsoa = malloc((size_t)nv0 * 3 * sizeof(double));
+    if (!vsoa) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    for (Py_ssize_t j = 0; j < nv0; j++) {
+        for (int q = 0; q < 3; q++) {
+            vsoa[q * nv0 + j] = V0[3 * j + q];
+        }
+    }
+    for (Py_ssize_t i = 0; i < n_ok; i++) {
+        const double x0 = an[3 * i], x1 = an[3 * i + 1], x2 = an[3 * i + 2];
+        const double *px = vsoa, *py = vsoa + nv0, *pz = vsoa + 2 * nv0;
+        double m0 = -INFINITY, m1 = -INFINITY, m2 = -INFINITY, m3 = -INFINITY;
+        Py_ssize_t j = 0;
+#if defined(__SSE2__)
+        {
+            /* the same products, sums and max as the scalar loop, two vertices at a time
+             * (_mm_max_pd(h, m) is `h > m ? h : m`) */
+            __m128d vx0 = _mm_set1_pd(x0), vx1 = _mm_set1_pd(x1), vx2 = _mm_set1_pd(x2);
+            __m128d ma = _mm_set1_pd(-INFINITY), mb = _mm_set1_pd(-INFINITY);
+            for (; j + 4 <= nv0; j += 4) {
+                __m128d ha = _mm_add_pd(_mm_add_pd(_mm_mul_pd(vx0, _mm_loadu_pd(px + j)),
+                                                   _mm_mul_pd(vx1, _mm_loadu_pd(py + j))),
+                                        _mm_mul_pd(vx2, _mm_loadu_pd(pz + j)));
+                __m128d hb = _mm_add_pd(_mm_add_pd(_mm_mul_pd(vx0, _mm_loadu_pd(px + j + 2)),
+                                                   _mm_mul_pd(vx1, _mm_loadu_pd(py + j + 2))),
+                                        _mm_mul_pd(vx2, _mm_loadu_pd(pz + j + 2)));
+                ma = _mm_max_pd(ha, ma);
+                mb = _mm_max_pd(hb, mb);
+            }
+            double lanes[4];
+            _mm_storeu_pd(lanes, ma);
+            _mm_storeu_pd(lanes + 2, mb);
+            m0 = lanes[0];
+            m1 = lanes[1];
+            m2 = lanes[2];
+            m3 = lanes[3];
+        }
+#endif
+        for (; j + 4 <= nv0; j += 4) {
+            double h0 = (x0 * px[j] + x1 * py[j]) + x2 * pz[j];
+            double h1 = (x0 * px[j + 1] + x1 * py[j + 1]) + x2 * pz[j + 1];
+            double h2 = (x0 * px[j + 2] + x1 * py[j + 2]) + x2 * pz[j + 2];
+            double h3 = (x0 * px[j + 3] + x1 * py[j + 3]) + x2 * pz[j + 3];
+            m0 = h0 > m0 ? h0 : m0;
+            m1 = h1 > m1 ? h1 : m1;
+            m2 = h2 > m2 ? h2 : m2;
+            m3 = h3 > m3 ? h3 : m3;
+        }
+        for (; j < nv0; j++) {
+            double h = (x0 * px[j] + x1 * py[j]) + x2 * pz[j];
+            m0 = h > m0 ? h : m0;
+        }
+        m0 = m1 > m0 ? m1 : m0;
+        m2 = m3 > m2 ? m3 : m2;
+        depth[i] = m2 > m0 ? m2 : m0;     /* max is exact: the order does not matter */
+    }
     Py_ssize_t n_cut = 0;
     for (Py_ssize_t i = 0; i < n_ok; i++) {
         const double *x = an + 3 * i;
-        double hi_fast = -INFINITY, s_max = 0.0;
-        for (Py_ssize_t j = 0; j < nv0; j++) {
-            double h = dot_fast(x, V0 + 3 * j);
-            double sj = abs_dot(x, V0 + 3 * j);
-            hi_fast = h > hi_fast ? h : hi_fast;
-            s_max = sj > s_max ? sj : s_max;
-        }
+        double hi_fast = depth[i];
+        double a_inf = fmax(fmax(fabs(x[0]), fabs(x[1])), fabs(x[2]));
+        double s_max = v_l1 * a_inf * (1.0 + 1e-15);
         double d_fast = hi_fast - bn[i];
         double margin = ROUNDING_MARGIN * (s_max + fabs(hi_fast) + fabs(bn[i]) + tol);
         if (isfinite(d_fast) && d_fast < tol - margin) {
@@ -862,6 +959,7 @@ fail:
     free(an);
     free(bn);
     free(depth);
+    free(vsoa);
     free(order);
     return result;
 }

@@ -65,6 +65,13 @@ POSITION_RTOL: float = 1e-13
 """Rounding allowance relative to the vertices' distance from the origin."""
 DETERMINANT_MIN: float = 1e-9
 """Below this ``|det|`` of the three unit normals, a new vertex is interpolated on its edge."""
+KERNEL_MAX_ROWS: int = 192
+"""The compiled kernel reproduces numpy's (OpenBLAS's) rounding of the ``(n, 3) @ (3, N)``
+products for 2 to this many vertices (the prefilter, :meth:`FeasiblePolytope.support_range`) and
+up to this many facets plus half-spaces (the incidence): measured on x86-64; above it, OpenBLAS
+splits the product into blocks whose 4-row edges round the first two terms unfused, so larger
+sets take the numpy reference (the paper scenario: at most 52 facets + 100 half-spaces and 100
+vertices)."""
 
 
 def _ball_normals() -> FloatArray:
@@ -148,7 +155,7 @@ class FeasiblePolytope:
     def support_range(self, rows: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``(min, max)`` ``(n,)`` of ``h θ`` over the set for each row ``h`` of ``(n, 3)``."""
         _c = kernels.get("polytope_c")
-        if _c is not None:
+        if _c is not None and 2 <= self.vertices.shape[0] <= KERNEL_MAX_ROWS:
             h = _contiguous(rows).reshape(-1, 3)
             lo, hi = np.empty(h.shape[0]), np.empty(h.shape[0])
             _c.support_range(h, _contiguous(self.vertices), lo, hi)
@@ -194,7 +201,7 @@ class FeasiblePolytope:
         stay the numpy code below.
         """
         _c = kernels.get("polytope_c")
-        if _c is not None:
+        if _c is not None and 2 <= self.vertices.shape[0] <= KERNEL_MAX_ROWS:
             return self._intersect_compiled(_c, normals, offsets, max_facets)
         return self._intersect_reference(normals, offsets, max_facets)
 
@@ -233,6 +240,8 @@ class FeasiblePolytope:
         a0, b0, v0 = _contiguous(self.normals), _contiguous(self.offsets), \
             _contiguous(self.vertices)
         cap_f = a0.shape[0] + rows.shape[0]
+        if cap_f > KERNEL_MAX_ROWS:
+            return self._intersect_reference(normals, offsets, max_facets)
         cap_v = 2 * cap_f + v0.shape[0] + 16        # V = 2F − 4 for a simple polytope
         while True:
             out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))

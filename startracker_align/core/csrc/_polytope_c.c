@@ -1189,7 +1189,11 @@ PyMODINIT_FUNC PyInit__polytope_c(void)
         || PyModule_AddIntConstant(mod, "ST_EULER_FAILED", ST_EULER_FAILED) < 0
         || PyModule_AddIntConstant(mod, "ST_EMPTY", ST_EMPTY) < 0
         || PyModule_AddIntConstant(mod, "ST_REFERENCE", ST_REFERENCE) < 0
-        || PyModule_AddIntConstant(mod, "ST_CAPACITY", ST_CAPACITY) < 0) {
+        || PyModule_AddIntConstant(mod, "ST_CAPACITY", ST_CAPACITY) < 0
+        || PyModule_AddIntConstant(mod, "DEDUPE_GRID_MIN", DEDUPE_GRID_MIN) < 0
+        || PyModule_AddObject(mod, "INCIDENCE_RTOL", PyFloat_FromDouble(INCIDENCE_RTOL)) < 0
+        || PyModule_AddObject(mod, "POSITION_RTOL", PyFloat_FromDouble(POSITION_RTOL)) < 0
+        || PyModule_AddObject(mod, "DETERMINANT_MIN", PyFloat_FromDouble(DETERMINANT_MIN)) < 0) {
         Py_DECREF(mod);
         return NULL;
     }

@@ -166,6 +166,27 @@ def test_intersect_random_sequences_identical(seed, log_radius, log_width, n_pai
     assert kinds[-1] == "empty"
 
 
+@needs_kernel
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 2**32 - 1), st.integers(2, 40), st.floats(-4.0, 0.5))
+def test_widened_identical(seed, n_pairs, log_relative_distance):
+    """Drift: the fast path (every vertex moved on its three planes) and, for large distances
+    that collapse edges, the Qhull path, both identical to the reference."""
+    rng = np.random.default_rng(seed)
+    radius = 1e-3
+    theta = rng.normal(size=3) * 1e-4
+    poly = FeasiblePolytope.ball(np.zeros(3), radius)
+    poly = poly.intersect(*_strips(rng, theta, n_pairs, 3e-5))
+    distance = 10.0 ** log_relative_distance * poly.radius_about(poly.centroid())
+    for _ in range(3):
+        with kernels.reference_only():
+            ref = poly.widened(distance)
+        com = poly.widened(distance)
+        _assert_identical(ref, com)
+        assert com.normals is poly.normals or com.normals.tobytes() == ref.normals.tobytes()
+        poly = ref.intersect(*_strips(rng, theta, n_pairs, 3e-5))
+
+
 def _status(poly, rows, offsets):
     """The kernel's own status for ``poly ∩ {rows θ <= offsets}``."""
     cap_f = poly.facet_count + len(offsets)

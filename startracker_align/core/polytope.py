@@ -179,6 +179,16 @@ class FeasiblePolytope:
         """
         if not distance_rad > 0.0:
             return self
+        _c = kernels.get("polytope_c")
+        if _c is not None and 2 <= self.vertices.shape[0] and self.facet_count <= KERNEL_MAX_ROWS:
+            b, v = np.empty(self.facet_count), np.empty(self.vertices.shape)
+            fast = _c.widened(_contiguous(self.normals), _contiguous(self.offsets),
+                              _contiguous(self.vertices), float(distance_rad), b, v)
+            if fast == 1:
+                return FeasiblePolytope(self.normals, b, v)
+            if fast == 0:
+                v = _enumerate(self.normals, b, self.centroid())
+                return FeasiblePolytope(*_prune(self.normals, b, v))
         offsets = self.offsets + distance_rad
         tol = _tolerance(self.vertices)
         inc = _incidence(self.normals, self.offsets, self.vertices, tol)

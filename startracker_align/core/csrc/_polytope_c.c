@@ -964,6 +964,111 @@ fail:
     return result;
 }
 
+/* widened(normals (m,3), offsets (m,), vertices (N,3), distance, out_offsets (m,),
+ *         out_vertices (N,3)) -> bool: the fast path of FeasiblePolytope.widened (every vertex
+ * on exactly three facets, each moved to the solution of its three widened planes, all moved
+ * vertices inside every widened facet); False: the caller enumerates by Qhull. */
+static PyObject *py_widened(PyObject *self, PyObject *args)
+{
+    PyObject *o[5];
+    double dist;
+    if (!PyArg_ParseTuple(args, "OOOdOO", &o[0], &o[1], &o[2], &dist, &o[3], &o[4])) {
+        return NULL;
+    }
+    sta_buffer buf[5];
+    for (int q = 0; q < 5; q++) {
+        buf[q].held = 0;
+    }
+    PyObject *result = NULL;
+    Py_ssize_t *cols = NULL;
+    Py_ssize_t sa[2] = {-1, 3}, sb[1] = {-1}, sv[2] = {-1, 3}, sob[1] = {-1}, sov[2] = {-1, 3};
+    if (sta_get_f64(o[0], &buf[0], "normals", 2, sa, 0) != 0) {
+        goto fail;
+    }
+    sb[0] = sob[0] = sa[0];
+    if (sta_get_f64(o[1], &buf[1], "offsets", 1, sb, 0) != 0
+        || sta_get_f64(o[2], &buf[2], "vertices", 2, sv, 0) != 0) {
+        goto fail;
+    }
+    sov[0] = sv[0];
+    if (sta_get_f64(o[3], &buf[3], "out_offsets", 1, sob, 1) != 0
+        || sta_get_f64(o[4], &buf[4], "out_vertices", 2, sov, 1) != 0) {
+        goto fail;
+    }
+    if (sv[0] < 1) {
+        PyErr_SetString(PyExc_ValueError, "widened: expected at least one vertex");
+        goto fail;
+    }
+    {
+        const double *a = STA_F64(buf[0]), *b = STA_F64(buf[1]), *v = STA_F64(buf[2]);
+        double *b2 = STA_F64(buf[3]), *v2 = STA_F64(buf[4]);
+        Py_ssize_t m = sa[0], nv = sv[0];
+        double tol = tolerance(v, nv);
+        double a_max = 0.0;
+        for (Py_ssize_t q = 0; q < 3 * m; q++) {
+            a_max = fmax(a_max, fabs(a[q]));
+        }
+        for (Py_ssize_t j = 0; j < m; j++) {
+            b2[j] = b[j] + dist;
+        }
+        cols = malloc((size_t)nv * 3 * sizeof(Py_ssize_t));
+        if (!cols) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        int ok = 1;
+        for (Py_ssize_t i = 0; i < nv && ok; i++) {
+            const double *vi = v + 3 * i;
+            double s_bound = ((fabs(vi[0]) + fabs(vi[1])) + fabs(vi[2])) * a_max * (1.0 + 1e-15);
+            int deg = 0;
+            for (Py_ssize_t j = 0; j < m && deg <= 3; j++) {
+                if (on_plane(dot_fast(vi, a + 3 * j) - b[j], vi, a + 3 * j, b[j], tol, s_bound)) {
+                    if (deg < 3) {
+                        cols[3 * i + deg] = j;
+                    }
+                    deg++;
+                }
+            }
+            ok = deg == 3;
+        }
+        for (Py_ssize_t i = 0; i < nv && ok; i++) {
+            double mat[9], rhs[3], c[3][3];
+            int piv[2];
+            for (int r = 0; r < 3; r++) {
+                memcpy(mat + 3 * r, a + 3 * cols[3 * i + r], 3 * sizeof(double));
+                rhs[r] = b2[cols[3 * i + r]];
+            }
+            if (lu3(mat, c, piv) != 0) {
+                ok = -1;                    /* numpy raises LinAlgError: let the reference */
+                break;
+            }
+            solve3(c, piv, rhs, v2 + 3 * i);
+        }
+        /* all(v2 @ a.T - b2 <= tol) */
+        for (Py_ssize_t i = 0; i < nv && ok == 1; i++) {
+            const double *vi = v2 + 3 * i;
+            double s_bound = ((fabs(vi[0]) + fabs(vi[1])) + fabs(vi[2])) * a_max * (1.0 + 1e-15);
+            for (Py_ssize_t j = 0; j < m && ok == 1; j++) {
+                double fast = dot_fast(vi, a + 3 * j) - b2[j];
+                double margin = ROUNDING_MARGIN * (s_bound + fabs(fast) + fabs(tol));
+                if (fast < tol - margin) {
+                    continue;
+                }
+                if (fast > tol + margin || !(dot_mm(vi, a + 3 * j) - b2[j] <= tol)) {
+                    ok = 0;
+                }
+            }
+        }
+        result = PyLong_FromLong(ok);
+    }
+fail:
+    for (int q = 0; q < 5; q++) {
+        sta_release(&buf[q]);
+    }
+    free(cols);
+    return result;
+}
+
 /* support_range(rows (n,3), vertices (N,3), lo (n,), hi (n,)): min/max of rows @ vertices.T */
 static PyObject *py_support_range(PyObject *self, PyObject *args)
 {
@@ -1161,6 +1266,9 @@ static PyMethodDef methods[] = {
     {"intersect", py_intersect, METH_VARARGS,
      "intersect(normals, offsets, vertices, rows, beta, out_normals, out_offsets, "
      "out_vertices) -> (status, m, n): FeasiblePolytope.intersect up to its Qhull/cap paths."},
+    {"widened", py_widened, METH_VARARGS,
+     "widened(normals, offsets, vertices, distance, out_offsets, out_vertices) -> 1 | 0 | -1: "
+     "the fast path of FeasiblePolytope.widened (0: Qhull next; -1: a singular system)."},
     {"support_range", py_support_range, METH_VARARGS,
      "support_range(rows, vertices, lo, hi): min/max over the vertices of each row's h v."},
     {"radius_about", py_radius_about, METH_VARARGS,

@@ -279,17 +279,21 @@ def _paper_contexts(n, seed=1):
 
 
 @needs_kernel
-@pytest.mark.parametrize("seed", [1, 2])
-def test_paper_scenario_feasible_set_identical_every_exposure(seed):
+@pytest.mark.parametrize("seed, rate_arcsec_s", [(1, 0.0), (2, 0.0), (3, 0.05)])
+def test_paper_scenario_feasible_set_identical_every_exposure(seed, rate_arcsec_s):
     """The hybrid's feasible-set filter over 300 paper exposures (50 pairs each), the
-    measurements linearised at the reference set's centroid and fed to both filters."""
+    measurements linearised at the reference set's centroid and fed to both filters; with a
+    drift bound, every exposure also widens the set (10 Hz)."""
     radius = math.radians(30.0 / 60.0)
-    ref, com = FeasibleSetFilter(radius), FeasibleSetFilter(radius)
+    ref = FeasibleSetFilter(radius, rate_arcsec_s * AS)
+    com = FeasibleSetFilter(radius, rate_arcsec_s * AS)
     changed = 0
-    for ctx in _paper_contexts(300, seed):
+    for k, ctx in enumerate(_paper_contexts(300, seed)):
         with kernels.reference_only():
+            ref.predict(0.1 if k else 0.0)
             meas = _measurements(ctx, ref.polytope.centroid())
             a_ref = ref.assimilate(meas)
+        com.predict(0.1 if k else 0.0)
         a_com = com.assimilate(meas)
         _assert_identical(ref.polytope, com.polytope)
         assert a_com.changed == a_ref.changed

@@ -79,6 +79,91 @@ static inline double abs_dot(const double *x, const double *y)
     return (fabs(x[0] * y[0]) + fabs(x[1] * y[1])) + fabs(x[2] * y[2]);
 }
 
+/* out[j] = dot_fast(x, (px[j], py[j], pz[j])) for the vertices by coordinate; SSE2 on x86-64
+ * (two at a time, the same IEEE products and sums in the same order). */
+static inline void fast_dots(const double *x, const double *px, const double *py, const double *pz,
+                      Py_ssize_t n, double *out)
+{
+    const double x0 = x[0], x1 = x[1], x2 = x[2];
+    Py_ssize_t j = 0;
+#if defined(__SSE2__)
+    __m128d vx0 = _mm_set1_pd(x0), vx1 = _mm_set1_pd(x1), vx2 = _mm_set1_pd(x2);
+    for (; j + 2 <= n; j += 2) {
+        __m128d h = _mm_add_pd(_mm_add_pd(_mm_mul_pd(vx0, _mm_loadu_pd(px + j)),
+                                          _mm_mul_pd(vx1, _mm_loadu_pd(py + j))),
+                               _mm_mul_pd(vx2, _mm_loadu_pd(pz + j)));
+        _mm_storeu_pd(out + j, h);
+    }
+#endif
+    for (; j < n; j++) {
+        out[j] = (x0 * px[j] + x1 * py[j]) + x2 * pz[j];
+    }
+}
+
+/* out[j] = dot_fast(x, vertex j) as fast_dots, and their min, max and whether all are finite
+ * (min/max are exact: their order does not matter; two accumulators against latency). */
+static void fast_dots_range(const double *x, const double *px, const double *py,
+                            const double *pz, Py_ssize_t n, double *out, double *lo,
+                            double *hi, int *finite)
+{
+    const double x0 = x[0], x1 = x[1], x2 = x[2];
+    double l = INFINITY, h = -INFINITY;
+    int nan = 0;
+    Py_ssize_t j = 0;
+#if defined(__SSE2__)
+    __m128d vx0 = _mm_set1_pd(x0), vx1 = _mm_set1_pd(x1), vx2 = _mm_set1_pd(x2);
+    __m128d la = _mm_set1_pd(INFINITY), lb = la, ha = _mm_set1_pd(-INFINITY), hb = ha;
+    __m128d un = _mm_setzero_pd();
+    for (; j + 4 <= n; j += 4) {
+        __m128d fa = _mm_add_pd(_mm_add_pd(_mm_mul_pd(vx0, _mm_loadu_pd(px + j)),
+                                           _mm_mul_pd(vx1, _mm_loadu_pd(py + j))),
+                                _mm_mul_pd(vx2, _mm_loadu_pd(pz + j)));
+        __m128d fb = _mm_add_pd(_mm_add_pd(_mm_mul_pd(vx0, _mm_loadu_pd(px + j + 2)),
+                                           _mm_mul_pd(vx1, _mm_loadu_pd(py + j + 2))),
+                                _mm_mul_pd(vx2, _mm_loadu_pd(pz + j + 2)));
+        _mm_storeu_pd(out + j, fa);
+        _mm_storeu_pd(out + j + 2, fb);
+        la = _mm_min_pd(fa, la);
+        lb = _mm_min_pd(fb, lb);
+        ha = _mm_max_pd(fa, ha);
+        hb = _mm_max_pd(fb, hb);
+        un = _mm_or_pd(un, _mm_or_pd(_mm_cmpunord_pd(fa, fa), _mm_cmpunord_pd(fb, fb)));
+    }
+    double t[8];
+    _mm_storeu_pd(t, _mm_min_pd(la, lb));
+    _mm_storeu_pd(t + 2, _mm_max_pd(ha, hb));
+    l = t[1] < t[0] ? t[1] : t[0];
+    h = t[3] > t[2] ? t[3] : t[2];
+    nan = _mm_movemask_pd(un) != 0;
+#endif
+    for (; j < n; j++) {
+        double f = (x0 * px[j] + x1 * py[j]) + x2 * pz[j];
+        out[j] = f;
+        l = f < l ? f : l;
+        h = f > h ? f : h;
+        nan |= isnan(f);
+    }
+    *lo = l;
+    *hi = h;
+    *finite = !nan && isfinite(l) && isfinite(h);
+}
+
+/* (N, 3) rows -> three coordinate arrays of N (malloc'ed; NULL with MemoryError set). */
+static double *by_coordinate(const double *v, Py_ssize_t n)
+{
+    double *t = malloc((size_t)(n > 0 ? n : 1) * 4 * sizeof(double));   /* + n scratch */
+    if (!t) {
+        PyErr_NoMemory();
+        return NULL;
+    }
+    for (Py_ssize_t j = 0; j < n; j++) {
+        for (int q = 0; q < 3; q++) {
+            t[q * n + j] = v[3 * j + q];
+        }
+    }
+    return t;
+}
+
 /* |fl(x . y) - b| <= tol with the reference's (gemm) rounding, from fast = dot_fast - b;
  * s_bound >= sum |x_k y_k|. */
 static inline int on_plane(double fast, const double *x, const double *y, double b, double tol,
@@ -1082,6 +1167,7 @@ static PyObject *py_support_range(PyObject *self, PyObject *args)
     }
     PyObject *result = NULL;
     Py_ssize_t sr[2] = {-1, 3}, sv[2] = {-1, 3}, slo[1] = {-1}, shi[1] = {-1};
+    double *vt = NULL;
     if (sta_get_f64(o[0], &buf[0], "rows", 2, sr, 0) != 0
         || sta_get_f64(o[1], &buf[1], "vertices", 2, sv, 0) != 0) {
         goto fail;
@@ -1096,18 +1182,71 @@ static PyObject *py_support_range(PyObject *self, PyObject *args)
         goto fail;
     }
     {
+        /* fast values first; the exact (fma) value only for the vertices that can be the
+         * extreme: within twice the rounding bound of the fast extreme (see on_plane) */
         const double *r = STA_F64(buf[0]), *v = STA_F64(buf[1]);
         double *lo = STA_F64(buf[2]), *hi = STA_F64(buf[3]);
-        int mm = sr[0] >= 2 && sv[0] >= 2;
+        Py_ssize_t nv = sv[0];
+        int mm = sr[0] >= 2 && nv >= 2;
+        double v_l1 = 0.0;
+        for (Py_ssize_t j = 0; j < nv; j++) {
+            const double *y = v + 3 * j;
+            v_l1 = fmax(v_l1, (fabs(y[0]) + fabs(y[1])) + fabs(y[2]));
+        }
+        vt = by_coordinate(v, nv);
+        if (!vt) {
+            goto fail;
+        }
+        double *fd = vt + 3 * nv;
         for (Py_ssize_t i = 0; i < sr[0]; i++) {
+            const double *x = r + 3 * i;
+            double lf, hf;
+            int finite;
+            fast_dots_range(x, vt, vt + nv, vt + 2 * nv, nv, fd, &lf, &hf, &finite);
+            double a_inf = fmax(fmax(fabs(x[0]), fabs(x[1])), fabs(x[2]));
+            double s_max = v_l1 * a_inf * (1.0 + 1e-15);
+            double ml = 2.0 * ROUNDING_MARGIN * (s_max + fabs(lf));
+            double mh = 2.0 * ROUNDING_MARGIN * (s_max + fabs(hf));
             double l = INFINITY, h = -INFINITY;
-            for (Py_ssize_t j = 0; j < sv[0]; j++) {
-                double x = mm ? dot_mm(r + 3 * i, v + 3 * j) : dot_mv(v + 3 * j, r + 3 * i);
-                if (x < l || isnan(x)) {
-                    l = isnan(l) ? l : x;
+            double l_cut = lf + ml, h_cut = hf - mh;
+            Py_ssize_t j = 0;
+#if defined(__SSE2__)
+            if (finite) {                   /* two at a time; lanes with no candidate skipped */
+                __m128d vl = _mm_set1_pd(l_cut), vh = _mm_set1_pd(h_cut);
+                for (; j + 2 <= nv; j += 2) {
+                    __m128d f = _mm_loadu_pd(fd + j);
+                    int lo_m = _mm_movemask_pd(_mm_cmple_pd(f, vl));
+                    int hi_m = _mm_movemask_pd(_mm_cmpge_pd(f, vh));
+                    for (int lane = 0; lane < 2 && (lo_m | hi_m); lane++) {
+                        if (!(((lo_m | hi_m) >> lane) & 1)) {
+                            continue;
+                        }
+                        const double *y = v + 3 * (j + lane);
+                        double e = mm ? dot_mm(x, y) : dot_mv(y, x);
+                        if ((lo_m >> lane) & 1) {
+                            l = e < l ? e : l;
+                        }
+                        if ((hi_m >> lane) & 1) {
+                            h = e > h ? e : h;
+                        }
+                    }
                 }
-                if (x > h || isnan(x)) {
-                    h = isnan(h) ? h : x;
+            }
+#endif
+            for (; j < nv; j++) {
+                double f = finite ? fd[j] : 0.0;
+                if (!finite || f <= l_cut || f >= h_cut) {
+                    double e = mm ? dot_mm(x, v + 3 * j) : dot_mv(v + 3 * j, x);
+                    if (!finite || f <= l_cut) {
+                        if (e < l || isnan(e)) {
+                            l = isnan(l) ? l : e;
+                        }
+                    }
+                    if (!finite || f >= h_cut) {
+                        if (e > h || isnan(e)) {
+                            h = isnan(h) ? h : e;
+                        }
+                    }
                 }
             }
             lo[i] = l;
@@ -1119,6 +1258,7 @@ fail:
     for (int q = 0; q < 4; q++) {
         sta_release(&buf[q]);
     }
+    free(vt);
     return result;
 }
 

@@ -40,6 +40,14 @@ non-redundant facets (unit normals ``A`` ``(m, 3)``, offsets ``b`` ``(m,)``) and
 
 Everything is deterministic (no randomness; fixed orders; Qhull and HiGHS are deterministic on
 the same input), so the same exposures give bit-identical sets.
+
+**Compiled kernel** (``core/csrc/_polytope_c.c``, ``kernels.get("polytope_c")``): one C call does
+an :meth:`FeasiblePolytope.intersect` up to its rare paths (Qhull after a failed Euler check, the
+cap, the grid ``_dedupe``), and the fast path of :meth:`FeasiblePolytope.widened` and the
+queries. It forms every number with the reference's operations in the reference's order
+(numpy's OpenBLAS on x86-64: its fused multiply-adds included), so the sets are bit-identical to
+this numpy code, which stays the reference (``test/test_kernel_polytope.py``); sets larger than
+:data:`KERNEL_MAX_ROWS` take the reference.
 """
 
 from __future__ import annotations

@@ -10,8 +10,12 @@
  * every floating-point result is formed by the same operations in the same order as the
  * reference's numpy/OpenBLAS calls, with fma() where those kernels fuse (measured, see
  * test/test_kernel_polytope.py):
- *   - `x @ y.T` with both sides >= 2 rows (OpenBLAS dgemm, K = 3): fma(x2, y2, fma(x1, y1, x0 y0));
- *   - `x @ y` with y a vector (dgemv):                               fma(x2, y2, fma(x0, y0, x1 y1));
+ *   - `x @ y.T` with both sides >= 2 rows (dgemm, K = 3, up to 192 rows of x; polytope.py's
+ *     KERNEL_MAX_ROWS):                    fma(x2, y2, fma(x1, y1, x0 y0));
+ *   - `x @ y` with y a vector (dgemv):     fma(x2, y2, fma(x0, y0, x1 y1));
+ *   - these are used for comparisons with a tolerance or for extremes: formed first without
+ *     fma under a rounding bound, exactly only when the bound leaves the outcome open
+ *     (ROUNDING_MARGIN);
  *   - np.linalg.solve (dgesv = getf2 + two trsv, 3 x 3, one right-hand side) and
  *     np.linalg.det (getrf, then sign * exp(sum log |u_ii|)): lu3/solve3/det3 below;
  *   - np.linalg.norm of a row (add.reduce of 3 squares): (s0 + s1) + s2;

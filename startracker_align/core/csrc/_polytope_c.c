@@ -1109,9 +1109,14 @@ static PyObject *py_widened(PyObject *self, PyObject *args)
         for (Py_ssize_t i = 0; i < nv && ok; i++) {
             const double *vi = v + 3 * i;
             double s_bound = ((fabs(vi[0]) + fabs(vi[1])) + fabs(vi[2])) * a_max * (1.0 + 1e-15);
+            int quick = ROUNDING_MARGIN * (s_bound + 3.0 * tol) < 0.5 * tol;  /* incidence_row */
             int deg = 0;
             for (Py_ssize_t j = 0; j < m && deg <= 3; j++) {
-                if (on_plane(dot_fast(vi, a + 3 * j) - b[j], vi, a + 3 * j, b[j], tol, s_bound)) {
+                double fast = dot_fast(vi, a + 3 * j) - b[j];
+                if (quick && fabs(fast) > 2.0 * tol) {
+                    continue;
+                }
+                if (on_plane(fast, vi, a + 3 * j, b[j], tol, s_bound)) {
                     if (deg < 3) {
                         cols[3 * i + deg] = j;
                     }

@@ -23,12 +23,15 @@ import functools
 import io
 from dataclasses import dataclass
 from importlib import resources
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from .types import FloatArray
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 #: Package-relative location of the bundled catalogue.
 CATALOG_RESOURCE: tuple[str, str, str] = ("startracker_align.core", "data", "bsc5_compact.csv")
@@ -101,6 +104,8 @@ class Catalog:
     def _tree(self) -> cKDTree:
         # KD-tree on the unit vectors: a cone of half-angle a is the ball of chord radius
         # 2 sin(a/2) around the boresight on the unit sphere.
+        from scipy.spatial import cKDTree  # imported where used: scipy.spatial costs ~0.3 s
+
         return cKDTree(self.unit_icrf)
 
     @functools.cached_property

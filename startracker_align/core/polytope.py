@@ -58,8 +58,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linprog
-from scipy.spatial import HalfspaceIntersection, QhullError
 
 from . import kernels
 from .types import FloatArray
@@ -442,6 +440,8 @@ def _cap(a: FloatArray, b: FloatArray, v: FloatArray, max_facets: int
 def chebyshev_center(a: FloatArray, b: FloatArray) -> tuple[FloatArray, float]:
     """Centre and radius of the largest ball in ``{A θ <= b}`` (LP, HiGHS); radius <= 0 when
     the set has no interior."""
+    from scipy.optimize import linprog  # rare path: scipy.optimize costs ~0.1-0.3 s to import
+
     norm = np.linalg.norm(a, axis=1)
     scale = float(np.max(np.abs(b))) or 1.0
     res = linprog(np.array([0.0, 0.0, 0.0, -1.0]), A_ub=np.column_stack([a, norm]),
@@ -456,6 +456,8 @@ def chebyshev_center(a: FloatArray, b: FloatArray) -> tuple[FloatArray, float]:
 
 def _enumerate(a: FloatArray, b: FloatArray, interior: FloatArray | None) -> FloatArray:
     """Vertices of ``{A θ <= b}`` by Qhull from a strictly interior point."""
+    from scipy.spatial import HalfspaceIntersection, QhullError  # here: ~0.3 s to import
+
     tol_b = 1e-12 * float(np.max(np.abs(b)))
     if interior is None or not np.all(a @ interior - b < -tol_b):
         interior, radius = chebyshev_center(a, b)
@@ -487,6 +489,8 @@ def exact_halfwidths(a: FloatArray, b: FloatArray, directions: FloatArray,
     norm = np.linalg.norm(a, axis=1)
     a_x = a / norm[:, None]
     b_x = (np.asarray(b, dtype=np.float64) - a @ np.asarray(center_rad)) / norm / scale_rad
+    from scipy.optimize import linprog  # tests' and benchmark's check only
+
     opts = {"primal_feasibility_tolerance": LP_TOLERANCE,
             "dual_feasibility_tolerance": LP_TOLERANCE}
     out = []

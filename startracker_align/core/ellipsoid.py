@@ -13,6 +13,8 @@ from .types import FloatArray
 
 SYMMETRY_RTOL: float = 1e-9
 """Relative asymmetry ``|P − Pᵀ| / |P|`` accepted by :func:`validate_shape_matrix`."""
+#: Entries below this can be doubled without overflow (``P + Pᵀ`` stays finite).
+_NO_OVERFLOW: float = 1e300
 
 
 def symmetrize(p: FloatArray) -> FloatArray:
@@ -34,10 +36,15 @@ def validate_shape_matrix(p: FloatArray, name: str = "P") -> FloatArray:
     a = np.asarray(p, dtype=np.float64)
     if a.shape != (3, 3):
         raise ValueError(f"Expected `{name}` to have shape (3, 3), got {a.shape}.")
-    if not np.all(np.isfinite(a)):
+    # the entry checks on the nine plain floats (the engine runs this once per exposure: numpy's
+    # per-call overhead on a 3 x 3 array is most of the cost); the same tests, the same values
+    v = a.ravel().tolist()
+    if not all(map(math.isfinite, v)):
         raise ValueError(f"`{name}` has non-finite entries.")
-    scale = float(np.max(np.abs(a)))
-    if scale == 0.0 or np.max(np.abs(a - a.T)) > SYMMETRY_RTOL * scale:
+    scale = max(map(abs, v))
+    # max |P − Pᵀ|: zero on the diagonal, the same for (i, j) and (j, i)
+    asymmetry = max(abs(v[1] - v[3]), abs(v[2] - v[6]), abs(v[5] - v[7]))
+    if scale == 0.0 or asymmetry > SYMMETRY_RTOL * scale:
         raise ValueError(f"`{name}` is not symmetric (or is zero).")
     try:
         np.linalg.cholesky(a)
@@ -83,9 +90,23 @@ class Ellipsoid:
 
 def semi_axes_rad(p: FloatArray) -> FloatArray:
     """``(3,)`` ascending semi-axes (rad) of shape matrix ``P``."""
-    lam = np.linalg.eigvalsh(symmetrize(np.asarray(p, dtype=np.float64)))
-    axes: FloatArray = np.sqrt(np.clip(lam, 0.0, None))
-    return axes
+    a = np.asarray(p, dtype=np.float64)
+    if a.shape != (3, 3):
+        lam = np.linalg.eigvalsh(symmetrize(a))
+        axes: FloatArray = np.sqrt(np.clip(lam, 0.0, None))
+        return axes
+    # One P per published update: the same values as the general form above with fewer numpy
+    # calls. (P + Pᵀ)/2 is P itself, bit for bit, when P is exactly symmetric with no zero
+    # off-diagonal pair (a zero pair could be +0/−0) and nothing near overflow; eigvalsh reads
+    # the lower triangle only.
+    v = a.ravel().tolist()
+    if not (v[1] == v[3] and v[2] == v[6] and v[5] == v[7]
+            and v[1] != 0.0 and v[2] != 0.0 and v[5] != 0.0
+            and max(map(abs, v)) < _NO_OVERFLOW):
+        a = symmetrize(a)
+    # clip(λ, 0, None) then sqrt: NaN stays NaN, −0 and negatives become +0
+    return np.array([math.sqrt(x) if x > 0.0 else (x if x != x else 0.0)
+                     for x in np.linalg.eigvalsh(a).tolist()])
 
 
 def mahalanobis(p: FloatArray, center: FloatArray, x: FloatArray) -> float:

@@ -22,6 +22,7 @@ Every dropped message or exposure is counted in :attr:`AlignmentEngine.counters`
 from __future__ import annotations
 
 import json
+import math
 from collections import Counter, defaultdict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +39,10 @@ from .reasons import DropReason, InfoCount
 from .rotations import (ARCSEC_PER_RAD, arcsec_to_rad, quat_canonical, quat_conjugate,
                         quat_multiply, rotvec_to_quat, validate_unit_quat)
 from .types import UNIT_VECTOR_TOLERANCE, FloatArray, StarFrame, TrackerExposure
+
+#: q_nom before it is known (never written).
+_IDENTITY_XYZW: FloatArray = np.array([0.0, 0.0, 0.0, 1.0])
+_IDENTITY_XYZW.setflags(write=False)
 
 STATE_FORMAT = "startracker_align.state"
 STATE_VERSION = 1
@@ -122,6 +127,7 @@ class PairAligner:
         self.total_pairs_rejected = 0
         self.total_stars_rejected = 0
         self.total_inflations = 0
+        self._relative_cache: tuple[Any, tuple[FloatArray, FloatArray, FloatArray]] | None = None
 
     def update(self, ref: TrackerExposure, other: TrackerExposure) -> PairUpdate | None:
         """Process one matched exposure; ``None`` when it carried no usable pair."""
@@ -134,7 +140,7 @@ class PairAligner:
                               self.cfg.pairing, dt_s)
         before = self.estimator.snapshot()
         report = self.estimator.update(ctx)
-        if not (np.all(np.isfinite(self.estimator.theta_rad))
+        if not (all(map(math.isfinite, np.asarray(self.estimator.theta_rad).ravel().tolist()))
                 and is_spd(self.estimator.shape_rad2)):
             # never publish NaN or a broken P: roll back this exposure (counted by the caller)
             self.estimator.restore(before)
@@ -152,10 +158,28 @@ class PairAligner:
 
     def relative_attitude(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``(θ̂, q_err, q_rel)`` of the current estimate (copies; see :class:`PairUpdate`)."""
-        theta = self.estimator.theta_rad.copy()
+        theta, q_err, q_rel = self._relative_attitude()
+        return theta.copy(), q_err.copy(), q_rel.copy()
+
+    def _relative_attitude(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """:meth:`relative_attitude` without the copies: arrays shared with the next call for
+        the same ``θ̂`` and ``q_nom``; never write them, never hand them out.
+
+        Computed once per estimate: the update publishes it and the fused attitude of the same
+        exposure reads it again. Keyed on the exact bytes of ``θ̂`` and ``q_nom`` (not on array
+        identity: an estimator may write its state in place).
+        """
+        theta = np.asarray(self.estimator.theta_rad, dtype=np.float64)
+        q_nom = self.q_nom if self.q_nom is not None else _IDENTITY_XYZW
+        key = (theta.shape, theta.tobytes(), q_nom.tobytes())
+        cached = self._relative_cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        theta = theta.copy()
         q_err = quat_canonical(rotvec_to_quat(theta))
-        q_nom = self.q_nom if self.q_nom is not None else np.array([0.0, 0.0, 0.0, 1.0])
-        return theta, q_err, quat_canonical(quat_multiply(q_err, q_nom))
+        value = (theta, q_err, quat_canonical(quat_multiply(q_err, q_nom)))
+        self._relative_cache = (key, value)
+        return value
 
     def output(self, stamp_ns: int) -> PairUpdate:
         """The current estimate as a :class:`PairUpdate`."""
@@ -223,6 +247,9 @@ class AlignmentEngine:
         self._newest_ns: int | None = None
         self._tol_ns = int(round(cfg.sync_tolerance_s * 1e9))
         self._timeout_ns = int(round(cfg.sync_timeout_s * 1e9))
+        # the receive-time limits of _slot, as it compares them (float ns; the cfg is frozen)
+        self._future_tol_ns = cfg.stamp_future_tolerance_s * 1e9
+        self._max_age_ns = cfg.stamp_max_age_s * 1e9 if cfg.stamp_max_age_s > 0 else None
         self.last_receive_ns: dict[str, int] = {}
         #: fused attitudes not yet taken, the newest FUSED_BUFFER (a caller that never takes
         #: them must not grow the engine's memory)
@@ -285,11 +312,10 @@ class AlignmentEngine:
         stamp_ns = int(stamp_ns)
         if receive_ns is not None:
             self.last_receive_ns[tracker] = int(receive_ns)
-            if stamp_ns - receive_ns > self.cfg.stamp_future_tolerance_s * 1e9:
+            if stamp_ns - receive_ns > self._future_tol_ns:
                 self.reject(tracker, DropReason.STAMP_IN_FUTURE)
                 return None
-            if (self.cfg.stamp_max_age_s > 0
-                    and receive_ns - stamp_ns > self.cfg.stamp_max_age_s * 1e9):
+            if self._max_age_ns is not None and receive_ns - stamp_ns > self._max_age_ns:
                 self.reject(tracker, DropReason.STAMP_TOO_OLD)
                 return None
         last = self._last_stamp_for(tracker)
@@ -354,7 +380,8 @@ class AlignmentEngine:
         estimates: dict[str, AlignmentEstimate] = {}
         for n in names:
             p = self.pairs[n]
-            theta, _, q_rel = p.relative_attitude()     # what output() publishes, without P's axes
+            # what output() published (the same arrays: fuse_exposure only reads them)
+            theta, _, q_rel = p._relative_attitude()
             noise[n] = p.noise_other
             estimates[n] = AlignmentEstimate(q_rel, theta, estimate_covariance_rad2(p.estimator))
         try:
@@ -523,12 +550,17 @@ def _star_problem(stars: StarFrame, max_stars: int) -> DropReason | None:
     if stars.count == 0:
         return None
     v = np.concatenate([stars.measured_unit, stars.catalog_unit])
-    if not np.isfinite(v).all():
-        return DropReason.NON_FINITE_VALUE
     # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root
-    if np.abs(np.einsum("ij,ij->i", v, v) - 1.0).max() > 2 * UNIT_VECTOR_TOLERANCE:
+    deviation = float(np.abs(np.einsum("ij,ij->i", v, v) - 1.0).max())
+    # A deviation within the tolerance (not NaN) proves every component finite (a NaN or an
+    # infinity makes its ‖v‖² NaN or infinite): the finite test is only needed otherwise, and
+    # comes first there (a huge finite vector is not unit, an infinite one is not finite).
+    if not deviation <= 2 * UNIT_VECTOR_TOLERANCE:
+        if not np.isfinite(v).all():
+            return DropReason.NON_FINITE_VALUE
         return DropReason.NON_UNIT_VECTOR
-    ids = stars.star_id[stars.star_id != 0].tolist()
+    # plain ints: a set of the non-zero ids of a few stars is cheaper than numpy masking
+    ids = [i for i in stars.star_id.tolist() if i != 0]
     if len(set(ids)) != len(ids):
         return DropReason.DUPLICATE_STAR_ID
     return None

@@ -269,9 +269,13 @@ def validate_unit_quat(q: ArrayLike, name: str = "quaternion",
     a = np.asarray(q, dtype=np.float64)
     if a.shape != (4,):
         raise ValueError(f"Expected `{name}` to have shape (4,), got {a.shape}.")
-    if not np.all(np.isfinite(a)):
+    if not all(map(math.isfinite, a.tolist())):
         raise ValueError(f"`{name}` has a non-finite component: {a.tolist()}.")
-    n = float(np.linalg.norm(a))
+    # np.linalg.norm of a 1-D array, without its per-call overhead (one check per message): the
+    # square root of the same dot product of the same contiguous vector, correctly rounded both
+    # ways, so the same quaternions pass
+    r = a.ravel(order="K")
+    n = math.sqrt(float(r.dot(r)))
     if abs(n - 1.0) > tol:
         raise ValueError(f"`{name}` is not unit: norm {n:.9g} (tolerance {tol:g}).")
     return a

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -12,6 +13,15 @@ FloatArray = NDArray[np.float64]
 
 #: Largest accepted ``| ||v|| - 1 |`` of a star unit vector (the contract's 1e-6).
 UNIT_VECTOR_TOLERANCE: float = 1e-6
+
+
+_F64, _U32, _F32 = np.dtype(np.float64), np.dtype(np.uint32), np.dtype(np.float32)
+
+
+def _is_array(x: object, dtype: np.dtype[Any], ndim: int) -> bool:
+    """Whether ``x`` is a base-class ndarray of ``dtype`` with ``ndim`` dimensions: what
+    ``np.asarray(x, dtype).reshape(...)`` would return unchanged (a view of it)."""
+    return type(x) is np.ndarray and x.dtype == dtype and x.ndim == ndim
 
 
 @dataclass(frozen=True)
@@ -31,15 +41,22 @@ class StarFrame:
     magnitude: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
 
     def __post_init__(self) -> None:
-        m = np.asarray(self.measured_unit, dtype=np.float64).reshape(-1, 3)
-        c = np.asarray(self.catalog_unit, dtype=np.float64).reshape(-1, 3)
+        m, c = self.measured_unit, self.catalog_unit
+        if not (_is_array(m, _F64, 2) and m.shape[1] == 3 and _is_array(c, _F64, 2)
+                and c.shape[1] == 3):
+            # anything but (m, 3) float64 arrays (what the adapters give): converted
+            m = np.asarray(m, dtype=np.float64).reshape(-1, 3)
+            c = np.asarray(c, dtype=np.float64).reshape(-1, 3)
         if m.shape != c.shape:
             raise ValueError(
                 f"measured_unit {m.shape} and catalog_unit {c.shape} must have the same shape"
             )
         n = m.shape[0]
-        sid = np.asarray(self.star_id, dtype=np.uint32).reshape(-1)
-        mag = np.asarray(self.magnitude, dtype=np.float32).reshape(-1)
+        sid, mag = self.star_id, self.magnitude
+        if not _is_array(sid, _U32, 1):
+            sid = np.asarray(sid, dtype=np.uint32).reshape(-1)
+        if not _is_array(mag, _F32, 1):
+            mag = np.asarray(mag, dtype=np.float32).reshape(-1)
         if sid.size == 0:
             sid = np.zeros(n, np.uint32)
         if mag.size == 0:

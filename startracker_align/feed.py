@@ -32,15 +32,32 @@ from msg_adapters import (
     quaternion_stamped_to_numpy,
     star_cloud_stamp_ns,
 )
-from msg_adapters.batch import pointcloud2_batch, quaternion_stamped_batch
-from startracker_align.core.types import FloatArray
+from msg_adapters._common import CONTRACT_UNIT_TOLERANCE
+from msg_adapters.batch import NORM_MARGIN, pointcloud2_batch, quaternion_stamped_batch
+from msg_adapters.star_cloud import STAR_UNIT_TOLERANCE
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
 from startracker_align.core.reasons import DropReason
-from startracker_align.core.types import StarFrame
+from startracker_align.core.rotations import UNIT_QUAT_TOLERANCE
+from startracker_align.core.types import UNIT_VECTOR_TOLERANCE, FloatArray, StarFrame
 
 #: ``header.frame_id`` of ``/<name>/attitude`` (contract).
 ATTITUDE_FRAME_ID = 'icrf'
+
+# What the adapters prove, so that the engine need not check it again (``prevalidated``):
+#: A quaternion the adapters accept (per message: ``| sqrt(q.q) - 1 | <= tolerance``, the very
+#: test of ``validate_unit_quat``; batch: the same with NORM_MARGIN to spare) passes the
+#: engine's unit-quaternion check when the adapters' tolerance is not larger.
+_ADAPTERS_PROVE_QUATERNION = CONTRACT_UNIT_TOLERANCE <= UNIT_QUAT_TOLERANCE
+#: A cloud the batch adapter accepts has finite vectors with ``| ||v|| - 1 | <= e``,
+#: ``e = STAR_UNIT_TOLERANCE - NORM_MARGIN`` (plus 1e-15 for the norm's rounding) and distinct
+#: non-zero ids; the engine's test is ``| ||v||^2 - 1 | <= 2 UNIT_VECTOR_TOLERANCE`` (rounding
+#: ~1e-15): implied when ``2 e + e^2`` stays below it with that to spare. (The per-message
+#: adapter tests ``| ||v|| - 1 | <= 1e-6`` with no margin, which does not imply the engine's
+#: test in a band ~5e-13 wide: its clouds are checked by the engine again.)
+_STAR_NORM_BOUND = STAR_UNIT_TOLERANCE - NORM_MARGIN + 1e-15
+_BATCH_PROVES_STARS = (2 * _STAR_NORM_BOUND + _STAR_NORM_BOUND**2 + 1e-15
+                       < 2 * UNIT_VECTOR_TOLERANCE)
 
 
 #: The drop reason of an adapter refusal, by the adapter's reason and the message kind; a
@@ -125,7 +142,8 @@ class EngineFeed:
         except AdapterError as exc:
             self._refuse(tracker, 'attitude', exc)
             return self._output([])
-        return self.attitude_values(tracker, stamp_ns, q_xyzw, receive_ns)
+        return self._output(self.engine.add_attitude(
+            tracker, stamp_ns, q_xyzw, receive_ns, prevalidated=_ADAPTERS_PROVE_QUATERNION))
 
     def attitude_values(self, tracker: str, stamp_ns: int, q_xyzw: FloatArray,
                         receive_ns: int | None = None) -> FeedOutput:
@@ -193,9 +211,13 @@ class EngineFeed:
                 out.append((self.attitude if kind == 'attitude' else self.stars)(
                     tracker, msg, receive_ns))
             elif kind == 'attitude':
-                out.append(self.attitude_values(tracker, v[0], v[1], receive_ns))
+                out.append(self._output(self.engine.add_attitude(
+                    tracker, v[0], v[1], receive_ns,
+                    prevalidated=_ADAPTERS_PROVE_QUATERNION)))
             else:
-                out.append(self.stars_values(tracker, v[0], v[1], receive_ns))
+                out.append(self._output(self.engine.add_stars(
+                    tracker, v[0], star_frame(v[1]), receive_ns,
+                    prevalidated=_BATCH_PROVES_STARS)))
         return out
 
     def _output(self, updates: list[PairUpdate]) -> FeedOutput:

@@ -271,16 +271,26 @@ class AlignmentEngine:
 
     # -- input ------------------------------------------------------------------------
     def add_attitude(self, tracker: str, stamp_ns: int, q_xyzw: FloatArray,
-                     receive_ns: int | None = None) -> list[PairUpdate]:
-        """An attitude message (orientation of ``tracker`` in icrf) of exposure ``stamp_ns``."""
-        try:
-            q = validate_unit_quat(q_xyzw, "q_xyzw")
-        except ValueError:
-            if tracker in self._pending:
-                self.reject(tracker, DropReason.BAD_ATTITUDE)
-            else:
-                self.reject(tracker, DropReason.UNKNOWN_TRACKER)
-            return []
+                     receive_ns: int | None = None, *,
+                     prevalidated: bool = False) -> list[PairUpdate]:
+        """An attitude message (orientation of ``tracker`` in icrf) of exposure ``stamp_ns``.
+
+        ``prevalidated=True`` only from a caller that has proven ``q_xyzw`` a float64 ``(4,)``
+        array passing :func:`validate_unit_quat` (same rule, same tolerance): the check is then
+        not made a second time (:class:`startracker_align.feed.EngineFeed`, whose adapters
+        make it). Every other check is made either way.
+        """
+        if prevalidated:
+            q = q_xyzw
+        else:
+            try:
+                q = validate_unit_quat(q_xyzw, "q_xyzw")
+            except ValueError:
+                if tracker in self._pending:
+                    self.reject(tracker, DropReason.BAD_ATTITUDE)
+                else:
+                    self.reject(tracker, DropReason.UNKNOWN_TRACKER)
+                return []
         slot = self._slot(tracker, stamp_ns, receive_ns, "attitude")
         if slot is None:
             return []
@@ -288,10 +298,19 @@ class AlignmentEngine:
         return self._try_complete(tracker, stamp_ns)
 
     def add_stars(self, tracker: str, stamp_ns: int, stars: StarFrame,
-                  receive_ns: int | None = None) -> list[PairUpdate]:
-        """The identified stars of exposure ``stamp_ns`` of ``tracker``."""
+                  receive_ns: int | None = None, *,
+                  prevalidated: bool = False) -> list[PairUpdate]:
+        """The identified stars of exposure ``stamp_ns`` of ``tracker``.
+
+        ``prevalidated=True`` only from a caller that has proven the star vectors finite and
+        unit within :data:`~startracker_align.core.types.UNIT_VECTOR_TOLERANCE` as
+        :func:`_star_problem` tests it, and the non-zero ids distinct: those value checks are
+        then not made a second time (:meth:`startracker_align.feed.EngineFeed.many`, whose
+        batch adapter makes them with a margin). The star count and every other check are
+        made either way.
+        """
         if tracker in self._pending:
-            problem = _star_problem(stars, self.cfg.max_stars_per_frame)
+            problem = _star_problem(stars, self.cfg.max_stars_per_frame, prevalidated)
             if problem:
                 self.reject(tracker, problem)
                 return []
@@ -539,15 +558,18 @@ class AlignmentEngine:
             raise
 
 
-def _star_problem(stars: StarFrame, max_stars: int) -> DropReason | None:
+def _star_problem(stars: StarFrame, max_stars: int,
+                  values_checked: bool = False) -> DropReason | None:
     """Drop reason when a star frame is unusable, else ``None``.
 
     Cheap re-checks of what the adapters already validate, so that any caller of the engine
     (not only the ROS shell) is held to the contract: one stacked array, one pass each.
+    ``values_checked``: the caller proved the value checks (finite, unit, distinct ids; see
+    :meth:`AlignmentEngine.add_stars`); only the count is checked.
     """
     if stars.count > max_stars:
         return DropReason.TOO_MANY_STARS
-    if stars.count == 0:
+    if stars.count == 0 or values_checked:
         return None
     v = np.concatenate([stars.measured_unit, stars.catalog_unit])
     # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root

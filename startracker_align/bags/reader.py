@@ -16,6 +16,9 @@ from startracker_align.bags.enums import STORAGES, Storage
 from startracker_align.bags.errors import BagError
 from startracker_align.core.errors import one_line
 
+#: PyYAML's safe loader, libyaml's when built with it (the same documents, ~8x faster).
+_SAFE_LOADER: Any = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
 
 class BagMessage(NamedTuple):
     """One stored message: topic, type, the exact CDR bytes and the log time (ns)."""
@@ -130,7 +133,7 @@ class BagReader:
         if not meta_path.is_file():
             raise BagError(f'not a rosbag2 bag: {str(path)!r} has no metadata.yaml')
         try:
-            doc = yaml.safe_load(meta_path.read_text(encoding='utf-8'))
+            doc = yaml.load(meta_path.read_text(encoding='utf-8'), Loader=_SAFE_LOADER)
         except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
             raise BagError(f'corrupt bag metadata {str(meta_path)!r}: {one_line(exc)}') from None
         info = doc.get('rosbag2_bagfile_information') if isinstance(doc, dict) else None
@@ -197,7 +200,9 @@ class BagReader:
             streams = [
                 self._stream(reader, wanted, index) for index, reader in enumerate(sources)
             ]
-            for _, _, _, msg in heapq.merge(*streams):
+            # one storage file: its own order is the log-time order (no merge to pay per message)
+            merged = streams[0] if len(streams) == 1 else heapq.merge(*streams)
+            for _, _, _, msg in merged:
                 read += 1
                 yield msg
         except BagError:

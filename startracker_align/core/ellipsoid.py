@@ -3,6 +3,7 @@ definite)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import math
@@ -95,18 +96,36 @@ def semi_axes_rad(p: FloatArray) -> FloatArray:
         lam = np.linalg.eigvalsh(symmetrize(a))
         axes: FloatArray = np.sqrt(np.clip(lam, 0.0, None))
         return axes
-    # One P per published update: the same values as the general form above with fewer numpy
-    # calls. (P + Pᵀ)/2 is P itself, bit for bit, when P is exactly symmetric with no zero
-    # off-diagonal pair (a zero pair could be +0/−0) and nothing near overflow; eigvalsh reads
-    # the lower triangle only.
+    # the same values as the general form above with fewer numpy calls
+    return np.array([_semi_axis(x) for x in np.linalg.eigvalsh(_symmetric(a)).tolist()])
+
+
+def semi_axes_rad_many(ps: Sequence[FloatArray]) -> FloatArray:
+    """``(N, 3)`` :func:`semi_axes_rad` of each ``(3, 3)`` P of ``ps``, bit for bit, in one
+    stacked eigenvalue call (LAPACK runs on each matrix alone, as for one)."""
+    if not ps:
+        return np.zeros((0, 3))
+    lam = np.linalg.eigvalsh(np.stack([_symmetric(np.asarray(p, dtype=np.float64))
+                                       for p in ps]))
+    axes: FloatArray = np.sqrt(np.clip(lam, 0.0, None))
+    return axes
+
+
+def _symmetric(a: FloatArray) -> FloatArray:
+    """``symmetrize(a)`` of a ``(3, 3)`` array, bit for bit: ``a`` itself when it is exactly
+    symmetric with no zero off-diagonal pair (a zero pair could be +0/−0) and nothing near
+    overflow (then (P + Pᵀ)/2 = P); eigvalsh reads the lower triangle only."""
     v = a.ravel().tolist()
-    if not (v[1] == v[3] and v[2] == v[6] and v[5] == v[7]
+    if (v[1] == v[3] and v[2] == v[6] and v[5] == v[7]
             and v[1] != 0.0 and v[2] != 0.0 and v[5] != 0.0
             and max(map(abs, v)) < _NO_OVERFLOW):
-        a = symmetrize(a)
-    # clip(λ, 0, None) then sqrt: NaN stays NaN, −0 and negatives become +0
-    return np.array([math.sqrt(x) if x > 0.0 else (x if x != x else 0.0)
-                     for x in np.linalg.eigvalsh(a).tolist()])
+        return a
+    return symmetrize(a)
+
+
+def _semi_axis(lam: float) -> float:
+    """``sqrt(clip(λ, 0, None))`` of one float: NaN stays NaN, −0 and negatives become +0."""
+    return math.sqrt(lam) if lam > 0.0 else (lam if lam != lam else 0.0)
 
 
 def mahalanobis(p: FloatArray, center: FloatArray, x: FloatArray) -> float:

@@ -21,9 +21,11 @@ Every dropped message or exposure is counted in :attr:`AlignmentEngine.counters`
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections import Counter, defaultdict, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +35,7 @@ import numpy as np
 from .atomic import write_text_atomic
 from .attitude import AlignmentEstimate, FusedAttitude, estimate_covariance_rad2, fuse_exposure
 from .config import AlignmentConfig
-from .ellipsoid import is_spd, semi_axes_rad
+from .ellipsoid import is_spd, semi_axes_rad, semi_axes_rad_many
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
 from .reasons import DropReason, InfoCount
 from .rotations import (ARCSEC_PER_RAD, arcsec_to_rad, quat_canonical, quat_conjugate,
@@ -67,7 +69,10 @@ class PairUpdate:
         misalignment_xyzw: ``(4,)`` q_err = Exp(θ̂).
         misalignment_rotvec_rad: ``(3,)`` θ̂ (rad, reference frame).
         ellipsoid_rad2: ``(3, 3)`` P (rad²).
-        semi_axes_arcsec: ``(3,)`` ascending semi-axes of P (arcsec).
+        semi_axes_arcsec: ``(3,)`` ascending semi-axes of P (arcsec); a property, computed
+            from ``ellipsoid_rad2`` at its first read (most updates are never asked for it:
+            an eigen-decomposition per update saved), or set in bulk by
+            :func:`fill_semi_axes`. Do not write ``ellipsoid_rad2`` in place before.
         frames: exposures used so far; pairs_used/rejected, stars_rejected: of this exposure.
         consistent: False when this exposure found the ellipsoid inconsistent (and inflated it).
         inflations: inflations done in this exposure.
@@ -84,7 +89,6 @@ class PairUpdate:
     misalignment_xyzw: FloatArray
     misalignment_rotvec_rad: FloatArray
     ellipsoid_rad2: FloatArray
-    semi_axes_arcsec: FloatArray
     frames: int
     pairs_used: int
     pairs_rejected: int
@@ -93,6 +97,25 @@ class PairUpdate:
     inflations: int
     guaranteed: bool
     feasible_set_vertices_rad: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @functools.cached_property
+    def semi_axes_arcsec(self) -> FloatArray:
+        """``(3,)`` ascending semi-axes of ``ellipsoid_rad2`` (arcsec)."""
+        axes: FloatArray = semi_axes_rad(self.ellipsoid_rad2) * ARCSEC_PER_RAD
+        return axes
+
+
+def fill_semi_axes(updates: Sequence[PairUpdate]) -> None:
+    """Compute :attr:`PairUpdate.semi_axes_arcsec` of every update not yet asked for it, with
+    one stacked eigenvalue call (the values of the property, bit for bit:
+    :func:`~startracker_align.core.ellipsoid.semi_axes_rad_many`)."""
+    todo = [u for u in updates if "semi_axes_arcsec" not in u.__dict__]
+    if not todo:
+        return
+    axes = semi_axes_rad_many([u.ellipsoid_rad2 for u in todo]) * ARCSEC_PER_RAD
+    for u, a in zip(todo, axes):
+        # the cached_property's own slot (a frozen dataclass: not through __setattr__)
+        u.__dict__["semi_axes_arcsec"] = a
 
 
 class PairAligner:
@@ -187,7 +210,7 @@ class PairAligner:
         p = self.estimator.shape_rad2.copy()
         r = self.last_report
         return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta, p,
-                          semi_axes_rad(p) * ARCSEC_PER_RAD, self.frames, r.pairs_used,
+                          self.frames, r.pairs_used,
                           r.pairs_rejected, r.stars_rejected, r.ellipsoid_consistent,
                           r.inflations, bool(self.estimator.guaranteed),
                           self.estimator.feasible_set_vertices_rad.copy())

@@ -34,7 +34,7 @@ from startracker_align.bags import (
 from startracker_align.core.atomic import atomic_path
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import AlignmentConfig
-from startracker_align.core.engine import AlignmentEngine, PairUpdate
+from startracker_align.core.engine import AlignmentEngine, PairUpdate, fill_semi_axes
 from startracker_align.feed import EngineFeed
 
 #: Tracker messages read, decoded and adapted at a time by :func:`process_bag` (bounds the
@@ -215,6 +215,8 @@ def result_json(result: OfflineResult) -> dict[str, Any]:
 
 def history_rows(history: Iterable[PairUpdate]) -> list[list[Any]]:
     """Rows of :data:`HISTORY_COLUMNS`, one per update."""
+    history = list(history)
+    fill_semi_axes(history)  # one eigenvalue call for all of them
     rows = []
     for u in history:
         theta = np.asarray(u.misalignment_rotvec_rad, dtype=np.float64)
@@ -266,6 +268,7 @@ def plot_convergence(result: OfflineResult, path: str | os.PathLike[str]) -> Non
     names = list(result.config.trackers)
     fig, axes = plt.subplots(2, len(names), figsize=(6.0 * len(names), 6.5), squeeze=False,
                              sharex='col')
+    fill_semi_axes(result.history)
     t0 = min(u.stamp_ns for u in result.history)
     for col, name in enumerate(names):
         ups = [u for u in result.history if u.tracker == name]

@@ -14,6 +14,10 @@ from .types import FloatArray
 
 SYMMETRY_RTOL: float = 1e-9
 """Relative asymmetry ``|P − Pᵀ| / |P|`` accepted by :func:`validate_shape_matrix`."""
+#: :func:`_cholesky_certain`: the pivot margin δ (relative to the diagonal entry), and the
+#: range of ``max |P_ij|`` it takes (no overflow or subnormal in its products).
+_PIVOT_MARGIN: float = 1e-3
+_SCALE_RANGE: tuple[float, float] = (1e-150, 1e150)
 #: Entries below this can be doubled without overflow (``P + Pᵀ`` stays finite).
 _NO_OVERFLOW: float = 1e300
 
@@ -47,11 +51,39 @@ def validate_shape_matrix(p: FloatArray, name: str = "P") -> FloatArray:
     asymmetry = max(abs(v[1] - v[3]), abs(v[2] - v[6]), abs(v[5] - v[7]))
     if scale == 0.0 or asymmetry > SYMMETRY_RTOL * scale:
         raise ValueError(f"`{name}` is not symmetric (or is zero).")
+    if _SCALE_RANGE[0] < scale < _SCALE_RANGE[1] and _cholesky_certain(v):
+        return a
     try:
         np.linalg.cholesky(a)
     except np.linalg.LinAlgError:
         raise ValueError(f"`{name}` is not positive definite (Cholesky failed).") from None
     return a
+
+
+def _cholesky_certain(v: list[float]) -> bool:
+    """True only when ``np.linalg.cholesky`` certainly succeeds on the row-major ``(3, 3)`` ``v``
+    (finite, entries of magnitude within :data:`_SCALE_RANGE`); False = not known, ask it.
+
+    The same factorisation of the lower triangle (LAPACK's), in plain floats: when every
+    pivot ``d_j`` exceeds :data:`_PIVOT_MARGIN` ``· a_jj``, the diagonally scaled matrix
+    ``H = D^-1/2 A D^-1/2`` has pivots 1, ``> δ``, ``> δ`` (to ~1e-12 whatever the rounding
+    here), so ``det H > δ²`` and, with ``λ_max(H) <= tr H = 3``, ``λ_min(H) > δ²/9 ≈ 1e-7``:
+    far above the ``~3 γ_4 ≈ 3e-15`` below which a floating-point Cholesky may break down
+    (Demmel 1989; Higham, *Accuracy and Stability*, Thm 10.7), so LAPACK's own rounding
+    cannot make it fail. Anything closer to singular is left to LAPACK itself: the verdict is
+    always LAPACK's, at a quarter of the cost for the usual well-conditioned P.
+    """
+    a00, a10, a11, a20, a21, a22 = v[0], v[3], v[4], v[6], v[7], v[8]
+    if not a00 > 0.0:
+        return False
+    l00 = math.sqrt(a00)
+    l10, l20 = a10 / l00, a20 / l00
+    d1 = a11 - l10 * l10
+    if not d1 > _PIVOT_MARGIN * a11:
+        return False
+    l21 = (a21 - l20 * l10) / math.sqrt(d1)
+    d2 = a22 - l20 * l20 - l21 * l21
+    return d2 > _PIVOT_MARGIN * a22
 
 
 @dataclass(frozen=True)

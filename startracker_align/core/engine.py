@@ -441,6 +441,8 @@ class AlignmentEngine:
         One per reference exposure that every pair has taken (``fused_attitude`` on); the
         shell publishes them with the pair updates of the same call.
         """
+        if not self._fused:         # most messages complete none
+            return []
         out = list(self._fused)
         self._fused.clear()
         return out

@@ -63,10 +63,10 @@ class StarFrame:
             mag = np.full(n, np.nan, np.float32)
         if sid.shape != (n,) or mag.shape != (n,):
             raise ValueError(f"star_id {sid.shape} and magnitude {mag.shape} must be ({n},)")
-        object.__setattr__(self, "measured_unit", m)
-        object.__setattr__(self, "catalog_unit", c)
-        object.__setattr__(self, "star_id", sid)
-        object.__setattr__(self, "magnitude", mag)
+        for name, value in (("measured_unit", m), ("catalog_unit", c), ("star_id", sid),
+                            ("magnitude", mag)):
+            if value is not getattr(self, name):
+                object.__setattr__(self, name, value)
 
     @property
     def count(self) -> int:

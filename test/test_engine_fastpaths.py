@@ -233,3 +233,22 @@ def test_a_cloud_the_batch_accepts_passes_the_engines_star_checks(seed, frac):
         checked = StarFrame(arrays.measured_unit, arrays.catalog_unit, arrays.star_id,
                             arrays.magnitude)
         assert _star_problem_reference(checked, 64) is None
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([0.0, 1e-9, 1e-6, 1e-3, 1.0, 3.1]),
+       st.booleans())
+def test_rotvec_compose_canonical_bit_identical_to_the_composition(seed, angle, negative_w):
+    from startracker_align.core.rotations import (quat_canonical, quat_multiply,
+                                                  rotvec_compose_canonical, rotvec_to_quat)
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    theta = axis / np.linalg.norm(axis) * angle
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    if negative_w:
+        q[3] = -abs(q[3])
+    q_err, q_rel = rotvec_compose_canonical(theta, q)
+    want_err = quat_canonical(rotvec_to_quat(theta))
+    assert q_err.tobytes() == want_err.tobytes()
+    assert q_rel.tobytes() == quat_canonical(quat_multiply(want_err, q)).tobytes()

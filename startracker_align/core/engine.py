@@ -39,7 +39,7 @@ from .ellipsoid import is_spd, semi_axes_rad, semi_axes_rad_many
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
 from .reasons import DropReason, InfoCount
 from .rotations import (ARCSEC_PER_RAD, arcsec_to_rad, quat_canonical, quat_conjugate,
-                        quat_multiply, rotvec_to_quat, validate_unit_quat)
+                        quat_multiply, rotvec_compose_canonical, validate_unit_quat)
 from .types import UNIT_VECTOR_TOLERANCE, FloatArray, StarFrame, TrackerExposure
 
 #: q_nom before it is known (never written).
@@ -199,8 +199,9 @@ class PairAligner:
         if cached is not None and cached[0] == key:
             return cached[1]
         theta = theta.copy()
-        q_err = quat_canonical(rotvec_to_quat(theta))
-        value = (theta, q_err, quat_canonical(quat_multiply(q_err, q_nom)))
+        # quat_canonical(rotvec_to_quat(θ)) and quat_canonical(quat_multiply(q_err, q_nom))
+        q_err, q_rel = rotvec_compose_canonical(theta, q_nom)
+        value = (theta, q_err, q_rel)
         self._relative_cache = (key, value)
         return value
 

@@ -20,6 +20,7 @@ Only numpy is used; scipy's ``Rotation`` serves as an independent reference in t
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -97,11 +98,7 @@ def quat_canonical(q: ArrayLike) -> FloatArray:
     x, y, z > 0)."""
     a = np.array(_as_array(q, 4, "q"), dtype=np.float64)
     if a.shape == (4,):  # one quaternion: plain floats (the fancy-indexed loop below dominates)
-        x, y, z, w = a.tolist()
-        for c in (w, x, y, z):
-            if c != 0.0:
-                return -a if c < 0.0 else a
-        return a
+        return -a if _flips_sign(*a.tolist()) else a
     flat = a.reshape(-1, 4)
     for row in flat:
         key = row[[3, 0, 1, 2]]
@@ -109,6 +106,52 @@ def quat_canonical(q: ArrayLike) -> FloatArray:
         if nz.size and key[nz[0]] < 0:
             row *= -1.0
     return flat.reshape(a.shape)
+
+
+def _flips_sign(x: float, y: float, z: float, w: float) -> bool:
+    """Whether :func:`quat_canonical` negates ``(x, y, z, w)``: the first non-zero of
+    w, x, y, z is negative."""
+    for c in (w, x, y, z):
+        if c != 0.0:
+            return c < 0.0
+    return False
+
+
+def _multiply_floats(p: Sequence[float], q: Sequence[float]
+                     ) -> tuple[float, float, float, float]:
+    """Hamilton product ``p ∘ q`` of two plain-float quaternions (x, y, z, w)."""
+    x1, y1, z1, w1 = p
+    x2, y2, z2, w2 = q
+    return (w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 + y1 * w2 + z1 * x2 - x1 * z2,
+            w1 * z2 + z1 * w2 + x1 * y2 - y1 * x2,
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2)
+
+
+def _rotvec_floats(x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """:func:`rotvec_to_quat` of one plain-float rotation vector."""
+    a = math.sqrt(x * x + y * y + z * z)
+    k = 0.5 - a * a / 48.0 if a < 1e-6 else math.sin(0.5 * a) / a
+    return (k * x, k * y, k * z, math.cos(0.5 * a))
+
+
+def rotvec_compose_canonical(theta_rad: ArrayLike, q_xyzw: ArrayLike
+                             ) -> tuple[FloatArray, FloatArray]:
+    """``(q_e, q_e ∘ q)`` with ``q_e = quat_canonical(rotvec_to_quat(θ))`` and the product made
+    canonical too, for one ``θ`` ``(3,)`` (rad) and one ``q`` ``(4,)``: the values of those
+    functions, bit for bit, in plain floats (the engine's relative attitude, per update).
+    """
+    t = _as_array(theta_rad, 3, "theta_rad")
+    b = _as_array(q_xyzw, 4, "q_xyzw")
+    if t.shape != (3,) or b.shape != (4,):
+        raise ValueError(f"Expected theta_rad (3,) and q_xyzw (4,), got {t.shape}, {b.shape}.")
+    e = _rotvec_floats(*t.tolist())
+    if _flips_sign(*e):
+        e = (-e[0], -e[1], -e[2], -e[3])
+    r = _multiply_floats(e, b.tolist())
+    if _flips_sign(*r):
+        r = (-r[0], -r[1], -r[2], -r[3])
+    return np.array(e), np.array(r)
 
 
 def quat_conjugate(q: ArrayLike) -> FloatArray:
@@ -122,12 +165,7 @@ def quat_multiply(p: ArrayLike, q: ArrayLike) -> FloatArray:
     a = _as_array(p, 4, "p")
     b = _as_array(q, 4, "q")
     if a.shape == (4,) and b.shape == (4,):  # one product: plain floats
-        x1, y1, z1, w1 = a.tolist()
-        x2, y2, z2, w2 = b.tolist()
-        return np.array([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                         w1 * y2 + y1 * w2 + z1 * x2 - x1 * z2,
-                         w1 * z2 + z1 * w2 + x1 * y2 - y1 * x2,
-                         w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2])
+        return np.array(_multiply_floats(a.tolist(), b.tolist()))
     x1, y1, z1, w1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     x2, y2, z2, w2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     # written out (p_w q_v + q_w p_v + p_v × q_v, p_w q_w − p_v·q_v): np.cross dominates otherwise
@@ -196,10 +234,7 @@ def rotvec_to_quat(theta_rad: ArrayLike) -> FloatArray:
     """
     t = _as_array(theta_rad, 3, "theta_rad")
     if t.shape == (3,):
-        x, y, z = t.tolist()
-        a = math.sqrt(x * x + y * y + z * z)
-        k = 0.5 - a * a / 48.0 if a < 1e-6 else math.sin(0.5 * a) / a
-        return np.array([k * x, k * y, k * z, math.cos(0.5 * a)])
+        return np.array(_rotvec_floats(*t.tolist()))
     angle = np.linalg.norm(t, axis=-1, keepdims=True)
     small = angle < 1e-6
     safe = np.where(small, 1.0, angle)

@@ -159,3 +159,29 @@ def test_wahba_attitude_recovers_rotation():
 def test_make_estimator_rejects_unknown():
     with pytest.raises(ValueError, match="estimator"):
         make_estimator("kalman", R0)
+
+
+@pytest.mark.parametrize("name, pairing", [("hybrid", "all"), ("guaranteed", "paper")])
+def test_warm_start_by_vertex_provenance_equals_byte_matching(name, pairing):
+    """The ellipsoid fit's warm start follows the previous weights by the vertex provenance of
+    the clipped set (``FeasiblePolytope.source``); at every fit it equals the warm start that
+    byte matching of the rows (``estimators._match_weights``) gives, and provenance was used."""
+    from startracker_align.core import estimators as est_mod
+    ctxs, _ = _contexts("paper", 5, 120, pairing)
+    est = make_estimator(name, R0)
+    warm = est._warm_weights
+    calls = []
+
+    def spy():
+        w = warm()
+        poly = est.feasible.polytope
+        matched = est_mod._match_weights(poly.vertices, est.fit_vertices, est.fit_weights)
+        if np.sum(matched) >= 0.5:
+            assert np.array_equal(w, matched)
+        calls.append(poly.source is not None and poly.source[0] is est.fit_vertices)
+        return w
+
+    est._warm_weights = spy
+    for ctx in ctxs:
+        est.update(ctx)
+    assert len(calls) > 60 and sum(calls) > 30

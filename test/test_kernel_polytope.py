@@ -9,6 +9,7 @@ outcomes (the set returned unchanged, ``EmptySetError``, the facet and vertex co
 the Qhull and cap paths) must then be the same too, and are checked as such.
 """
 
+import contextlib
 import math
 
 import numpy as np
@@ -38,11 +39,28 @@ def _outcome(poly, rows, offsets, max_facets=poly_mod.MAX_FACETS):
 
 
 def _assert_identical(ref, com):
-    """Same facets and vertices, row by row, byte for byte."""
+    """Same facets and vertices, row by row, byte for byte; the same vertex provenance."""
     for name in ("normals", "offsets", "vertices"):
         r, c = getattr(ref, name), getattr(com, name)
         assert r.shape == c.shape, name
         assert r.tobytes() == c.tobytes(), name
+    assert (ref.source is None) == (com.source is None)
+    if ref.source is not None:
+        assert ref.source[0].tobytes() == com.source[0].tobytes()
+        assert np.array_equal(ref.source[1], com.source[1])
+
+
+def _assert_source_true(parent, out):
+    """``out.source`` says of each vertex of ``out`` the row of ``parent`` it is: those rows
+    hold the same bytes, and a vertex marked new (−1) is no row of ``parent``."""
+    assert out.source is not None and out.source[0] is parent.vertices
+    rows = out.source[1]
+    assert rows.shape == (len(out.vertices),)
+    old = rows >= 0
+    assert out.vertices[old].tobytes() == parent.vertices[rows[old]].tobytes()
+    parent_keys = {r.tobytes() for r in parent.vertices}
+    assert not any(r.tobytes() in parent_keys for r in out.vertices[~old])
+    assert len(np.unique(rows[old])) == np.count_nonzero(old)
 
 
 def _both(poly, rows, offsets, max_facets=poly_mod.MAX_FACETS):
@@ -53,6 +71,8 @@ def _both(poly, rows, offsets, max_facets=poly_mod.MAX_FACETS):
     assert kind_c == kind_r
     if kind_r == "new":
         _assert_identical(ref, com)
+        if ref.source is not None:
+            _assert_source_true(poly, ref)
     return kind_r, ref
 
 
@@ -301,3 +321,31 @@ def test_paper_scenario_feasible_set_identical_every_exposure(seed, rate_arcsec_
         assert a_com.report == a_ref.report
         changed += a_ref.changed
     assert changed > 30                     # the set kept shrinking, not just the first cuts
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 2**32 - 1), st.integers(1, 40))
+def test_intersect_reports_which_vertices_it_carried_over(seed, n_pairs):
+    """Provenance (``FeasiblePolytope.source``), reference and compiled alike: a sequence of
+    strip cuts, each result's rows point at the vertices of the set it was cut from (same
+    bytes), the new vertices are marked −1, and both kinds occur."""
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(size=3) * 1e-4
+    for backend in ("reference", "compiled"):
+        if backend == "compiled" and _C is None:
+            continue
+        poly = FeasiblePolytope.ball(np.zeros(3), 1e-3)
+        assert poly.source is None                      # enumerated, not clipped
+        seen_old = seen_new = False
+        for _ in range(4):
+            use = kernels.reference_only() if backend == "reference" else contextlib.nullcontext()
+            with use:
+                out = poly.intersect(*_strips(rng, theta, n_pairs, 3e-5))
+            if out is poly:
+                continue
+            if out.source is not None:
+                _assert_source_true(poly, out)
+                seen_old |= bool(np.any(out.source[1] >= 0))
+                seen_new |= bool(np.any(out.source[1] < 0))
+            poly = out
+        assert seen_old and seen_new

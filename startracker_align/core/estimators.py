@@ -799,9 +799,23 @@ class _PolytopeEstimator(Estimator):
         """Warm start of the ellipsoid fit: the previous fit's dual weights on the vertices that
         survived (exact rows; new vertices start at 0); when too little of that weight survives,
         weights ``∝ m_i⁸`` from the vertices' Mahalanobis² ``m_i`` in the published ellipsoid
-        (the points on its boundary carry the optimum)."""
-        v = self.feasible.polytope.vertices
-        w = _match_weights(v, self.fit_vertices, self.fit_weights)
+        (the points on its boundary carry the optimum).
+
+        The survivors are known without comparing rows when the set is the fitted one itself,
+        or was clipped out of it (its ``source`` gives each vertex's row there); byte
+        matching (:func:`_match_weights`, the same weights on a set of distinct rows) otherwise."""
+        poly = self.feasible.polytope
+        v = poly.vertices
+        prev_v, prev_w = self.fit_vertices, self.fit_weights
+        if len(prev_w) != len(prev_v) or len(prev_v) == 0:
+            w = np.zeros(len(v))
+        elif v is prev_v:
+            w = prev_w
+        elif poly.source is not None and poly.source[0] is prev_v:
+            rows = poly.source[1]
+            w = np.where(rows >= 0, prev_w[rows], 0.0)       # rows −1 (new) read a dummy
+        else:
+            w = _match_weights(v, prev_v, prev_w)
         if np.sum(w) >= 0.5:
             return w
         d = v - self.theta_rad

@@ -53,7 +53,7 @@ this numpy code, which stays the reference (``test/test_kernel_polytope.py``); s
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -98,6 +98,12 @@ class EmptySetError(ValueError):
     """The half-spaces leave nothing of the set: the data contradict the bounds."""
 
 
+VertexSource = tuple[FloatArray, NDArray[np.intp]]
+"""Provenance of a polytope's vertices: ``(parent, rows)`` with ``parent`` ``(N0, 3)`` the
+vertex array of the polytope it was cut from (that very object) and ``rows`` ``(N,)`` for each
+vertex the row of ``parent`` it is (carried over, the same bytes), ``−1`` for a new vertex."""
+
+
 @dataclass(frozen=True)
 class FeasiblePolytope:
     """A bounded, full-dimensional convex polytope ``{θ | A θ <= b}`` with its vertices.
@@ -106,11 +112,15 @@ class FeasiblePolytope:
         normals: ``(m, 3)`` unit outward normals ``A`` (oldest first).
         offsets: ``(m,)`` offsets ``b`` (rad).
         vertices: ``(N, 3)`` vertices (rad).
+        source: where the vertices came from when :meth:`intersect` clipped them out of
+            another polytope (:data:`VertexSource`; the ellipsoid fit's warm start follows its
+            weights by it), ``None`` after a vertex enumeration or any other construction.
     """
 
     normals: FloatArray
     offsets: FloatArray
     vertices: FloatArray
+    source: VertexSource | None = field(default=None, compare=False, repr=False)
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
@@ -238,15 +248,20 @@ class FeasiblePolytope:
             return self
         order = cut[np.argsort(-depth[cut], kind="stable")]      # deepest first
         big_a, big_b, v = self.normals, self.offsets, self.vertices
+        rows = np.arange(len(v))                                 # provenance: row in self
         for i in order.tolist():
-            big_a, big_b, v = _clip(big_a, big_b, v, a[i], float(beta[i]), tol)
+            big_a, big_b, v, src = _clip(big_a, big_b, v, a[i], float(beta[i]), tol)
+            rows = np.concatenate([rows[src[src >= 0]], src[src < 0]])
+        source: VertexSource | None = (self.vertices, rows)
         big_a, big_b, v, inc = _prune_with_incidence(big_a, big_b, v)
         if not _euler_ok(big_a, big_b, v, inc):
             v = _enumerate(big_a, big_b, v.mean(axis=0))
             big_a, big_b, v = _prune(big_a, big_b, v)
+            source = None
         if big_b.shape[0] > max_facets:
             big_a, big_b, v = _cap(big_a, big_b, v, max_facets)
-        return FeasiblePolytope(big_a, big_b, v)
+            source = None
+        return FeasiblePolytope(big_a, big_b, v, source)
 
     def _intersect_compiled(self, _c: Any, normals: FloatArray, offsets: FloatArray,
                             max_facets: int) -> "FeasiblePolytope":
@@ -263,7 +278,8 @@ class FeasiblePolytope:
         cap_v = 2 * cap_f + v0.shape[0] + 16        # V = 2F − 4 for a simple polytope
         while True:
             out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))
-            status, m, n = _c.intersect(a0, b0, v0, rows, beta, out_a, out_b, out_v)
+            out_src = np.empty(cap_v, dtype=np.intp)
+            status, m, n = _c.intersect(a0, b0, v0, rows, beta, out_a, out_b, out_v, out_src)
             if status != _c.ST_CAPACITY:
                 break
             cap_f, cap_v = max(cap_f, m), max(2 * cap_v, n)
@@ -274,12 +290,15 @@ class FeasiblePolytope:
         if status == _c.ST_REFERENCE:
             return self._intersect_reference(normals, offsets, max_facets)
         big_a, big_b, v = out_a[:m], out_b[:m], out_v[:n]
+        source: VertexSource | None = (self.vertices, out_src[:n])
         if status == _c.ST_EULER_FAILED:
             v = _enumerate(big_a, big_b, v.mean(axis=0))
             big_a, big_b, v = _prune(big_a, big_b, v)
+            source = None
         if big_b.shape[0] > max_facets:
             big_a, big_b, v = _cap(big_a, big_b, v, max_facets)
-        return FeasiblePolytope(big_a, big_b, v)
+            source = None
+        return FeasiblePolytope(big_a, big_b, v, source)
 
     # -- persistence ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -325,13 +344,14 @@ def _incidence(a: FloatArray, b: FloatArray, v: FloatArray, tol: float) -> NDArr
 
 
 def _clip(a: FloatArray, b: FloatArray, v: FloatArray, n: FloatArray, beta: float, tol: float
-          ) -> tuple[FloatArray, FloatArray, FloatArray]:
+          ) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.intp]]:
     """Cut the polytope ``(a, b, v)`` by ``n θ <= beta`` (unit ``n``; ``tol`` the incidence
-    tolerance of the set before the exposure's cuts, rad)."""
+    tolerance of the set before the exposure's cuts, rad). The last item: for each vertex of
+    the result the row of ``v`` it is, ``−1`` for a new one."""
     s = v @ n - beta
     out = s > tol
     if not np.any(out):
-        return a, b, v
+        return a, b, v, np.arange(len(v))
     inside = s < -tol
     if not np.any(inside):
         raise EmptySetError("a half-space leaves no interior point of the set")
@@ -359,7 +379,8 @@ def _clip(a: FloatArray, b: FloatArray, v: FloatArray, n: FloatArray, beta: floa
     on = v[~out & ~inside]
     fresh = _dedupe(np.vstack([on, new]), tol, len(on))[len(on):]
     verts = np.vstack([v[~out], fresh])
-    return np.vstack([a, n[None, :]]), np.append(b, beta), verts
+    src = np.concatenate([np.flatnonzero(~out), np.full(len(fresh), -1, dtype=np.intp)])
+    return np.vstack([a, n[None, :]]), np.append(b, beta), verts, src
 
 
 def _dedupe(v: FloatArray, tol: float, n_fixed: int) -> FloatArray:

@@ -375,6 +375,7 @@ typedef struct {
     signed char *side;      /* (cap_v,) +1 out, -1 inside, 0 on the plane */
     Py_ssize_t *outside;    /* (cap_v,) the indices of the vertices out */
     uint64_t *bits;         /* (cap_v, words) incidence bitsets */
+    long long *src;         /* (cap_v,) row of the input vertex each vertex is, -1 for a new one */
     Py_ssize_t words;
     double a_max;           /* max |a_jk| over the facets (bounds sum |v_k a_k| by |v|_1 a_max) */
     /* new vertices of one clip */
@@ -393,6 +394,7 @@ static void ws_free(workspace *w)
     free(w->side);
     free(w->outside);
     free(w->bits);
+    free(w->src);
     free(w->nw);
     free(w->dup);
 }
@@ -431,7 +433,11 @@ static int ws_reserve(workspace *w, Py_ssize_t need)
     if (bits) {
         w->bits = bits;
     }
-    if (!bits) {
+    long long *src = bits ? realloc(w->src, (size_t)cap * sizeof(long long)) : NULL;
+    if (src) {
+        w->src = src;
+    }
+    if (!src) {
         PyErr_NoMemory();
         return -1;
     }
@@ -650,6 +656,7 @@ static int clip(workspace *w, const double *n, double beta, double tol)
             memcpy(w->slack + kept * w->cap_f, w->slack + i * w->cap_f,
                    (size_t)w->nf * sizeof(double));
             memcpy(w->bits + kept * w->words, w->bits + i * w->words, (size_t)w->words * 8);
+            w->src[kept] = w->src[i];
         }
         kept++;
     }
@@ -677,6 +684,7 @@ static int clip(workspace *w, const double *n, double beta, double tol)
             continue;
         }
         memcpy(w->v + 3 * r, w->nw + 3 * q, 3 * sizeof(double));
+        w->src[r] = -1;
         slack_row(w, r, 0);
         memset(w->bits + r * w->words, 0, (size_t)w->words * 8);
         incidence_row(w, r, 0, tol);
@@ -812,17 +820,21 @@ done:
 }
 
 /* intersect(normals (m,3), offsets (m,), vertices (N,3), rows (n,3), beta (n,),
- *           out_normals (F,3), out_offsets (F,), out_vertices (V,3)) -> (status, m', N')
- * See the ST_* codes; on ST_CAPACITY (m', N') are the sizes needed. */
+ *           out_normals (F,3), out_offsets (F,), out_vertices (V,3)[, out_source (V,) int64])
+ *           -> (status, m', N')
+ * See the ST_* codes; on ST_CAPACITY (m', N') are the sizes needed. out_source (optional,
+ * written with the vertices on ST_DONE and ST_EULER_FAILED): for each output vertex the row of
+ * the input vertex it is (the same bytes, carried over), -1 for a new one. */
 static PyObject *py_intersect(PyObject *self, PyObject *args)
 {
-    PyObject *o[8];
-    if (!PyArg_ParseTuple(args, "OOOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
-                          &o[7])) {
+    PyObject *o[9];
+    o[8] = Py_None;
+    if (!PyArg_ParseTuple(args, "OOOOOOOO|O", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
+                          &o[7], &o[8])) {
         return NULL;
     }
-    sta_buffer buf[8];
-    for (int q = 0; q < 8; q++) {
+    sta_buffer buf[9];
+    for (int q = 0; q < 9; q++) {
         buf[q].held = 0;
     }
     workspace w;
@@ -849,6 +861,11 @@ static PyObject *py_intersect(PyObject *self, PyObject *args)
     sob[0] = soa[0];
     if (sta_get_f64(o[6], &buf[6], "out_offsets", 1, sob, 1) != 0
         || sta_get_f64(o[7], &buf[7], "out_vertices", 2, sov, 1) != 0) {
+        goto fail;
+    }
+    Py_ssize_t sos[1] = {sov[0]};
+    int want_source = o[8] != Py_None;
+    if (want_source && sta_get_i64(o[8], &buf[8], "out_source", 1, sos, 1) != 0) {
         goto fail;
     }
     Py_ssize_t m = sa[0], nv0 = sv[0], n = sr[0];
@@ -998,6 +1015,9 @@ static PyObject *py_intersect(PyObject *self, PyObject *args)
     memcpy(w.a, A0, (size_t)m * 3 * sizeof(double));
     memcpy(w.b, B0, (size_t)m * sizeof(double));
     memcpy(w.v, V0, (size_t)nv0 * 3 * sizeof(double));
+    for (Py_ssize_t i = 0; i < nv0; i++) {
+        w.src[i] = (long long)i;
+    }
     w.nf = m;
     w.nv = nv0;
     w.a_max = 0.0;
@@ -1037,11 +1057,14 @@ static PyObject *py_intersect(PyObject *self, PyObject *args)
         status = ok ? ST_DONE : ST_EULER_FAILED;
         n_out = w.nv;
         memcpy(STA_F64(buf[7]), w.v, (size_t)w.nv * 3 * sizeof(double));
+        if (want_source) {
+            memcpy(STA_I64(buf[8]), w.src, (size_t)w.nv * sizeof(long long));
+        }
     }
 out:
     result = Py_BuildValue("(inn)", status, m_out, n_out);
 fail:
-    for (int q = 0; q < 8; q++) {
+    for (int q = 0; q < 9; q++) {
         sta_release(&buf[q]);
     }
     ws_free(&w);
@@ -1414,7 +1437,8 @@ fail:
 static PyMethodDef methods[] = {
     {"intersect", py_intersect, METH_VARARGS,
      "intersect(normals, offsets, vertices, rows, beta, out_normals, out_offsets, "
-     "out_vertices) -> (status, m, n): FeasiblePolytope.intersect up to its Qhull/cap paths."},
+     "out_vertices[, out_source]) -> (status, m, n): FeasiblePolytope.intersect up to its "
+     "Qhull/cap paths; out_source: each output vertex's input row, -1 for a new one."},
     {"widened", py_widened, METH_VARARGS,
      "widened(normals, offsets, vertices, distance, out_offsets, out_vertices) -> 1 | 0 | -1: "
      "the fast path of FeasiblePolytope.widened (0: Qhull next; -1: a singular system)."},

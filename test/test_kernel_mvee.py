@@ -338,3 +338,44 @@ def test_guaranteed_on_simulated_exposures_agrees_between_backends():
                                    atol=FEEDBACK_RTOL * semi_axis_max)
         np.testing.assert_allclose(shape, shape_ref, rtol=0.0,
                                    atol=FEEDBACK_RTOL * float(np.linalg.norm(shape_ref)))
+
+
+# -- the containment check of the estimators' fit (_mvee_c.max_mahalanobis2) ---------------------
+@pytest.mark.skipif(kernels.get("mvee_c") is None, reason="mvee_c not built")
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 120), st.floats(-4.0, 0.0))
+def test_compiled_containment_check_equals_the_reference(seed, n, log_flat):
+    """``max_i (v_i − c)ᵀ P⁻¹ (v_i − c)`` by the kernel (Cholesky) and by numpy (LU solve, the
+    reference of ``_PolytopeEstimator._keep_weights``) within ``COND_FACTOR · cond(P) · eps``
+    relative: the two factorisations round differently, each within ``~ cond(P) eps``."""
+    c_mod = kernels.get("mvee_c")
+    pts, center = _cloud(seed, n, 10.0 ** log_flat)
+    rng = np.random.default_rng(seed)
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    shape = (q * (AXES_RAD * rng.uniform(0.5, 3.0, size=3)) ** 2) @ q.T
+    shape = 0.5 * (shape + shape.T)
+    got = c_mod.max_mahalanobis2(pts, center, shape)
+    d = pts - center
+    ref = float(np.max(np.einsum("ij,ij->i", d, np.linalg.solve(shape, d.T).T)))
+    assert got is not None
+    assert got == pytest.approx(ref, rel=max(RTOL, COND_FACTOR * np.linalg.cond(shape) * EPS))
+
+
+@pytest.mark.skipif(kernels.get("mvee_c") is None, reason="mvee_c not built")
+def test_compiled_containment_check_declines_what_is_not_spd():
+    """A shape that is not numerically positive definite, or a non-finite point: ``None``
+    (the caller's numpy reference decides); wrong shapes: ``ValueError``."""
+    c_mod = kernels.get("mvee_c")
+    pts = np.ones((4, 3))
+    assert c_mod.max_mahalanobis2(pts, np.zeros(3), np.diag([1.0, 1.0, 0.0])) is None
+    assert c_mod.max_mahalanobis2(pts, np.zeros(3), np.diag([1.0, 1.0, -1.0])) is None
+    bad = pts.copy()
+    bad[2, 1] = np.nan
+    assert c_mod.max_mahalanobis2(bad, np.zeros(3), np.eye(3)) is None
+    assert c_mod.max_mahalanobis2(pts, np.zeros(3), np.eye(3)) == pytest.approx(3.0, rel=1e-15)
+    with pytest.raises(ValueError):
+        c_mod.max_mahalanobis2(pts, np.zeros(2), np.eye(3))
+    with pytest.raises(ValueError):
+        c_mod.max_mahalanobis2(pts[:0], np.zeros(3), np.eye(3))
+    with pytest.raises(ValueError):
+        c_mod.max_mahalanobis2(np.ones((4, 2)), np.zeros(3), np.eye(3))

@@ -834,12 +834,24 @@ class _PolytopeEstimator(Estimator):
 
     def _keep_weights(self, fit: MveeResult) -> None:
         """Check the fit holds every vertex (else ``LinAlgError``: the caller falls back) and
-        keep its weights for the next warm start."""
+        keep its weights for the next warm start.
+
+        Compiled (``_mvee_c.max_mahalanobis2``: ``|L⁻¹ (v − c)|²`` by the Cholesky factor of
+        ``P``, one call); when it declines (``P`` not numerically SPD, a non-finite value) the
+        numpy code below decides. The fit leaves a margin of 1e-12 (``mvee.CONTAINMENT_MARGIN``)
+        under 1, so the two roundings cannot decide differently on a fit that holds."""
         v = self.feasible.polytope.vertices
-        d = v - fit.center
-        np.linalg.cholesky(fit.shape)                    # raises LinAlgError when not SPD
-        m = np.einsum("ij,ij->i", d, np.linalg.solve(fit.shape, d.T).T)
-        if not np.all(np.isfinite(m)) or float(np.max(m)) > 1.0:
+        _c = kernels.get("mvee_c")
+        m_max = None
+        if _c is not None and len(v):
+            m_max = _c.max_mahalanobis2(as_kernel_array(v), as_kernel_array(fit.center),
+                                        as_kernel_array(fit.shape))
+        if m_max is None:
+            d = v - fit.center
+            np.linalg.cholesky(fit.shape)                # raises LinAlgError when not SPD
+            m = np.einsum("ij,ij->i", d, np.linalg.solve(fit.shape, d.T).T)
+            m_max = float(np.max(m)) if np.all(np.isfinite(m)) else np.inf
+        if not m_max <= 1.0:
             raise np.linalg.LinAlgError("the ellipsoid fit misses a vertex of the set")
         self.fit_vertices = v
         self.fit_weights = fit.weights

@@ -727,8 +727,65 @@ done:
     return result;
 }
 
+static const char max_mahalanobis2_doc[] =
+    "max_mahalanobis2(points, center, shape) -> float | None\n\n"
+    "max_i (v_i - c)^T P^-1 (v_i - c) over the rows of points (N >= 1, 3) for center (3,) and\n"
+    "shape P (3, 3): |L^-1 (v_i - c)|^2 with P = L L^T (the containment check of the estimators'\n"
+    "ellipsoid fit). None when P is not numerically positive definite (a Cholesky pivot below\n"
+    "64 eps of the largest diagonal element) or a value is not finite: the caller then runs its\n"
+    "numpy reference, which decides.";
+
+static PyObject *mv_max_mahalanobis2_py(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *o_points, *o_center, *o_shape;
+    if (!PyArg_ParseTuple(args, "OOO", &o_points, &o_center, &o_shape)) {
+        return NULL;
+    }
+    sta_buffer b_p, b_c, b_s;
+    b_p.held = b_c.held = b_s.held = 0;
+    Py_ssize_t sp[2] = {-1, MV_DIM}, sc[1] = {MV_DIM}, ss[2] = {MV_DIM, MV_DIM};
+    PyObject *result = NULL;
+    double *d = NULL;
+    if (sta_get_f64(o_points, &b_p, "points", 2, sp, 0) != 0
+        || sta_get_f64(o_center, &b_c, "center", 1, sc, 0) != 0
+        || sta_get_f64(o_shape, &b_s, "shape", 2, ss, 0) != 0) {
+        goto done;
+    }
+    Py_ssize_t n = sp[0];
+    if (n < 1) {
+        PyErr_SetString(PyExc_ValueError, "max_mahalanobis2: expected at least one point");
+        goto done;
+    }
+    const double *v = STA_F64(b_p), *c = STA_F64(b_c), *a = STA_F64(b_s);
+    d = malloc((size_t)n * MV_DIM * sizeof(double));
+    if (!d) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {          /* d = v - c, as the reference forms it */
+        for (int k = 0; k < MV_DIM; k++) {
+            d[i * MV_DIM + k] = v[i * MV_DIM + k] - c[k];
+        }
+    }
+    double m_max = 0.0;
+    if (mv_max_mahalanobis2(d, n, a, &m_max) != 0) {
+        result = Py_None;
+        Py_INCREF(result);
+    } else {
+        result = PyFloat_FromDouble(m_max);
+    }
+done:
+    free(d);
+    sta_release(&b_p);
+    sta_release(&b_c);
+    sta_release(&b_s);
+    return result;
+}
+
 static PyMethodDef mv_methods[] = {
     {"fit", mv_fit, METH_VARARGS, fit_doc},
+    {"max_mahalanobis2", mv_max_mahalanobis2_py, METH_VARARGS, max_mahalanobis2_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -281,3 +281,43 @@ def test_hybrid_on_the_paper_scenario_matches_the_reference_run(pairing):
     assert v_fast.shape == v_ref.shape
     np.testing.assert_allclose(v_fast, v_ref, rtol=0.0,
                                atol=rtol_vertices * float(np.max(np.abs(v_ref))))
+
+
+@needs_kernel
+@settings(max_examples=200, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(-6.0, -2.0), st.floats(0.0, 3.0))
+def test_strips_match_the_reference_bit_for_bit(seed, log_radius, offset_radii):
+    """``strips`` (the set filter's consistency test and the half-spaces of every strip) is the
+    reference's elementwise arithmetic in its order: δ, the bad flags and the half-spaces equal
+    byte for byte, on sets that hold the truth and sets that miss it (some pairs bad)."""
+    ctx, theta_lin = _random_context(seed)
+    meas = est._measurements(ctx, theta_lin)
+    rng = np.random.default_rng(seed)
+    radius = 10.0 ** log_radius
+    direction = rng.normal(size=3)
+    center = theta_lin + offset_radii * radius * direction / np.linalg.norm(direction)
+    filt = est.FeasibleSetFilter(1.0)
+    filt.polytope = est.FeasiblePolytope.ball(center, radius)
+    delta_c, bad_c, strips_c = filt._consistency(meas)
+    with kernels.reference_only("pairs_c"):
+        delta_r, bad_r, strips_r = filt._consistency(meas)
+    assert strips_r is None
+    rows_r, offsets_r = est._strip_halfspaces(meas, delta_r, np.ones(meas.count, dtype=bool))
+    assert delta_c.tobytes() == delta_r.tobytes()
+    assert bad_c.dtype == bool and np.array_equal(bad_c, bad_r)
+    assert strips_c[0].tobytes() == rows_r.tobytes()
+    assert strips_c[1].tobytes() == offsets_r.tobytes()
+
+
+@needs_kernel
+def test_strips_kernel_checks_its_buffers():
+    n = 4
+    h, v = np.ones((n, 3)), np.ones(n)
+    out = (np.empty(n), np.empty(n, dtype=bool), np.empty((2 * n, 3)), np.empty(2 * n))
+    assert _c.strips(h, v, v, v, v, 0.0, 1e-9, *out) == 0
+    with pytest.raises(ValueError):
+        _c.strips(h, v[:3], v, v, v, 0.0, 1e-9, *out)
+    with pytest.raises(ValueError):
+        _c.strips(h, v, v, v, v, 0.0, 1e-9, out[0], np.empty(n), out[2], out[3])
+    with pytest.raises(ValueError):
+        _c.strips(h, v, v, v, v, 0.0, 1e-9, out[0], out[1], np.empty((n, 3)), out[3])

@@ -699,15 +699,28 @@ class FeasibleSetFilter:
         poly = self.polytope
         self.polytope = poly.widened(poly.radius_about(poly.centroid()))
 
-    def _consistency(self, meas: PairMeasurements) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """``(δ, bad)``: the strips' half-widths with the remainder over the current set, and
-        which strips miss it."""
+    def _consistency(self, meas: PairMeasurements) -> tuple[
+            FloatArray, NDArray[np.bool_], tuple[FloatArray, FloatArray] | None]:
+        """``(δ, bad, strips)``: the strips' half-widths with the remainder over the current set,
+        which strips miss it, and (compiled only, else ``None``) the half-spaces of all the
+        strips as :func:`_strip_halfspaces` gives them (``_pairs_c.strips``: the same
+        elementwise operations in one call, bit-identical)."""
         rad = self.polytope.radius_about(meas.theta_lin_rad)
-        delta = meas.noise_bound + LINEARIZATION_CONSTANT * rad * rad
+        lin_term = LINEARIZATION_CONSTANT * rad * rad
         lo, hi = self.polytope.support_range(meas.h)
         y = meas.linear_measurement
+        _c = kernels.get("pairs_c")
+        if _c is not None:
+            n = meas.count
+            delta, bad = np.empty(n), np.empty(n, dtype=bool)
+            rows, offsets = np.empty((2 * n, 3)), np.empty(2 * n)
+            _c.strips(as_kernel_array(meas.h), as_kernel_array(y),
+                      as_kernel_array(meas.noise_bound), lo, hi, lin_term,
+                      obs.CONSISTENCY_RTOL, delta, bad, rows, offsets)
+            return delta, bad, (rows, offsets)
+        delta = meas.noise_bound + lin_term
         slack = obs.CONSISTENCY_RTOL * (delta + 0.5 * (hi - lo))
-        return delta, np.asarray((y - delta - hi > slack) | (lo - y - delta > slack))
+        return delta, np.asarray((y - delta - hi > slack) | (lo - y - delta > slack)), None
 
     def assimilate(self, meas: PairMeasurements) -> SetAssimilation:
         """Screen the exposure's pairs against the set, then intersect their strips."""
@@ -719,12 +732,14 @@ class FeasibleSetFilter:
         delta = meas.noise_bound
         strips: tuple[FloatArray, FloatArray] | None = None
         for attempt in range(MAX_INFLATIONS + 1):
-            delta, bad = self._consistency(meas)
+            delta, bad, all_strips = self._consistency(meas)
+            n_bad = int(np.count_nonzero(bad))
             if attempt == 0:
-                report.inconsistent_pairs = int(np.count_nonzero(bad))
-            if np.count_nonzero(bad) * 2 <= meas.count:
+                report.inconsistent_pairs = n_bad
+            if n_bad * 2 <= meas.count:
                 screen = screen_pairs(meas, bad)
-                result = self._intersect_rejecting_stars(meas, delta, screen)
+                result = self._intersect_rejecting_stars(meas, delta, screen,
+                                                         all_strips if n_bad == 0 else None)
                 if result is not None:
                     self.polytope, keep, stars, strips = result
                     report.stars_rejected = stars
@@ -741,15 +756,18 @@ class FeasibleSetFilter:
         return SetAssimilation(report, keep, self.polytope is not start, rows, offsets)
 
     def _intersect_rejecting_stars(self, meas: PairMeasurements, delta: FloatArray,
-                                   screen: ScreenResult
+                                   screen: ScreenResult,
+                                   all_strips: tuple[FloatArray, FloatArray] | None = None
                                    ) -> tuple[FeasiblePolytope, NDArray[np.bool_], int,
                                               tuple[FloatArray, FloatArray] | None] | None:
         """The set ∩ the kept strips; when that is empty, without the one star whose pairs
         empty it (module doc). ``None``: no single star explains it (the caller inflates).
-        The last item: the half-spaces intersected (``None`` when a star was rejected)."""
+        The last item: the half-spaces intersected (``None`` when a star was rejected).
+        ``all_strips``: the half-spaces of every pair when the caller has them and every pair
+        is kept (``_strip_halfspaces(meas, delta, all true)``)."""
         keep = screen.keep.copy()
         stars = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
-        strips = _strip_halfspaces(meas, delta, keep)
+        strips = all_strips if all_strips is not None else _strip_halfspaces(meas, delta, keep)
         try:
             return self.polytope.intersect(*strips), keep, stars, strips
         except EmptySetError:

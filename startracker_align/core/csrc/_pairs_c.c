@@ -5,6 +5,7 @@
  *   build()        core/measurement.py   build_pair_measurements (paper eqs. 5, 9, 10)
  *   information()  core/estimators.py    _pair_information (tangent_factors, pair_noise_factor,
  *                                        G = F^T F + eps I, the solve, H^T C^+ H, H^T C^+ y)
+ *   strips()       core/estimators.py    FeasibleSetFilter._consistency, _strip_halfspaces
  * Arrays come through the buffer protocol (kernel_common.h); every shape is checked exactly and
  * every star index is range-checked before it is used, so nothing is read out of bounds.
  * No global mutable state; the loops run in one fixed order (deterministic).
@@ -420,8 +421,68 @@ fail:
     return NULL;
 }
 
+/* --- strips ----------------------------------------------------------------------------------- */
+
+PyDoc_STRVAR(strips_doc,
+"strips(h, y, noise_bound, lo, hi, lin_term, rtol, delta, bad, rows, offsets) -> n_bad\n\n"
+"FeasibleSetFilter._consistency and _strip_halfspaces of every pair, elementwise in numpy's\n"
+"order (bit-identical): delta = noise_bound + lin_term, slack = rtol (delta + 0.5 (hi - lo)),\n"
+"bad = (y - delta - hi > slack) | (lo - y - delta > slack); rows = [h; -h],\n"
+"offsets = [y + delta; delta - y]. h (n, 3), y, noise_bound, lo, hi (n,); outputs delta (n,),\n"
+"bad (n,) bool, rows (2n, 3), offsets (2n,). Returns the number of bad pairs.");
+
+static PyObject *pairs_strips(PyObject *self, PyObject *args)
+{
+    PyObject *o[9];
+    double lin_term, rtol;
+    if (!PyArg_ParseTuple(args, "OOOOOddOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &lin_term,
+                          &rtol, &o[5], &o[6], &o[7], &o[8])) {
+        return NULL;
+    }
+    enum { H, Y, NOISE, LO, HI, DELTA, BAD, ROWS, OFFS, NBUF };
+    sta_buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    Py_ssize_t s_h[2] = {-1, 3};
+    if (sta_get_f64(o[H], &b[H], "h", 2, s_h, 0) != 0) goto fail;
+    Py_ssize_t n = s_h[0];
+    Py_ssize_t s_n[1] = {n}, s_2n[1] = {2 * n}, s_2n3[2] = {2 * n, 3};
+    if (sta_get_f64(o[Y], &b[Y], "y", 1, s_n, 0) != 0) goto fail;
+    if (sta_get_f64(o[NOISE], &b[NOISE], "noise_bound", 1, s_n, 0) != 0) goto fail;
+    if (sta_get_f64(o[LO], &b[LO], "lo", 1, s_n, 0) != 0) goto fail;
+    if (sta_get_f64(o[HI], &b[HI], "hi", 1, s_n, 0) != 0) goto fail;
+    if (sta_get_f64(o[DELTA], &b[DELTA], "delta", 1, s_n, 1) != 0) goto fail;
+    if (sta_get(o[BAD], &b[BAD], "bad", "?", 1, 1, s_n, 1) != 0) goto fail;
+    if (sta_get_f64(o[ROWS], &b[ROWS], "rows", 2, s_2n3, 1) != 0) goto fail;
+    if (sta_get_f64(o[OFFS], &b[OFFS], "offsets", 1, s_2n, 1) != 0) goto fail;
+    const double *h = STA_F64(b[H]), *y = STA_F64(b[Y]), *noise = STA_F64(b[NOISE]);
+    const double *lo = STA_F64(b[LO]), *hi = STA_F64(b[HI]);
+    double *delta = STA_F64(b[DELTA]), *rows = STA_F64(b[ROWS]), *offs = STA_F64(b[OFFS]);
+    unsigned char *bad = (unsigned char *)b[BAD].view.buf;
+    Py_ssize_t n_bad = 0;
+    for (Py_ssize_t l = 0; l < n; l++) {
+        double d = noise[l] + lin_term;
+        double slack = rtol * (d + 0.5 * (hi[l] - lo[l]));
+        int is_bad = (y[l] - d - hi[l] > slack) | (lo[l] - y[l] - d > slack);
+        delta[l] = d;
+        bad[l] = (unsigned char)is_bad;
+        n_bad += is_bad;
+        for (int k = 0; k < 3; k++) {
+            rows[3 * l + k] = h[3 * l + k];
+            rows[3 * (n + l) + k] = -h[3 * l + k];
+        }
+        offs[l] = y[l] + d;
+        offs[n + l] = d - y[l];
+    }
+    release_all(b, NBUF);
+    return PyLong_FromSsize_t(n_bad);
+fail:
+    release_all(b, NBUF);
+    return NULL;
+}
+
 static PyMethodDef pairs_methods[] = {
     {"build", pairs_build, METH_VARARGS, build_doc},
+    {"strips", pairs_strips, METH_VARARGS, strips_doc},
     {"information", pairs_information, METH_VARARGS, information_doc},
     {NULL, NULL, 0, NULL},
 };

@@ -321,3 +321,76 @@ def test_strips_kernel_checks_its_buffers():
         _c.strips(h, v, v, v, v, 0.0, 1e-9, out[0], np.empty(n), out[2], out[3])
     with pytest.raises(ValueError):
         _c.strips(h, v, v, v, v, 0.0, 1e-9, out[0], out[1], np.empty((n, 3)), out[3])
+
+
+def _gls_reference(lam, eta, info, vec):
+    """GlsEstimator.assimilate's numpy after the pair information."""
+    new_lam = est.symmetrize(lam + info)
+    new_eta = eta + vec
+    theta = np.linalg.solve(new_lam, new_eta)
+    cov = np.linalg.inv(new_lam)
+    return new_lam, new_eta, theta, cov, est.COVARIANCE_ELLIPSOID_SCALE * cov
+
+
+@needs_kernel
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(-2.0, 14.0), st.floats(-6.0, 0.0))
+def test_gls_assimilate_equals_numpy_bit_for_bit(seed, log_scale, log_condition):
+    """``gls_assimilate`` reproduces numpy's rounding of ``symmetrize``, ``solve`` and ``inv``
+    (OpenBLAS's 3 × 3 dgesv; see the C file), so the hybrid's centre and covariance are the
+    reference's to the bit: on SPD information matrices of every scale the GLS meets (1e-2 to
+    1e14 rad⁻²), conditioned up to 1e6, and on general (non-symmetric) ones."""
+    rng = np.random.default_rng(seed)
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    eig = 10.0 ** (log_scale + rng.uniform(log_condition, 0.0, size=3))
+    lam = (q * eig) @ q.T
+    info = rng.normal(size=(3, 3)) * 10.0 ** log_scale
+    info = info @ info.T if seed % 4 else info       # a quarter non-symmetric: plain matrices
+    eta, vec = rng.normal(size=3) * 10.0 ** log_scale, rng.normal(size=3) * 10.0 ** log_scale
+    out = [np.empty((3, 3)), np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((3, 3))]
+    status = _c.gls_assimilate(lam, eta, info, vec, est.COVARIANCE_ELLIPSOID_SCALE, *out)
+    assert status == 0
+    for got, ref in zip(out, _gls_reference(lam, eta, info, vec)):
+        assert got.tobytes() == ref.tobytes()
+
+
+@needs_kernel
+def test_gls_assimilate_hands_a_singular_information_to_the_reference():
+    """A zero pivot: a non-zero status, outputs untouched (the numpy code then raises its
+    LinAlgError, as before); wrong shapes: ValueError."""
+    out = [np.full((3, 3), 7.0), np.full(3, 7.0), np.full(3, 7.0), np.full((3, 3), 7.0),
+           np.full((3, 3), 7.0)]
+    singular = np.diag([1.0, 1.0, 0.0])
+    assert _c.gls_assimilate(singular, np.zeros(3), np.zeros((3, 3)), np.zeros(3), 1.0,
+                             *out) == 3
+    assert all(np.all(o == 7.0) for o in out)
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(singular, np.zeros(3))
+    with pytest.raises(ValueError):
+        _c.gls_assimilate(np.eye(3), np.zeros(2), np.eye(3), np.zeros(3), 1.0, *out)
+    with pytest.raises(ValueError):
+        _c.gls_assimilate(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), 1.0, np.empty((3, 2)),
+                          *out[1:])
+
+
+@needs_kernel
+@pytest.mark.parametrize("pairing", ["all", "paper"])
+def test_gls_estimator_compiled_update_equals_the_numpy_update(pairing, monkeypatch):
+    """The GLS estimator over 150 paper exposures with ``gls_assimilate`` and with it declining
+    (the numpy code of ``assimilate``; ``information`` and ``build`` compiled in both runs):
+    θ̂, Λ, η, P and the covariance identical at every exposure."""
+    ctxs = _paper_contexts(150, pairing)
+    runs = []
+    for compiled in (True, False):
+        if not compiled:
+            monkeypatch.setattr(_c, "gls_assimilate", lambda *args: -1)
+        g = est.GlsEstimator(np.radians(0.5))
+        states = []
+        for ctx in ctxs:
+            g.update(ctx)
+            states.append((g.theta_rad.copy(), g.information.copy(), g.info_vector.copy(),
+                           g.shape_rad2.copy(), g.covariance_rad2))
+        runs.append(states)
+    for a, b in zip(*runs):
+        for x, y in zip(a, b):
+            assert x.tobytes() == y.tobytes()

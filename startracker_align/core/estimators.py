@@ -533,10 +533,27 @@ class GlsEstimator(Estimator):
 
     def assimilate(self, ctx: ExposureContext, meas: PairMeasurements,
                    keep: NDArray[np.bool_]) -> int:
-        """Add the information of the pairs ``meas`` where ``keep``; returns their count."""
+        """Add the information of the pairs ``meas`` where ``keep``; returns their count.
+
+        Compiled (``_pairs_c.gls_assimilate``): the update, the solve and the inverse below in
+        one call, the same numbers (it reproduces numpy's 3 × 3 LAPACK rounding; a singular
+        information goes to the numpy code, which raises)."""
         sub = meas.subset(keep)
         if sub.count:
             info, vec = _pair_information(ctx, sub)
+            _c = kernels.get("pairs_c")
+            if _c is not None:
+                lam, eta, theta = np.empty((3, 3)), np.empty(3), np.empty(3)
+                cov, shape = np.empty((3, 3)), np.empty((3, 3))
+                if _c.gls_assimilate(as_kernel_array(self.information),
+                                     as_kernel_array(self.info_vector),
+                                     as_kernel_array(info), as_kernel_array(vec),
+                                     COVARIANCE_ELLIPSOID_SCALE, lam, eta, theta, cov,
+                                     shape) == 0:
+                    self.information, self.info_vector, self.theta_rad = lam, eta, theta
+                    self._covariance_of = (lam, cov)
+                    self.shape_rad2 = shape
+                    return sub.count
             self.information = symmetrize(self.information + info)
             self.info_vector = self.info_vector + vec
             self.theta_rad = np.asarray(np.linalg.solve(self.information, self.info_vector),

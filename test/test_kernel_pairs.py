@@ -394,3 +394,24 @@ def test_gls_estimator_compiled_update_equals_the_numpy_update(pairing, monkeypa
     for a, b in zip(*runs):
         for x, y in zip(a, b):
             assert x.tobytes() == y.tobytes()
+
+
+@needs_kernel
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_build_fills_the_linear_measurement_as_numpy_forms_it(seed):
+    """The compiled ``build`` fills ``linear_measurement`` (``z̃ + h θ_lin``) itself; it is the
+    property's own numpy expression on the kernel's ``z̃`` and ``h``, byte for byte (one pair
+    included: numpy's product is then a dot, not a gemv), and read-only like it."""
+    ctx, theta_lin = _random_context(seed)
+    meas = est._measurements(ctx, theta_lin)
+    assert "linear_measurement" in vars(meas)
+    expected = meas.innovation + meas.h @ meas.theta_lin_rad
+    assert meas.linear_measurement.tobytes() == expected.tobytes()
+    assert not meas.linear_measurement.flags.writeable
+    first = [StarFrame(t.stars.measured_unit[:1], t.stars.catalog_unit[:1])
+             for t in (ctx.ref, ctx.other)]
+    one = m.build_pair_measurements(first[0], first[1], ctx.q_nom_xyzw, theta_lin,
+                                    ctx.noise_ref.bound_rad, ctx.noise_other.bound_rad, "all")
+    assert one.count == 1
+    assert one.linear_measurement.tobytes() == (one.innovation + one.h @ theta_lin).tobytes()

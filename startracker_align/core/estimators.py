@@ -166,9 +166,9 @@ def screen_pairs(meas: PairMeasurements, bad: np.ndarray) -> ScreenResult:
         meas: the exposure's pairs.
         bad: ``(n,)`` bool, the pairs whose strip misses the set (or fail the gate).
     """
-    keep = ~np.asarray(bad, dtype=bool)
-    res = ScreenResult(keep=keep)
-    if not np.any(bad):
+    bad = np.asarray(bad, dtype=bool)
+    res = ScreenResult(keep=~bad)
+    if not bad.any():
         return res
     alive = np.ones(meas.count, dtype=bool)
     while True:
@@ -742,9 +742,9 @@ class FeasibleSetFilter:
     def assimilate(self, meas: PairMeasurements) -> SetAssimilation:
         """Screen the exposure's pairs against the set, then intersect their strips."""
         report = ExposureReport(pairs_total=meas.count)
-        keep = np.zeros(meas.count, dtype=bool)
         if meas.count == 0:
-            return SetAssimilation(report, keep, False)
+            return SetAssimilation(report, np.zeros(0, dtype=bool), False)
+        keep = np.zeros(meas.count, dtype=bool)
         start = self.polytope
         delta = meas.noise_bound
         strips: tuple[FloatArray, FloatArray] | None = None

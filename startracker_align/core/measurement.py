@@ -96,7 +96,8 @@ class PairMeasurements:
     def linear_measurement(self) -> FloatArray:
         """``(n,)`` ``y_l = z̃_l + h_l θ_lin``: the linear model ``y ≈ h θ``.
 
-        Computed once per instance (an exposure asks for it four times), read-only."""
+        Computed once per instance (an exposure asks for it four times), read-only; the
+        compiled ``build`` fills this cache itself (the same numbers, see ``_pairs_c.c``)."""
         y: FloatArray = self.innovation + self.h @ self.theta_lin_rad
         y.flags.writeable = False
         return y
@@ -199,12 +200,17 @@ def build_pair_measurements(
         n = i.shape[0]
         innovation, noise_bound, cos_cat = np.empty(n), np.empty(n), np.empty(n)
         h, r_meas, s_hat = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        linear = np.empty(n)
         c64, i64 = as_kernel_array, as_index_array
         _c.build(c64(ref.measured_unit), c64(ref.catalog_unit), c64(other.measured_unit),
                  c64(other.catalog_unit), c64(q_nom_xyzw), c64(theta), d, i64(i), i64(j),
-                 innovation, h, noise_bound, cos_cat, r_meas, s_hat)
-        return PairMeasurements(theta, innovation, h, noise_bound, np.full(n, d), cos_cat,
+                 innovation, h, noise_bound, cos_cat, r_meas, s_hat, linear)
+        meas = PairMeasurements(theta, innovation, h, noise_bound, np.full(n, d), cos_cat,
                                 i, j, r_meas, s_hat)
+        # the kernel formed y = z̃ + h θ_lin as the property would (same rounding): its cache
+        linear.flags.writeable = False
+        vars(meas)["linear_measurement"] = linear
+        return meas
     rot = rotvec_to_matrix(theta) @ quat_to_matrix(q_nom_xyzw)
     s_hat_all = other.measured_unit @ rot.T  # (m2, 3) P2 -> P1 with the estimate
     r_meas = ref.measured_unit[i]

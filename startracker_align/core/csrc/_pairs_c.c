@@ -147,21 +147,25 @@ static void release_all(sta_buffer *b, int count)
 
 PyDoc_STRVAR(build_doc,
 "build(ref_meas, ref_cat, other_meas, other_cat, q_nom, theta, d_rad, i, j,\n"
-"      innovation, h, noise_bound, cos_cat, r_meas, s_hat) -> None\n\n"
+"      innovation, h, noise_bound, cos_cat, r_meas, s_hat[, linear]) -> None\n\n"
 "Pair measurements of measurement.build_pair_measurements, written into the outputs.\n"
 "ref_* (m1, 3), other_* (m2, 3), q_nom (4,), theta (3,), i, j (n,) int64;\n"
-"outputs innovation, noise_bound, cos_cat (n,), h, r_meas, s_hat (n, 3).");
+"outputs innovation, noise_bound, cos_cat (n,), h, r_meas, s_hat (n, 3); linear (n,),\n"
+"optional: PairMeasurements.linear_measurement, innovation + h @ theta with numpy's\n"
+"rounding of the product (OpenBLAS: dgemv for n >= 2, ddot for n = 1).");
 
 static PyObject *pairs_build(PyObject *self, PyObject *args)
 {
     PyObject *o[15];
     double d;
-    if (!PyArg_ParseTuple(args, "OOOOOOdOOOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
-                          &d, &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12], &o[13])) {
+    o[14] = Py_None;
+    if (!PyArg_ParseTuple(args, "OOOOOOdOOOOOOOO|O", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &d, &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12], &o[13],
+                          &o[14])) {
         return NULL;
     }
     enum { REF_MEAS, REF_CAT, OTH_MEAS, OTH_CAT, QNOM, THETA, I_IDX, J_IDX, INNOV, H, NOISE,
-           COSCAT, RMEAS, SHAT, NBUF };
+           COSCAT, RMEAS, SHAT, LINEAR, NBUF };
     sta_buffer b[NBUF];
     memset(b, 0, sizeof(b));
     Py_ssize_t s_rm[2] = {-1, 3}, s_om[2] = {-1, 3}, s_q[1] = {4}, s_t[1] = {3}, s_i[1] = {-1};
@@ -184,6 +188,8 @@ static PyObject *pairs_build(PyObject *self, PyObject *args)
     if (sta_get_f64(o[COSCAT], &b[COSCAT], "cos_cat", 1, s_n, 1) != 0) goto fail;
     if (sta_get_f64(o[RMEAS], &b[RMEAS], "r_meas", 2, s_n3, 1) != 0) goto fail;
     if (sta_get_f64(o[SHAT], &b[SHAT], "s_hat", 2, s_n3, 1) != 0) goto fail;
+    const int want_linear = o[LINEAR] != Py_None;
+    if (want_linear && sta_get_f64(o[LINEAR], &b[LINEAR], "linear", 1, s_n, 1) != 0) goto fail;
     const Py_ssize_t m1 = s_rm[0], m2 = s_om[0];
     const long long *ii = STA_I64(b[I_IDX]), *jj = STA_I64(b[J_IDX]);
     if (check_indices(ii, n, m1, "i") != 0 || check_indices(jj, n, m2, "j") != 0) goto fail;
@@ -221,6 +227,14 @@ static PyObject *pairs_build(PyObject *self, PyObject *args)
             h[3 * l + k] = cr[0] * jl[k] + cr[1] * jl[3 + k] + cr[2] * jl[6 + k];
             rmeas[3 * l + k] = r[k];
             shat[3 * l + k] = s[k];
+        }
+        if (want_linear) {
+            /* h @ theta as numpy forms it: dgemv's fma order for n >= 2 (the one of
+             * _polytope_c.c dot_mv), ddot's for a single row */
+            const double *x = h + 3 * l;
+            double ht = n >= 2 ? fma(x[2], theta[2], fma(x[0], theta[0], x[1] * theta[1]))
+                               : fma(x[2], theta[2], fma(x[1], theta[1], x[0] * theta[0]));
+            STA_F64(b[LINEAR])[l] = innov[l] + ht;
         }
     }
     release_all(b, NBUF);

@@ -245,7 +245,7 @@ def _paper_contexts(n, pairing):
 
 
 #: pairing -> relative tolerance on (θ̂, published ellipsoid, vertices of the set)
-HYBRID_RTOL = {"all": (1e-10, 1e-9, 1e-9), "paper": (1e-6, 1e-5, 1e-7)}
+HYBRID_RTOL = {"all": (1e-10, 1e-9, 1e-9), "paper": (1e-10, 1e-9, 1e-9)}
 
 
 @pytest.mark.parametrize("pairing", sorted(HYBRID_RTOL))
@@ -256,11 +256,12 @@ def test_hybrid_on_the_paper_scenario_matches_the_reference_run(pairing):
 
     These are the reference's own rounding floor, not the kernel's error: the reference run
     against itself with the columns of ``F`` reversed (the same information in exact
-    arithmetic), 300 exposures, moves θ̂ by 4.9e-10″ (``all``) and 1.1e-6″ (``paper``); compiled
-    vs reference, the same run: 5.0e-10″ and 7.8e-7″. Under ``paper`` pairing ``G`` (30 × 30)
-    has rank 5, so the ``(u κ)²`` spurious part of the solve (see the test above) is larger.
-    Observed here (100 exposures): ``all`` θ̂ 2.2e-12, ellipsoid 7.6e-12, vertices 4.4e-11;
-    ``paper`` θ̂ 4.0e-8, ellipsoid 2.3e-7, vertices 8.2e-10.
+    arithmetic), 300 exposures, moves θ̂ by 4.9e-10″ (``all``); compiled vs reference, the same
+    run: 5.0e-10″. Under ``paper`` pairing both solve with ``C = F Fᵀ`` itself (diagonal: the
+    pairs share no star), exact to rounding; before that route they went through the
+    rank-5 ``G`` (30 × 30) and differed by 7.8e-7″. Observed here (100 exposures): ``all`` θ̂
+    2.2e-12, ellipsoid 7.6e-12, vertices 4.4e-11; ``paper`` θ̂ 8.5e-14, ellipsoid 1.9e-12,
+    vertices 9.1e-12.
     """
     ctxs = _paper_contexts(100, pairing)
     runs = []
@@ -415,3 +416,75 @@ def test_build_fills_the_linear_measurement_as_numpy_forms_it(seed):
                                     ctx.noise_ref.bound_rad, ctx.noise_other.bound_rad, "all")
     assert one.count == 1
     assert one.linear_measurement.tobytes() == (one.innovation + one.h @ theta_lin).tobytes()
+
+
+def _long_double_information(ctx, meas):
+    """``(Hᵀ C⁻¹ H, Hᵀ C⁻¹ y)`` in long double (64-bit mantissa on x86-64): Cholesky of
+    ``C = F Fᵀ`` and a forward solve, in plain loops (numpy's linalg has no long double)."""
+    rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
+    l_r = m.tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
+                            ctx.noise_ref.model)
+    l_s = rot @ m.tangent_factors(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
+                                  ctx.noise_other.model)
+    f = m.pair_noise_factor(meas, l_r, l_s, ctx.ref.stars.count, ctx.other.stars.count)
+    f = f.astype(np.longdouble)
+    a = np.column_stack([meas.h, meas.linear_measurement]).astype(np.longdouble)
+    c = f @ f.T
+    n = len(c)
+    low = np.zeros_like(c)
+    for j in range(n):
+        with np.errstate(invalid="ignore"):     # a singular C: NaN (callers skip it by cond)
+            low[j, j] = np.sqrt(c[j, j] - np.sum(low[j, :j] ** 2))
+        for i in range(j + 1, n):
+            low[i, j] = (c[i, j] - np.sum(low[i, :j] * low[j, :j])) / low[j, j]
+    z = np.zeros_like(a)
+    for i in range(n):
+        z[i] = (a[i] - low[i, :i] @ z[:i]) / low[i, i]
+    zh, zy = z[:, :3], z[:, 3]
+    return (zh.T @ zh).astype(float), (zh.T @ zy).astype(float), np.linalg.cond(c.astype(float))
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).nmant < 60, reason="no extended long double")
+@pytest.mark.parametrize("backend", ["reference", "compiled"])
+def test_pair_information_under_paper_pairing_is_exact_to_rounding(backend):
+    """Under ``paper`` pairing (``n <= 2(m1+m2)``, ``C`` diagonal) the information is solved
+    with ``C`` itself: against a long-double evaluation, within ``100 cond(C) u`` relative on 60
+    paper exposures (observed 4e-16; the former ``G + εI`` route erred by up to 2.3e-7)."""
+    if backend == "compiled" and _c is None:
+        pytest.skip("pairs_c is not built")
+    for ctx in _paper_contexts(60, "paper"):
+        with (kernels.reference_only("pairs_c") if backend == "reference"
+              else contextlib.nullcontext()):
+            meas = est._measurements(ctx, np.zeros(3))
+            info, vec = est._pair_information(ctx, meas)
+        info_ld, vec_ld, cond = _long_double_information(ctx, meas)
+        tol = 100.0 * cond * EPS
+        assert np.max(np.abs(info - info_ld)) <= tol * np.max(np.abs(info_ld))
+        assert np.max(np.abs(vec - vec_ld)) <= tol * np.max(np.abs(vec_ld))
+
+
+@needs_kernel
+def test_direct_route_threshold_is_the_reference_threshold():
+    assert _c.PAIR_COVARIANCE_MIN_PIVOT == est.PAIR_COVARIANCE_MIN_PIVOT
+
+
+@needs_kernel
+@settings(max_examples=200, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_information_routes_agree_between_backends(seed):
+    """Compiled and reference take the same route (``C`` itself or ``G + εI``) on random
+    exposures: where the reference whitens by ``C``, the kernel agrees with it within
+    ``100 cond(C) u`` relative (the ``G`` route's agreement is the test above)."""
+    ctx, theta_lin = _random_context(seed)
+    meas = est._measurements(ctx, theta_lin)
+    if meas.count == 0 or meas.count > 2 * (ctx.ref.stars.count + ctx.other.stars.count):
+        return
+    _, _, cond = _long_double_information(ctx, meas)
+    if not np.isfinite(cond) or cond > 1e8:
+        return
+    fast = est._pair_information(ctx, meas)
+    with kernels.reference_only("pairs_c"):
+        ref = est._pair_information(ctx, meas)
+    tol = 100.0 * cond * EPS
+    for got, want in zip(fast, ref):
+        assert np.max(np.abs(got - want)) <= tol * np.max(np.abs(want))

@@ -60,6 +60,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import solve_triangular
 
 from . import kernels
 from . import observers as obs
@@ -411,11 +412,40 @@ def _noise_model_code(model: str) -> int:
     return NOISE_MODELS.index(model)
 
 
+PAIR_COVARIANCE_MIN_PIVOT: float = 1e-10
+""":func:`_pair_information` solves with ``C = F Fᵀ`` itself when every pivot² of its Cholesky
+factor exceeds this × its largest diagonal element (well conditioned, so ``C⁺ = C⁻¹``)."""
+
+
+def _whitened(f: FloatArray, rhs: FloatArray) -> FloatArray | None:
+    """``L⁻¹ rhs`` ``(n, k)`` with ``C = F Fᵀ = L Lᵀ`` (``f`` ``(n, N)``, ``n <= N``), or
+    ``None`` when ``C`` is not well conditioned (:data:`PAIR_COVARIANCE_MIN_PIVOT`)."""
+    c = f @ f.T
+    try:
+        low = np.linalg.cholesky(c)
+    except np.linalg.LinAlgError:
+        return None
+    pivot_min, diag_max = float(np.min(np.diag(low))), float(np.max(np.diag(c)))
+    if not pivot_min * pivot_min > PAIR_COVARIANCE_MIN_PIVOT * diag_max:
+        return None
+    z: FloatArray = solve_triangular(low, rhs, lower=True)
+    return z
+
+
 def _pair_information(ctx: ExposureContext, meas: PairMeasurements
                       ) -> tuple[FloatArray, FloatArray]:
     """``(Hᵀ C⁺ H, Hᵀ C⁺ y)`` with ``C = F Fᵀ`` the pair-noise covariance.
 
-    For vectors in the range of ``F`` ``(n, 2(m1+m2))`` (``H`` is: a rigid rotation of the P1
+    When there are no more pairs than star-error components (``n <= 2(m1+m2)``: always under
+    ``paper`` pairing, whose ``C`` is diagonal) and ``C`` is well conditioned, ``C⁺ = C⁻¹``
+    and the information is ``Z_hᵀ Z_h`` with ``Z = L⁻¹ [H, y]``, ``C = L Lᵀ`` (:func:`_whitened`):
+    exact to ``~ cond(C) u``. Measured against a long-double evaluation (400 random exposures,
+    234 of them with ``n <= 2(m1+m2)``, and 100 of the paper scenario under ``paper``): at most
+    1.2e-12 relative (at ``cond(C) = 2e6``; median 2e-16; 4e-16 on the paper scenario), where
+    the ``G`` route below errs by up to 3.6e-6 (median 4e-8; 2.3e-7 on the paper scenario).
+
+    Otherwise (``all`` pairing with more pairs than components: ``C`` is singular),
+    for vectors in the range of ``F`` ``(n, 2(m1+m2))`` (``H`` is: a rigid rotation of the P1
     stars mimics θ) ``C⁺ = F (G⁺)² Fᵀ``, ``G = Fᵀ F``, computed as ``F (G + εI)⁻² Fᵀ`` (the
     same within ``ε/σ²`` relative on that range): two solves of a 2(m1+m2)-square system (one
     LU) instead of an SVD of ``F``.
@@ -428,9 +458,10 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
     ``(u κ)²`` (``κ ≈ 1e12``, the condition number of ``G + εI``); observed about 1e-9 per
     exposure under ``all`` (test/test_kernel_pairs.py).
 
-    Compiled (``core/csrc/_pairs_c.c`` ``information()``): ``G`` and ``Fᵀ [H, y]`` accumulated
-    from the 4 nonzeros of each row of ``F``, a Cholesky solve (``G + εI`` is SPD); when the
-    factorisation breaks down the numpy code below runs instead.
+    Compiled (``core/csrc/_pairs_c.c`` ``information()``): the same two routes and the same
+    choice between them; ``C`` (its entries from the 4 nonzeros of each row of ``F``: pairs
+    correlate through a shared star) or ``G`` and ``Fᵀ [H, y]`` accumulated from them, Cholesky
+    solves (``G + εI`` is SPD); when that factorisation breaks down the numpy code below runs.
     """
     _c = kernels.get("pairs_c")
     if _c is not None:
@@ -451,9 +482,15 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
     l_s = rot @ tangent_factors(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
                                 ctx.noise_other.model)
     f = pair_noise_factor(meas, l_r, l_s, ctx.ref.stars.count, ctx.other.stars.count)
+    hy = np.column_stack([meas.h, meas.linear_measurement])
+    if 0 < f.shape[0] <= f.shape[1]:
+        z = _whitened(f, hy)
+        if z is not None:
+            zh, zy = z[:, :3], z[:, 3]
+            return zh.T @ zh, zh.T @ zy
     g = f.T @ f
     g[np.diag_indices(len(g))] += 1e-12 * float(np.trace(g)) / len(g)   # = g + ε I, no eye
-    a = f.T @ np.column_stack([meas.h, meas.linear_measurement])   # [Fᵀ H, Fᵀ y]
+    a = f.T @ hy                                                   # [Fᵀ H, Fᵀ y]
     try:
         x = np.linalg.solve(g, a)
     except np.linalg.LinAlgError:

@@ -246,6 +246,10 @@ fail:
 
 /* --- information ------------------------------------------------------------------------------ */
 
+/* estimators.PAIR_COVARIANCE_MIN_PIVOT: C = F F^T (n <= 2 (m1 + m2)) is solved directly when
+ * every Cholesky pivot^2 exceeds this times its largest diagonal element. */
+#define PAIR_COVARIANCE_MIN_PIVOT 1e-10
+
 /* In-place Cholesky G = L L^T of the lower triangle (row-major, n x n); 0, or -1 when a pivot
  * is not positive and finite (the caller then runs the numpy reference). */
 static int cholesky(double *g, Py_ssize_t n)
@@ -298,7 +302,8 @@ PyDoc_STRVAR(information_doc,
 "information(ref_meas, other_meas, q_nom, theta, sigma_ref, model_ref, sigma_other,\n"
 "            model_other, ref_index, other_index, r_meas, s_hat, h, y, info, vec) -> int\n\n"
 "(H^T C^+ H, H^T C^+ y) of estimators._pair_information written into info (3, 3) and\n"
-"vec (3,). model_*: 0 isotropic, 1 polar_angles. Returns 0, or 1 when there is no pair\n"
+"vec (3,): by C = F F^T itself when n <= 2 (m1 + m2) and it is well conditioned, else by\n"
+"G + eps I. model_*: 0 isotropic, 1 polar_angles. Returns 0, or 1 when there is no pair\n"
 "or the Cholesky factorisation of G + eps I broke down (outputs then undefined: run the\n"
 "reference).");
 
@@ -345,14 +350,16 @@ static PyObject *pairs_information(PyObject *self, PyObject *args)
         return PyLong_FromLong(1);
     }
 
-    /* one block for G (N x N), A = [F^T H, F^T y] (N x 4) and the star factors */
+    /* one block for G (N x N), A = [F^T H, F^T y] (N x 4), the star factors and the nonzeros
+     * of F (n x 4); with n <= N, C = F F^T (n x n) and Z = L^-1 [H, y] (n x 4) use G and A */
     const Py_ssize_t nn = 2 * (m1 + m2);
-    work = (double *)calloc((size_t)(nn * nn + 4 * nn + 6 * (m1 + m2)), sizeof(double));
+    work = (double *)calloc((size_t)(nn * nn + 4 * nn + 6 * (m1 + m2) + 4 * n), sizeof(double));
     if (work == NULL) {
         PyErr_NoMemory();
         goto fail;
     }
     double *g = work, *a = work + nn * nn, *lr = a + 4 * nn, *ls = lr + 6 * m1;
+    double *fv = ls + 6 * m2;
 
     /* rot = R(q(theta) o q_nom); the P2 factors in P1 axes: M_j = rot L_j */
     double q_theta[4], q_rel[4], rot[9];
@@ -379,15 +386,75 @@ static PyObject *pairs_information(PyObject *self, PyObject *args)
      * dense F would be n x N with N - 4 zeros a row). */
     const double *rmeas = STA_F64(b[RMEAS]), *shat = STA_F64(b[SHAT]);
     const double *h = STA_F64(b[H]), *y = STA_F64(b[Y]);
+    double *info = STA_F64(b[INFO]), *vec = STA_F64(b[VEC]);
     for (Py_ssize_t l = 0; l < n; l++) {
         const double *li = lr + 6 * ri[l], *mj = ls + 6 * oi[l];
         const double *s = shat + 3 * l, *r = rmeas + 3 * l;
-        double v[4];
-        Py_ssize_t col[4] = {2 * ri[l], 2 * ri[l] + 1, 2 * (m1 + oi[l]), 2 * (m1 + oi[l]) + 1};
+        double *v = fv + 4 * l;
         for (int c = 0; c < 2; c++) {
             v[c] = -(s[0] * li[c] + s[1] * li[2 + c] + s[2] * li[4 + c]);
             v[2 + c] = -(r[0] * mj[c] + r[1] * mj[2 + c] + r[2] * mj[4 + c]);
         }
+    }
+    if (n <= nn) {
+        /* C = F F^T: pairs a, b correlate through a shared P1 star (columns 2i, 2i+1) and a
+         * shared P2 star (2(m1+j), +1); C^+ = C^-1 when C is well conditioned, and
+         * H^T C^-1 H = Z_h^T Z_h with Z = L^-1 [H, y], C = L L^T: exact to ~ cond(C) u, where
+         * the G route carries (u cond(G + eps I))^2 (G has a null space of N - n at least) */
+        double diag_max = 0.0;
+        for (Py_ssize_t p = 0; p < n; p++) {
+            const double *vp = fv + 4 * p;
+            for (Py_ssize_t q = 0; q <= p; q++) {
+                const double *vq = fv + 4 * q;
+                double cpq = 0.0;
+                if (ri[p] == ri[q]) {
+                    cpq += vp[0] * vq[0] + vp[1] * vq[1];
+                }
+                if (oi[p] == oi[q]) {
+                    cpq += vp[2] * vq[2] + vp[3] * vq[3];
+                }
+                g[p * n + q] = cpq;
+            }
+            diag_max = fmax(diag_max, g[p * n + p]);
+        }
+        int direct = cholesky(g, n) == 0;
+        for (Py_ssize_t p = 0; p < n && direct; p++) {
+            direct = g[p * n + p] * g[p * n + p] > PAIR_COVARIANCE_MIN_PIVOT * diag_max;
+        }
+        if (direct) {
+            for (Py_ssize_t r = 0; r < n; r++) {             /* L Z = [H, y] */
+                const double rhs[4] = {h[3 * r], h[3 * r + 1], h[3 * r + 2], y[r]};
+                for (int c = 0; c < 4; c++) {
+                    double v = rhs[c];
+                    for (Py_ssize_t k = 0; k < r; k++) {
+                        v -= g[r * n + k] * a[4 * k + c];
+                    }
+                    a[4 * r + c] = v / g[r * n + r];
+                }
+            }
+            for (int p = 0; p < 3; p++) {                     /* Z_h^T Z_h, Z_h^T Z_y */
+                for (int q = 0; q < 3; q++) {
+                    double s = 0.0;
+                    for (Py_ssize_t k = 0; k < n; k++) {
+                        s += a[4 * k + p] * a[4 * k + q];
+                    }
+                    info[3 * p + q] = s;
+                }
+                double s = 0.0;
+                for (Py_ssize_t k = 0; k < n; k++) {
+                    s += a[4 * k + p] * a[4 * k + 3];
+                }
+                vec[p] = s;
+            }
+            free(work);
+            release_all(b, NBUF);
+            return PyLong_FromLong(0);
+        }
+        memset(g, 0, (size_t)(nn * nn + 4 * nn) * sizeof(double));    /* G and A again */
+    }
+    for (Py_ssize_t l = 0; l < n; l++) {
+        const double *v = fv + 4 * l;
+        Py_ssize_t col[4] = {2 * ri[l], 2 * ri[l] + 1, 2 * (m1 + oi[l]), 2 * (m1 + oi[l]) + 1};
         const double rhs[4] = {h[3 * l], h[3 * l + 1], h[3 * l + 2], y[l]};
         for (int p = 0; p < 4; p++) {
             for (int q = 0; q < 4; q++) {
@@ -415,7 +482,6 @@ static PyObject *pairs_information(PyObject *self, PyObject *args)
         return PyLong_FromLong(1);
     }
     cholesky_solve4(g, nn, a);                            /* a <- X = G^-1 [F^T H, F^T y] */
-    double *info = STA_F64(b[INFO]), *vec = STA_F64(b[VEC]);
     for (int p = 0; p < 3; p++) {                         /* X_h^T X_h, X_h^T X_y */
         for (int q = 0; q < 3; q++) {
             double s = 0.0;
@@ -733,5 +799,15 @@ static struct PyModuleDef pairs_module = {
 
 PyMODINIT_FUNC PyInit__pairs_c(void)
 {
-    return PyModule_Create(&pairs_module);
+    PyObject *mod = PyModule_Create(&pairs_module);
+    if (mod == NULL) {
+        return NULL;
+    }
+    PyObject *pivot = PyFloat_FromDouble(PAIR_COVARIANCE_MIN_PIVOT);
+    if (pivot == NULL || PyModule_AddObject(mod, "PAIR_COVARIANCE_MIN_PIVOT", pivot) < 0) {
+        Py_XDECREF(pivot);
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
 }

@@ -60,7 +60,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import solve_triangular
 
 from . import kernels
 from . import observers as obs
@@ -428,7 +427,9 @@ def _whitened(f: FloatArray, rhs: FloatArray) -> FloatArray | None:
     pivot_min, diag_max = float(np.min(np.diag(low))), float(np.max(np.diag(c)))
     if not pivot_min * pivot_min > PAIR_COVARIANCE_MIN_PIVOT * diag_max:
         return None
-    z: FloatArray = solve_triangular(low, rhs, lower=True)
+    # numpy's LU solve of the triangular L (backward stable, cond(L) = sqrt(cond(C))): scipy's
+    # solve_triangular costs milliseconds per call here (its BLAS threads on a busy machine)
+    z: FloatArray = np.linalg.solve(low, rhs)
     return z
 
 

@@ -4,9 +4,11 @@
 Equality here is bit for bit, not within a tolerance: the kernel forms every floating-point
 result by the reference's operations in the reference's order (OpenBLAS's rounding of the 3-term
 dot products, of the 3 × 3 ``solve`` and ``det``; see the C file's header), and the estimators'
-warm start matches vertex rows by their bytes (``estimators._match_weights``). The discrete
-outcomes (the set returned unchanged, ``EmptySetError``, the facet and vertex counts and orders,
-the Qhull and cap paths) must then be the same too, and are checked as such.
+warm start follows vertex rows by the intersection's provenance (``FeasiblePolytope.source``,
+checked here to name rows of the same bytes) or matches rows by their bytes
+(``estimators._match_weights``). The discrete outcomes (the set returned unchanged,
+``EmptySetError``, the facet and vertex counts and orders, the provenance, the Qhull and cap
+paths) must then be the same too, and are checked as such.
 """
 
 import contextlib

@@ -342,7 +342,7 @@ def test_guaranteed_on_simulated_exposures_agrees_between_backends():
 
 # -- the containment check of the estimators' fit (_mvee_c.max_mahalanobis2) ---------------------
 @pytest.mark.skipif(kernels.get("mvee_c") is None, reason="mvee_c not built")
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 120), st.floats(-4.0, 0.0))
 def test_compiled_containment_check_equals_the_reference(seed, n, log_flat):
     """``max_i (v_i − c)ᵀ P⁻¹ (v_i − c)`` by the kernel (Cholesky) and by numpy (LU solve, the

@@ -347,7 +347,8 @@ def _provenance_run(seed, n_pairs, use):
     return counts
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**32 - 1), st.integers(1, 40))
 def test_intersect_reports_which_vertices_it_carried_over(seed, n_pairs):
     """Provenance (``FeasiblePolytope.source``), reference and compiled alike: each clipped

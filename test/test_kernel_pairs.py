@@ -245,7 +245,7 @@ def _paper_contexts(n, pairing):
 
 
 #: pairing -> relative tolerance on (θ̂, published ellipsoid, vertices of the set)
-HYBRID_RTOL = {"all": (1e-10, 1e-9, 1e-9), "paper": (1e-6, 1e-5, 1e-7)}
+HYBRID_RTOL = {"all": (1e-10, 1e-9, 1e-9), "paper": (1e-10, 1e-9, 1e-9)}
 
 
 @pytest.mark.parametrize("pairing", sorted(HYBRID_RTOL))
@@ -256,11 +256,12 @@ def test_hybrid_on_the_paper_scenario_matches_the_reference_run(pairing):
 
     These are the reference's own rounding floor, not the kernel's error: the reference run
     against itself with the columns of ``F`` reversed (the same information in exact
-    arithmetic), 300 exposures, moves θ̂ by 4.9e-10″ (``all``) and 1.1e-6″ (``paper``); compiled
-    vs reference, the same run: 5.0e-10″ and 7.8e-7″. Under ``paper`` pairing ``G`` (30 × 30)
-    has rank 5, so the ``(u κ)²`` spurious part of the solve (see the test above) is larger.
-    Observed here (100 exposures): ``all`` θ̂ 2.2e-12, ellipsoid 7.6e-12, vertices 4.4e-11;
-    ``paper`` θ̂ 4.0e-8, ellipsoid 2.3e-7, vertices 8.2e-10.
+    arithmetic), 300 exposures, moves θ̂ by 4.9e-10″ (``all``); compiled vs reference, the same
+    run: 5.0e-10″. Under ``paper`` pairing both solve with ``C = F Fᵀ`` itself (diagonal: the
+    pairs share no star), exact to rounding; before that route they went through the
+    rank-5 ``G`` (30 × 30) and differed by 7.8e-7″. Observed here (100 exposures): ``all`` θ̂
+    2.2e-12, ellipsoid 7.6e-12, vertices 4.4e-11; ``paper`` θ̂ 8.5e-14, ellipsoid 1.9e-12,
+    vertices 9.1e-12.
     """
     ctxs = _paper_contexts(100, pairing)
     runs = []
@@ -281,3 +282,209 @@ def test_hybrid_on_the_paper_scenario_matches_the_reference_run(pairing):
     assert v_fast.shape == v_ref.shape
     np.testing.assert_allclose(v_fast, v_ref, rtol=0.0,
                                atol=rtol_vertices * float(np.max(np.abs(v_ref))))
+
+
+@needs_kernel
+@settings(max_examples=200, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(-6.0, -2.0), st.floats(0.0, 3.0))
+def test_strips_match_the_reference_bit_for_bit(seed, log_radius, offset_radii):
+    """``strips`` (the set filter's consistency test and the half-spaces of every strip) is the
+    reference's elementwise arithmetic in its order: δ, the bad flags and the half-spaces equal
+    byte for byte, on sets that hold the truth and sets that miss it (some pairs bad)."""
+    ctx, theta_lin = _random_context(seed)
+    meas = est._measurements(ctx, theta_lin)
+    rng = np.random.default_rng(seed)
+    radius = 10.0 ** log_radius
+    direction = rng.normal(size=3)
+    center = theta_lin + offset_radii * radius * direction / np.linalg.norm(direction)
+    filt = est.FeasibleSetFilter(1.0)
+    filt.polytope = est.FeasiblePolytope.ball(center, radius)
+    delta_c, bad_c, strips_c = filt._consistency(meas)
+    with kernels.reference_only("pairs_c"):
+        delta_r, bad_r, strips_r = filt._consistency(meas)
+    assert strips_r is None
+    rows_r, offsets_r = est._strip_halfspaces(meas, delta_r, np.ones(meas.count, dtype=bool))
+    assert delta_c.tobytes() == delta_r.tobytes()
+    assert bad_c.dtype == bool and np.array_equal(bad_c, bad_r)
+    assert strips_c[0].tobytes() == rows_r.tobytes()
+    assert strips_c[1].tobytes() == offsets_r.tobytes()
+
+
+@needs_kernel
+def test_strips_kernel_checks_its_buffers():
+    n = 4
+    h, v = np.ones((n, 3)), np.ones(n)
+    out = (np.empty(n), np.empty(n, dtype=bool), np.empty((2 * n, 3)), np.empty(2 * n))
+    assert _c.strips(h, v, v, v, v, 0.0, 1e-9, *out) == 0
+    with pytest.raises(ValueError):
+        _c.strips(h, v[:3], v, v, v, 0.0, 1e-9, *out)
+    with pytest.raises(ValueError):
+        _c.strips(h, v, v, v, v, 0.0, 1e-9, out[0], np.empty(n), out[2], out[3])
+    with pytest.raises(ValueError):
+        _c.strips(h, v, v, v, v, 0.0, 1e-9, out[0], out[1], np.empty((n, 3)), out[3])
+
+
+def _gls_reference(lam, eta, info, vec):
+    """GlsEstimator.assimilate's numpy after the pair information."""
+    new_lam = est.symmetrize(lam + info)
+    new_eta = eta + vec
+    theta = np.linalg.solve(new_lam, new_eta)
+    cov = np.linalg.inv(new_lam)
+    return new_lam, new_eta, theta, cov, est.COVARIANCE_ELLIPSOID_SCALE * cov
+
+
+@needs_kernel
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(-2.0, 14.0), st.floats(-6.0, 0.0))
+def test_gls_assimilate_equals_numpy_bit_for_bit(seed, log_scale, log_condition):
+    """``gls_assimilate`` reproduces numpy's rounding of ``symmetrize``, ``solve`` and ``inv``
+    (OpenBLAS's 3 × 3 dgesv; see the C file), so the hybrid's centre and covariance are the
+    reference's to the bit: on SPD information matrices of every scale the GLS meets (1e-2 to
+    1e14 rad⁻²), conditioned up to 1e6, and on general (non-symmetric) ones."""
+    rng = np.random.default_rng(seed)
+    q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    eig = 10.0 ** (log_scale + rng.uniform(log_condition, 0.0, size=3))
+    lam = (q * eig) @ q.T
+    info = rng.normal(size=(3, 3)) * 10.0 ** log_scale
+    info = info @ info.T if seed % 4 else info       # a quarter non-symmetric: plain matrices
+    eta, vec = rng.normal(size=3) * 10.0 ** log_scale, rng.normal(size=3) * 10.0 ** log_scale
+    out = [np.empty((3, 3)), np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((3, 3))]
+    status = _c.gls_assimilate(lam, eta, info, vec, est.COVARIANCE_ELLIPSOID_SCALE, *out)
+    assert status == 0
+    for got, ref in zip(out, _gls_reference(lam, eta, info, vec)):
+        assert got.tobytes() == ref.tobytes()
+
+
+@needs_kernel
+def test_gls_assimilate_hands_a_singular_information_to_the_reference():
+    """A zero pivot: a non-zero status, outputs untouched (the numpy code then raises its
+    LinAlgError, as before); wrong shapes: ValueError."""
+    out = [np.full((3, 3), 7.0), np.full(3, 7.0), np.full(3, 7.0), np.full((3, 3), 7.0),
+           np.full((3, 3), 7.0)]
+    singular = np.diag([1.0, 1.0, 0.0])
+    assert _c.gls_assimilate(singular, np.zeros(3), np.zeros((3, 3)), np.zeros(3), 1.0,
+                             *out) == 3
+    assert all(np.all(o == 7.0) for o in out)
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.solve(singular, np.zeros(3))
+    with pytest.raises(ValueError):
+        _c.gls_assimilate(np.eye(3), np.zeros(2), np.eye(3), np.zeros(3), 1.0, *out)
+    with pytest.raises(ValueError):
+        _c.gls_assimilate(np.eye(3), np.zeros(3), np.eye(3), np.zeros(3), 1.0, np.empty((3, 2)),
+                          *out[1:])
+
+
+@needs_kernel
+@pytest.mark.parametrize("pairing", ["all", "paper"])
+def test_gls_estimator_compiled_update_equals_the_numpy_update(pairing, monkeypatch):
+    """The GLS estimator over 150 paper exposures with ``gls_assimilate`` and with it declining
+    (the numpy code of ``assimilate``; ``information`` and ``build`` compiled in both runs):
+    θ̂, Λ, η, P and the covariance identical at every exposure."""
+    ctxs = _paper_contexts(150, pairing)
+    runs = []
+    for compiled in (True, False):
+        if not compiled:
+            monkeypatch.setattr(_c, "gls_assimilate", lambda *args: -1)
+        g = est.GlsEstimator(np.radians(0.5))
+        states = []
+        for ctx in ctxs:
+            g.update(ctx)
+            states.append((g.theta_rad.copy(), g.information.copy(), g.info_vector.copy(),
+                           g.shape_rad2.copy(), g.covariance_rad2))
+        runs.append(states)
+    for a, b in zip(*runs):
+        for x, y in zip(a, b):
+            assert x.tobytes() == y.tobytes()
+
+
+@needs_kernel
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_build_fills_the_linear_measurement_as_numpy_forms_it(seed):
+    """The compiled ``build`` fills ``linear_measurement`` (``z̃ + h θ_lin``) itself; it is the
+    property's own numpy expression on the kernel's ``z̃`` and ``h``, byte for byte (one pair
+    included: numpy's product is then a dot, not a gemv), and read-only like it."""
+    ctx, theta_lin = _random_context(seed)
+    meas = est._measurements(ctx, theta_lin)
+    assert "linear_measurement" in vars(meas)
+    expected = meas.innovation + meas.h @ meas.theta_lin_rad
+    assert meas.linear_measurement.tobytes() == expected.tobytes()
+    assert not meas.linear_measurement.flags.writeable
+    first = [StarFrame(t.stars.measured_unit[:1], t.stars.catalog_unit[:1])
+             for t in (ctx.ref, ctx.other)]
+    one = m.build_pair_measurements(first[0], first[1], ctx.q_nom_xyzw, theta_lin,
+                                    ctx.noise_ref.bound_rad, ctx.noise_other.bound_rad, "all")
+    assert one.count == 1
+    assert one.linear_measurement.tobytes() == (one.innovation + one.h @ theta_lin).tobytes()
+
+
+def _long_double_information(ctx, meas):
+    """``(Hᵀ C⁻¹ H, Hᵀ C⁻¹ y)`` in long double (64-bit mantissa on x86-64): Cholesky of
+    ``C = F Fᵀ`` and a forward solve, in plain loops (numpy's linalg has no long double)."""
+    rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
+    l_r = m.tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
+                            ctx.noise_ref.model)
+    l_s = rot @ m.tangent_factors(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
+                                  ctx.noise_other.model)
+    f = m.pair_noise_factor(meas, l_r, l_s, ctx.ref.stars.count, ctx.other.stars.count)
+    f = f.astype(np.longdouble)
+    a = np.column_stack([meas.h, meas.linear_measurement]).astype(np.longdouble)
+    c = f @ f.T
+    n = len(c)
+    low = np.zeros_like(c)
+    for j in range(n):
+        with np.errstate(invalid="ignore"):     # a singular C: NaN (callers skip it by cond)
+            low[j, j] = np.sqrt(c[j, j] - np.sum(low[j, :j] ** 2))
+        for i in range(j + 1, n):
+            low[i, j] = (c[i, j] - np.sum(low[i, :j] * low[j, :j])) / low[j, j]
+    z = np.zeros_like(a)
+    for i in range(n):
+        z[i] = (a[i] - low[i, :i] @ z[:i]) / low[i, i]
+    zh, zy = z[:, :3], z[:, 3]
+    return (zh.T @ zh).astype(float), (zh.T @ zy).astype(float), np.linalg.cond(c.astype(float))
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).nmant < 60, reason="no extended long double")
+@pytest.mark.parametrize("backend", ["reference", "compiled"])
+def test_pair_information_under_paper_pairing_is_exact_to_rounding(backend):
+    """Under ``paper`` pairing (``n <= 2(m1+m2)``, ``C`` diagonal) the information is solved
+    with ``C`` itself: against a long-double evaluation, within ``100 cond(C) u`` relative on 60
+    paper exposures (observed 4e-16; the former ``G + εI`` route erred by up to 2.3e-7)."""
+    if backend == "compiled" and _c is None:
+        pytest.skip("pairs_c is not built")
+    for ctx in _paper_contexts(60, "paper"):
+        with (kernels.reference_only("pairs_c") if backend == "reference"
+              else contextlib.nullcontext()):
+            meas = est._measurements(ctx, np.zeros(3))
+            info, vec = est._pair_information(ctx, meas)
+        info_ld, vec_ld, cond = _long_double_information(ctx, meas)
+        tol = 100.0 * cond * EPS
+        assert np.max(np.abs(info - info_ld)) <= tol * np.max(np.abs(info_ld))
+        assert np.max(np.abs(vec - vec_ld)) <= tol * np.max(np.abs(vec_ld))
+
+
+@needs_kernel
+def test_direct_route_threshold_is_the_reference_threshold():
+    assert _c.PAIR_COVARIANCE_MIN_PIVOT == est.PAIR_COVARIANCE_MIN_PIVOT
+
+
+@needs_kernel
+@settings(max_examples=200, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_information_routes_agree_between_backends(seed):
+    """Compiled and reference take the same route (``C`` itself or ``G + εI``) on random
+    exposures: where the reference whitens by ``C``, the kernel agrees with it within
+    ``100 cond(C) u`` relative (the ``G`` route's agreement is the test above)."""
+    ctx, theta_lin = _random_context(seed)
+    meas = est._measurements(ctx, theta_lin)
+    if meas.count == 0 or meas.count > 2 * (ctx.ref.stars.count + ctx.other.stars.count):
+        return
+    _, _, cond = _long_double_information(ctx, meas)
+    if not np.isfinite(cond) or cond > 1e8:
+        return
+    fast = est._pair_information(ctx, meas)
+    with kernels.reference_only("pairs_c"):
+        ref = est._pair_information(ctx, meas)
+    tol = 100.0 * cond * EPS
+    for got, want in zip(fast, ref):
+        assert np.max(np.abs(got - want)) <= tol * np.max(np.abs(want))

@@ -4,11 +4,14 @@
 Equality here is bit for bit, not within a tolerance: the kernel forms every floating-point
 result by the reference's operations in the reference's order (OpenBLAS's rounding of the 3-term
 dot products, of the 3 × 3 ``solve`` and ``det``; see the C file's header), and the estimators'
-warm start matches vertex rows by their bytes (``estimators._match_weights``). The discrete
-outcomes (the set returned unchanged, ``EmptySetError``, the facet and vertex counts and orders,
-the Qhull and cap paths) must then be the same too, and are checked as such.
+warm start follows vertex rows by the intersection's provenance (``FeasiblePolytope.source``,
+checked here to name rows of the same bytes) or matches rows by their bytes
+(``estimators._match_weights``). The discrete outcomes (the set returned unchanged,
+``EmptySetError``, the facet and vertex counts and orders, the provenance, the Qhull and cap
+paths) must then be the same too, and are checked as such.
 """
 
+import contextlib
 import math
 
 import numpy as np
@@ -38,11 +41,28 @@ def _outcome(poly, rows, offsets, max_facets=poly_mod.MAX_FACETS):
 
 
 def _assert_identical(ref, com):
-    """Same facets and vertices, row by row, byte for byte."""
+    """Same facets and vertices, row by row, byte for byte; the same vertex provenance."""
     for name in ("normals", "offsets", "vertices"):
         r, c = getattr(ref, name), getattr(com, name)
         assert r.shape == c.shape, name
         assert r.tobytes() == c.tobytes(), name
+    assert (ref.source is None) == (com.source is None)
+    if ref.source is not None:
+        assert ref.source[0].tobytes() == com.source[0].tobytes()
+        assert np.array_equal(ref.source[1], com.source[1])
+
+
+def _assert_source_true(parent, out):
+    """``out.source`` says of each vertex of ``out`` the row of ``parent`` it is: those rows
+    hold the same bytes, and a vertex marked new (−1) is no row of ``parent``."""
+    assert out.source is not None and out.source[0] is parent.vertices
+    rows = out.source[1]
+    assert rows.shape == (len(out.vertices),)
+    old = rows >= 0
+    assert out.vertices[old].tobytes() == parent.vertices[rows[old]].tobytes()
+    parent_keys = {r.tobytes() for r in parent.vertices}
+    assert not any(r.tobytes() in parent_keys for r in out.vertices[~old])
+    assert len(np.unique(rows[old])) == np.count_nonzero(old)
 
 
 def _both(poly, rows, offsets, max_facets=poly_mod.MAX_FACETS):
@@ -53,6 +73,8 @@ def _both(poly, rows, offsets, max_facets=poly_mod.MAX_FACETS):
     assert kind_c == kind_r
     if kind_r == "new":
         _assert_identical(ref, com)
+        if ref.source is not None:
+            _assert_source_true(poly, ref)
     return kind_r, ref
 
 
@@ -301,3 +323,48 @@ def test_paper_scenario_feasible_set_identical_every_exposure(seed, rate_arcsec_
         assert a_com.report == a_ref.report
         changed += a_ref.changed
     assert changed > 30                     # the set kept shrinking, not just the first cuts
+
+
+def _provenance_run(seed, n_pairs, use):
+    """Four strip cuts of a ball; every result's provenance checked (``_assert_source_true``).
+    Returns how many results carried provenance, kept old vertices, made new ones."""
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(size=3) * 1e-4
+    poly = FeasiblePolytope.ball(np.zeros(3), 1e-3)
+    assert poly.source is None                          # enumerated, not clipped
+    counts = [0, 0, 0]
+    for _ in range(4):
+        with use():
+            out = poly.intersect(*_strips(rng, theta, n_pairs, 3e-5))
+        if out is poly:
+            continue
+        if out.source is not None:
+            _assert_source_true(poly, out)
+            counts[0] += 1
+            counts[1] += bool(np.any(out.source[1] >= 0))
+            counts[2] += bool(np.any(out.source[1] < 0))
+        poly = out
+    return counts
+
+
+@settings(max_examples=25, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 2**32 - 1), st.integers(1, 40))
+def test_intersect_reports_which_vertices_it_carried_over(seed, n_pairs):
+    """Provenance (``FeasiblePolytope.source``), reference and compiled alike: each clipped
+    result's rows point at the vertices of the set it was cut from (same bytes), the new
+    vertices are marked −1, and the two backends give the same rows (``_both``)."""
+    _provenance_run(seed, n_pairs, kernels.reference_only)
+    if _C is not None:
+        _provenance_run(seed, n_pairs, contextlib.nullcontext)
+
+
+def test_intersect_provenance_is_reported_on_typical_cuts():
+    """On 20 fixed sequences of four 10-pair strip cuts of a ball, the clipped results carry
+    provenance (a Qhull or cap path result has none: ``source`` is None), with new vertices,
+    and with kept ones after the first cut (which cuts away every vertex of the ball; observed
+    80 results, 50 keeping old vertices, 80 with new ones)."""
+    totals = np.zeros(3, dtype=int)
+    for seed in range(20):
+        totals += _provenance_run(seed, 10, contextlib.nullcontext)
+    assert totals[0] >= 70 and totals[1] >= 40 and totals[2] >= 70

@@ -166,9 +166,9 @@ def screen_pairs(meas: PairMeasurements, bad: np.ndarray) -> ScreenResult:
         meas: the exposure's pairs.
         bad: ``(n,)`` bool, the pairs whose strip misses the set (or fail the gate).
     """
-    keep = ~np.asarray(bad, dtype=bool)
-    res = ScreenResult(keep=keep)
-    if not np.any(bad):
+    bad = np.asarray(bad, dtype=bool)
+    res = ScreenResult(keep=~bad)
+    if not bad.any():
         return res
     alive = np.ones(meas.count, dtype=bool)
     while True:
@@ -411,11 +411,42 @@ def _noise_model_code(model: str) -> int:
     return NOISE_MODELS.index(model)
 
 
+PAIR_COVARIANCE_MIN_PIVOT: float = 1e-10
+""":func:`_pair_information` solves with ``C = F Fᵀ`` itself when every pivot² of its Cholesky
+factor exceeds this × its largest diagonal element (well conditioned, so ``C⁺ = C⁻¹``)."""
+
+
+def _whitened(f: FloatArray, rhs: FloatArray) -> FloatArray | None:
+    """``L⁻¹ rhs`` ``(n, k)`` with ``C = F Fᵀ = L Lᵀ`` (``f`` ``(n, N)``, ``n <= N``), or
+    ``None`` when ``C`` is not well conditioned (:data:`PAIR_COVARIANCE_MIN_PIVOT`)."""
+    c = f @ f.T
+    try:
+        low = np.linalg.cholesky(c)
+    except np.linalg.LinAlgError:
+        return None
+    pivot_min, diag_max = float(np.min(np.diag(low))), float(np.max(np.diag(c)))
+    if not pivot_min * pivot_min > PAIR_COVARIANCE_MIN_PIVOT * diag_max:
+        return None
+    # numpy's LU solve of the triangular L (backward stable, cond(L) = sqrt(cond(C))), not
+    # scipy's solve_triangular: measured at ~7 ms a call on the shared development machine
+    z: FloatArray = np.linalg.solve(low, rhs)
+    return z
+
+
 def _pair_information(ctx: ExposureContext, meas: PairMeasurements
                       ) -> tuple[FloatArray, FloatArray]:
     """``(Hᵀ C⁺ H, Hᵀ C⁺ y)`` with ``C = F Fᵀ`` the pair-noise covariance.
 
-    For vectors in the range of ``F`` ``(n, 2(m1+m2))`` (``H`` is: a rigid rotation of the P1
+    When there are no more pairs than star-error components (``n <= 2(m1+m2)``: always under
+    ``paper`` pairing, whose ``C`` is diagonal) and ``C`` is well conditioned, ``C⁺ = C⁻¹``
+    and the information is ``Z_hᵀ Z_h`` with ``Z = L⁻¹ [H, y]``, ``C = L Lᵀ`` (:func:`_whitened`):
+    exact to ``~ cond(C) u``. Measured against a long-double evaluation (400 random exposures,
+    234 of them with ``n <= 2(m1+m2)``, and 100 of the paper scenario under ``paper``): at most
+    1.2e-12 relative (at ``cond(C) = 2e6``; median 2e-16; 4e-16 on the paper scenario), where
+    the ``G`` route below errs by up to 3.6e-6 (median 4e-8; 2.3e-7 on the paper scenario).
+
+    Otherwise (``all`` pairing with more pairs than components: ``C`` is singular),
+    for vectors in the range of ``F`` ``(n, 2(m1+m2))`` (``H`` is: a rigid rotation of the P1
     stars mimics θ) ``C⁺ = F (G⁺)² Fᵀ``, ``G = Fᵀ F``, computed as ``F (G + εI)⁻² Fᵀ`` (the
     same within ``ε/σ²`` relative on that range): two solves of a 2(m1+m2)-square system (one
     LU) instead of an SVD of ``F``.
@@ -428,9 +459,10 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
     ``(u κ)²`` (``κ ≈ 1e12``, the condition number of ``G + εI``); observed about 1e-9 per
     exposure under ``all`` (test/test_kernel_pairs.py).
 
-    Compiled (``core/csrc/_pairs_c.c`` ``information()``): ``G`` and ``Fᵀ [H, y]`` accumulated
-    from the 4 nonzeros of each row of ``F``, a Cholesky solve (``G + εI`` is SPD); when the
-    factorisation breaks down the numpy code below runs instead.
+    Compiled (``core/csrc/_pairs_c.c`` ``information()``): the same two routes and the same
+    choice between them; ``C`` (its entries from the 4 nonzeros of each row of ``F``: pairs
+    correlate through a shared star) or ``G`` and ``Fᵀ [H, y]`` accumulated from them, Cholesky
+    solves (``G + εI`` is SPD); when that factorisation breaks down the numpy code below runs.
     """
     _c = kernels.get("pairs_c")
     if _c is not None:
@@ -451,9 +483,15 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
     l_s = rot @ tangent_factors(ctx.other.stars.measured_unit, ctx.noise_other.sigma_rad,
                                 ctx.noise_other.model)
     f = pair_noise_factor(meas, l_r, l_s, ctx.ref.stars.count, ctx.other.stars.count)
+    hy = np.column_stack([meas.h, meas.linear_measurement])
+    if 0 < f.shape[0] <= f.shape[1]:
+        z = _whitened(f, hy)
+        if z is not None:
+            zh, zy = z[:, :3], z[:, 3]
+            return zh.T @ zh, zh.T @ zy
     g = f.T @ f
     g[np.diag_indices(len(g))] += 1e-12 * float(np.trace(g)) / len(g)   # = g + ε I, no eye
-    a = f.T @ np.column_stack([meas.h, meas.linear_measurement])   # [Fᵀ H, Fᵀ y]
+    a = f.T @ hy                                                   # [Fᵀ H, Fᵀ y]
     try:
         x = np.linalg.solve(g, a)
     except np.linalg.LinAlgError:
@@ -533,10 +571,27 @@ class GlsEstimator(Estimator):
 
     def assimilate(self, ctx: ExposureContext, meas: PairMeasurements,
                    keep: NDArray[np.bool_]) -> int:
-        """Add the information of the pairs ``meas`` where ``keep``; returns their count."""
+        """Add the information of the pairs ``meas`` where ``keep``; returns their count.
+
+        Compiled (``_pairs_c.gls_assimilate``): the update, the solve and the inverse below in
+        one call, the same numbers (it reproduces numpy's 3 × 3 LAPACK rounding; a singular
+        information goes to the numpy code, which raises)."""
         sub = meas.subset(keep)
         if sub.count:
             info, vec = _pair_information(ctx, sub)
+            _c = kernels.get("pairs_c")
+            if _c is not None:
+                lam, eta, theta = np.empty((3, 3)), np.empty(3), np.empty(3)
+                cov, shape = np.empty((3, 3)), np.empty((3, 3))
+                if _c.gls_assimilate(as_kernel_array(self.information),
+                                     as_kernel_array(self.info_vector),
+                                     as_kernel_array(info), as_kernel_array(vec),
+                                     COVARIANCE_ELLIPSOID_SCALE, lam, eta, theta, cov,
+                                     shape) == 0:
+                    self.information, self.info_vector, self.theta_rad = lam, eta, theta
+                    self._covariance_of = (lam, cov)
+                    self.shape_rad2 = shape
+                    return sub.count
             self.information = symmetrize(self.information + info)
             self.info_vector = self.info_vector + vec
             self.theta_rad = np.asarray(np.linalg.solve(self.information, self.info_vector),
@@ -699,32 +754,48 @@ class FeasibleSetFilter:
         poly = self.polytope
         self.polytope = poly.widened(poly.radius_about(poly.centroid()))
 
-    def _consistency(self, meas: PairMeasurements) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """``(δ, bad)``: the strips' half-widths with the remainder over the current set, and
-        which strips miss it."""
+    def _consistency(self, meas: PairMeasurements) -> tuple[
+            FloatArray, NDArray[np.bool_], tuple[FloatArray, FloatArray] | None]:
+        """``(δ, bad, strips)``: the strips' half-widths with the remainder over the current set,
+        which strips miss it, and (compiled only, else ``None``) the half-spaces of all the
+        strips as :func:`_strip_halfspaces` gives them (``_pairs_c.strips``: the same
+        elementwise operations in one call, bit-identical)."""
         rad = self.polytope.radius_about(meas.theta_lin_rad)
-        delta = meas.noise_bound + LINEARIZATION_CONSTANT * rad * rad
+        lin_term = LINEARIZATION_CONSTANT * rad * rad
         lo, hi = self.polytope.support_range(meas.h)
         y = meas.linear_measurement
+        _c = kernels.get("pairs_c")
+        if _c is not None:
+            n = meas.count
+            delta, bad = np.empty(n), np.empty(n, dtype=bool)
+            rows, offsets = np.empty((2 * n, 3)), np.empty(2 * n)
+            _c.strips(as_kernel_array(meas.h), as_kernel_array(y),
+                      as_kernel_array(meas.noise_bound), as_kernel_array(lo),
+                      as_kernel_array(hi), lin_term,
+                      obs.CONSISTENCY_RTOL, delta, bad, rows, offsets)
+            return delta, bad, (rows, offsets)
+        delta = meas.noise_bound + lin_term
         slack = obs.CONSISTENCY_RTOL * (delta + 0.5 * (hi - lo))
-        return delta, np.asarray((y - delta - hi > slack) | (lo - y - delta > slack))
+        return delta, np.asarray((y - delta - hi > slack) | (lo - y - delta > slack)), None
 
     def assimilate(self, meas: PairMeasurements) -> SetAssimilation:
         """Screen the exposure's pairs against the set, then intersect their strips."""
         report = ExposureReport(pairs_total=meas.count)
-        keep = np.zeros(meas.count, dtype=bool)
         if meas.count == 0:
-            return SetAssimilation(report, keep, False)
+            return SetAssimilation(report, np.zeros(0, dtype=bool), False)
+        keep = np.zeros(meas.count, dtype=bool)
         start = self.polytope
         delta = meas.noise_bound
         strips: tuple[FloatArray, FloatArray] | None = None
         for attempt in range(MAX_INFLATIONS + 1):
-            delta, bad = self._consistency(meas)
+            delta, bad, all_strips = self._consistency(meas)
+            n_bad = int(np.count_nonzero(bad))
             if attempt == 0:
-                report.inconsistent_pairs = int(np.count_nonzero(bad))
-            if np.count_nonzero(bad) * 2 <= meas.count:
+                report.inconsistent_pairs = n_bad
+            if n_bad * 2 <= meas.count:
                 screen = screen_pairs(meas, bad)
-                result = self._intersect_rejecting_stars(meas, delta, screen)
+                result = self._intersect_rejecting_stars(meas, delta, screen,
+                                                         all_strips if n_bad == 0 else None)
                 if result is not None:
                     self.polytope, keep, stars, strips = result
                     report.stars_rejected = stars
@@ -741,15 +812,18 @@ class FeasibleSetFilter:
         return SetAssimilation(report, keep, self.polytope is not start, rows, offsets)
 
     def _intersect_rejecting_stars(self, meas: PairMeasurements, delta: FloatArray,
-                                   screen: ScreenResult
+                                   screen: ScreenResult,
+                                   all_strips: tuple[FloatArray, FloatArray] | None = None
                                    ) -> tuple[FeasiblePolytope, NDArray[np.bool_], int,
                                               tuple[FloatArray, FloatArray] | None] | None:
         """The set ∩ the kept strips; when that is empty, without the one star whose pairs
         empty it (module doc). ``None``: no single star explains it (the caller inflates).
-        The last item: the half-spaces intersected (``None`` when a star was rejected)."""
+        The last item: the half-spaces intersected (``None`` when a star was rejected).
+        ``all_strips``: the half-spaces of every pair when the caller has them and every pair
+        is kept (``_strip_halfspaces(meas, delta, all true)``)."""
         keep = screen.keep.copy()
         stars = len(screen.rejected_ref_stars) + len(screen.rejected_other_stars)
-        strips = _strip_halfspaces(meas, delta, keep)
+        strips = all_strips if all_strips is not None else _strip_halfspaces(meas, delta, keep)
         try:
             return self.polytope.intersect(*strips), keep, stars, strips
         except EmptySetError:
@@ -799,9 +873,23 @@ class _PolytopeEstimator(Estimator):
         """Warm start of the ellipsoid fit: the previous fit's dual weights on the vertices that
         survived (exact rows; new vertices start at 0); when too little of that weight survives,
         weights ``∝ m_i⁸`` from the vertices' Mahalanobis² ``m_i`` in the published ellipsoid
-        (the points on its boundary carry the optimum)."""
-        v = self.feasible.polytope.vertices
-        w = _match_weights(v, self.fit_vertices, self.fit_weights)
+        (the points on its boundary carry the optimum).
+
+        The survivors are known without comparing rows when the set is the fitted one itself,
+        or was clipped out of it (its ``source`` gives each vertex's row there); byte
+        matching (:func:`_match_weights`, the same weights on a set of distinct rows) otherwise."""
+        poly = self.feasible.polytope
+        v = poly.vertices
+        prev_v, prev_w = self.fit_vertices, self.fit_weights
+        if len(prev_w) != len(prev_v) or len(prev_v) == 0:
+            w = np.zeros(len(v))
+        elif v is prev_v:
+            w = prev_w
+        elif poly.source is not None and poly.source[0] is prev_v:
+            rows = poly.source[1]
+            w = np.where(rows >= 0, prev_w[rows], 0.0)       # rows −1 (new) read a dummy
+        else:
+            w = _match_weights(v, prev_v, prev_w)
         if np.sum(w) >= 0.5:
             return w
         d = v - self.theta_rad
@@ -820,12 +908,24 @@ class _PolytopeEstimator(Estimator):
 
     def _keep_weights(self, fit: MveeResult) -> None:
         """Check the fit holds every vertex (else ``LinAlgError``: the caller falls back) and
-        keep its weights for the next warm start."""
+        keep its weights for the next warm start.
+
+        Compiled (``_mvee_c.max_mahalanobis2``: ``|L⁻¹ (v − c)|²`` by the Cholesky factor of
+        ``P``, one call); when it declines (``P`` not numerically SPD, a non-finite value) the
+        numpy code below decides. The fit leaves a margin of 1e-12 (``mvee.CONTAINMENT_MARGIN``)
+        under 1, so the two roundings cannot decide differently on a fit that holds."""
         v = self.feasible.polytope.vertices
-        d = v - fit.center
-        np.linalg.cholesky(fit.shape)                    # raises LinAlgError when not SPD
-        m = np.einsum("ij,ij->i", d, np.linalg.solve(fit.shape, d.T).T)
-        if not np.all(np.isfinite(m)) or float(np.max(m)) > 1.0:
+        _c = kernels.get("mvee_c")
+        m_max = None
+        if _c is not None and len(v):
+            m_max = _c.max_mahalanobis2(as_kernel_array(v), as_kernel_array(fit.center),
+                                        as_kernel_array(fit.shape))
+        if m_max is None:
+            d = v - fit.center
+            np.linalg.cholesky(fit.shape)                # raises LinAlgError when not SPD
+            m = np.einsum("ij,ij->i", d, np.linalg.solve(fit.shape, d.T).T)
+            m_max = float(np.max(m)) if np.all(np.isfinite(m)) else np.inf
+        if not m_max <= 1.0:
             raise np.linalg.LinAlgError("the ellipsoid fit misses a vertex of the set")
         self.fit_vertices = v
         self.fit_weights = fit.weights

@@ -37,9 +37,10 @@ PINNED = Path(__file__).resolve().parent / 'data' / 'process_pinned.json'
 DURATION_S = 3.0
 #: Relative agreement of the numpy references with the pin (of the compiled kernels), per array
 #: against its largest entry: the εI-regularised solve of the pair-noise Gram matrix under
-#: ``paper`` pairing (a 25-dimensional null space) is only good to ~1e-7 relative in either
-#: implementation (``test_kernel_pairs.py``); ``all`` pairing agrees to ~1e-10.
-REFERENCE_RTOL = 1e-6
+#: ``all`` pairing (a null space of at least 3: a common rotation of every star leaves every
+#: pair's dot product unchanged) is good to ~(u κ)² in either implementation
+#: (``test_kernel_pairs.py``); measured ~1e-10 relative on this bag.
+REFERENCE_RTOL = 1e-9
 #: (estimator, pairing) cases pinned.
 CASES = (('hybrid', 'all'), ('gls', 'all'), ('hybrid', 'paper'))
 

@@ -39,7 +39,7 @@ DURATION_S = 3.0
 #: against its largest entry: the εI-regularised solve of the pair-noise Gram matrix under
 #: ``all`` pairing (a null space of at least 3: a common rotation of every star leaves every
 #: pair's dot product unchanged) is good to ~(u κ)² in either implementation
-#: (``test_kernel_pairs.py``); measured ~1e-10 relative on this bag.
+#: (``test_kernel_pairs.py``); measured between 1e-11 and 1e-9 relative on this bag.
 REFERENCE_RTOL = 1e-9
 #: (estimator, pairing) cases pinned.
 CASES = (('hybrid', 'all'), ('gls', 'all'), ('hybrid', 'paper'))

@@ -70,6 +70,9 @@ CONFIG = REPO / 'config'
 DOMAIN_IDS = range(101, 233)
 #: Alignment parameter file per number of trackers.
 PARAMS = {2: CONFIG / 'alignment.yaml', 3: CONFIG / 'alignment_3trackers.yaml'}
+#: ``--subscribe`` choices; the untimed outputs of 'all', per aligned tracker and fused.
+SUBSCRIBE_SETS = ('timed', 'all')
+UNTIMED_OUTPUTS = ('feasible_set', 'markers')
 
 
 @dataclass(frozen=True)
@@ -98,6 +101,8 @@ class CaseResult:
     latency_ms: list[float]
     to_node_ms: list[float]
     node_cpu_percent: float
+    #: node CPU (utime + stime) over the window per exposure instant (all trackers), ms
+    node_cpu_ms_per_exposure: float
     script_cpu_percent: float
     node_drops: dict[str, str]
     window_s: float
@@ -107,6 +112,8 @@ class CaseResult:
     warmup_max_ms: float | None = None
     #: "to node publish" of the first exposure after start, ms
     first_to_node_ms: float | None = None
+    #: messages received of the untimed outputs (``--subscribe all``), per topic
+    untimed_received: dict[str, int] = field(default_factory=dict)
 
 
 def parse_cases(text: str) -> list[Case]:
@@ -144,6 +151,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--profile', type=Path, default=None, metavar='DIR',
                    help='run the node under cProfile, write DIR/<case>.prof and print the top '
                         'functions')
+    p.add_argument('--subscribe', choices=SUBSCRIBE_SETS, default='timed',
+                   help="outputs this script subscribes to: 'timed' (relative_attitude, "
+                        "misalignment, ellipsoid: the three timed), 'all' (also feasible_set, "
+                        'markers, the fused attitude and its covariance, as RViz or a recorder '
+                        'would; received, not timed); default timed')
+    p.add_argument('--node-tree', type=Path, default=None, metavar='DIR',
+                   help='run the alignment node of another source tree (e.g. release 0.1.0 '
+                        'unpacked by `git archive 5b30178`): `python -m '
+                        'startracker_align.nodes.alignment_node` of this interpreter with '
+                        'PYTHONPATH = DIR and DIR/config parameter files; the same bench '
+                        'otherwise (the CPU baseline, side by side)')
     return p
 
 
@@ -158,11 +176,18 @@ def proc_cpu_s(pid: int) -> float:
 
 
 def start_alignment_node(case: Case, env: dict[str, str], log_path: Path,
-                         profile_path: Path | None, nice: int | None = None
-                         ) -> subprocess.Popen:
-    ros_args = ['--ros-args', '--params-file', str(PARAMS[case.trackers]),
-                '-p', 'diagnostics_period_s:=1.0']
-    if profile_path is None:
+                         profile_path: Path | None, nice: int | None = None,
+                         node_tree: Path | None = None) -> subprocess.Popen:
+    params = PARAMS[case.trackers]
+    if node_tree is not None:
+        params = node_tree / 'config' / params.name
+        env = dict(env, PYTHONPATH=os.pathsep.join(
+            [str(node_tree), *(p for p in env.get('PYTHONPATH', '').split(os.pathsep)
+                               if p and Path(p).resolve() != REPO)]))
+    ros_args = ['--ros-args', '--params-file', str(params), '-p', 'diagnostics_period_s:=1.0']
+    if node_tree is not None and profile_path is None:
+        command = [sys.executable, '-m', 'startracker_align.nodes.alignment_node', *ros_args]
+    elif profile_path is None:
         from startracker_align.demo import node_command
         command = [*node_command('alignment_node'), *ros_args]
     else:
@@ -224,9 +249,11 @@ def open_free_domain(domain_id: int | None = None) -> tuple[int, Any]:
 
 def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
              profile_dir: Path | None, nice: int | None = None,
-             domain: int | None = None) -> CaseResult:
+             domain: int | None = None, subscribe: str = 'timed',
+             node_tree: Path | None = None) -> CaseResult:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import QuaternionStamped
+    from visualization_msgs.msg import MarkerArray
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -273,6 +300,18 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
                                 ('ellipsoid', Float64MultiArray)):
             node.create_subscription(msg_type, f'/alignment/{name}/{topic}',
                                      partial(on_output, name, topic), qos)
+    untimed: dict[str, int] = {}
+
+    def on_untimed(topic: str, msg: Any) -> None:
+        untimed[topic] = untimed.get(topic, 0) + 1
+
+    if subscribe == 'all':
+        topics_types = [(f'/alignment/{n}/{k}', t) for n in cfg.trackers
+                        for k, t in zip(UNTIMED_OUTPUTS, (PointCloud2, MarkerArray))]
+        topics_types += [('/alignment/attitude', QuaternionStamped),
+                         ('/alignment/attitude_covariance', Float64MultiArray)]
+        for topic, msg_type in topics_types:
+            node.create_subscription(msg_type, topic, partial(on_untimed, topic), qos)
     node.create_subscription(DiagnosticArray, '/diagnostics',
                              lambda m: diagnostics.append(diagnostic_array_to_dicts(m)), 50)
 
@@ -283,7 +322,7 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
         profile_path.parent.mkdir(parents=True, exist_ok=True)
     env = child_environment(domain_id)
     process = start_alignment_node(case, env, log_dir / f'alignment_node_{tag}.log',
-                                   profile_path, nice)
+                                   profile_path, nice, node_tree)
     try:
         deadline = time.monotonic() + 60.0
         topics = [f'/alignment/{n}/{k}' for n in cfg.trackers
@@ -384,10 +423,13 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
                 f'{k} {v[k]}' for k in sorted(v)
                 if k.startswith(('drops.', 'reference_drops.'))) or 'none'
     return CaseResult(case, {n: n_total for n in cfg.trackers}, received, latency, to_node,
-                      100.0 * (cpu1 - cpu0) / window_s, 100.0 * (script1 - script0) / window_s,
+                      100.0 * (cpu1 - cpu0) / window_s,
+                      1e3 * (cpu1 - cpu0) / max(n_total - n_warm, 1),
+                      100.0 * (script1 - script0) / window_s,
                       node_drops, window_s, max(first) if len(first) == len(cfg.trackers)
                       else None, max(warm, default=None),
-                      max(first_to_node) if len(first_to_node) == len(cfg.trackers) else None)
+                      max(first_to_node) if len(first_to_node) == len(cfg.trackers) else None,
+                      untimed)
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -406,9 +448,10 @@ def _ms(value: float | None) -> str:
 def table(results: Sequence[CaseResult]) -> str:
     head = ('| case | exposures published per pair | updates received (per pair) | dropped | '
             'latency p50 / p99 / max, ms | to node publish p50 / p99, ms | '
-            'node CPU, % of one core | script CPU, % | first exposure, ms (period) | '
-            'first exposure to node publish, ms | warm-up max, ms |')
-    lines = [head, '|' + '---|' * 11]
+            'node CPU, % of one core | node CPU per exposure, ms | script CPU, % | '
+            'first exposure, ms (period) | first exposure to node publish, ms | '
+            'warm-up max, ms |')
+    lines = [head, '|' + '---|' * 12]
     for r in results:
         published = sum(r.published.values())
         received = sum(r.received.values())
@@ -419,6 +462,7 @@ def table(results: Sequence[CaseResult]) -> str:
             f'{published - received} | {percentile(lat, 50):.2f} / {percentile(lat, 99):.2f} / '
             f'{max(lat, default=math.nan):.2f} | {percentile(r.to_node_ms, 50):.2f} / '
             f'{percentile(r.to_node_ms, 99):.2f} | {r.node_cpu_percent:.1f} | '
+            f'{r.node_cpu_ms_per_exposure:.3f} | '
             f'{r.script_cpu_percent:.1f} | {_ms(r.first_ms)} ({1e3 / r.case.rate_hz:g}'
             f"{'' if r.first_ms is None or r.first_ms <= 1e3 / r.case.rate_hz else ': LONGER'}"
             f') | {_ms(r.first_to_node_ms)} | {_ms(r.warmup_max_ms)} |')
@@ -471,9 +515,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     for case in ns.cases:
         print(f'{case.label}: {ns.warmup:g} s warm-up + {ns.duration:g} s ...', flush=True)
         r = run_case(case, ns.duration, ns.warmup, ns.out, ns.profile, ns.node_nice,
-                     ns.domain_id)
+                     ns.domain_id, ns.subscribe, ns.node_tree)
         results.append(r)
         print(f'  node drop counters: {r.node_drops or "(no diagnostics received)"}')
+        if r.untimed_received:
+            print(f'  untimed outputs received: {r.untimed_received}')
         if ns.profile is not None:
             print_profile(ns.profile / f'{case.rate_hz:g}hz_{case.trackers}trackers.prof')
     text = table(results)

@@ -10,11 +10,13 @@ pytest.importorskip('rclpy')
 
 from msg_adapters import AdapterError  # noqa: E402
 from msg_adapters.feasible_set import feasible_set_to_numpy, numpy_to_feasible_set  # noqa: E402
-from msg_adapters.markers import marker_array_to_numpy, numpy_to_marker_array  # noqa: E402
+from msg_adapters.markers import (_marker_array_writer, marker_array_cdr,  # noqa: E402
+                                  marker_array_to_numpy, numpy_to_marker_array)
+from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from startracker_align.core.markers import (ellipsoid_marker_geometry,  # noqa: E402
                                             hull_triangles_arcsec)
 from startracker_align.core.rotations import ARCSEC_PER_RAD, quat_to_matrix  # noqa: E402
-from visualization_msgs.msg import Marker  # noqa: E402
+from visualization_msgs.msg import Marker, MarkerArray  # noqa: E402
 
 
 def test_feasible_set_cloud_has_the_contract_layout_and_round_trips_bit_exact() -> None:
@@ -91,3 +93,47 @@ def test_marker_array_has_the_contract_ids_types_and_round_trips() -> None:
         numpy_to_marker_array(7, 'st1', 'st2', centre, q, -lengths, tri, 0.5)
     with pytest.raises(AdapterError, match='not unit'):
         numpy_to_marker_array(7, 'st1', 'st2', centre, 2 * q, lengths, tri, 0.5)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_vertices=st.sampled_from([0, 3, 4, 9, 60]),
+       stamp_ns=st.integers(0, 2**31 * 10**9 - 1),
+       names=st.sampled_from([('st1', 'st2'), ('a', 'tracker_long_name'), ('réf', 'x')]))
+def test_marker_array_cdr_is_the_serialized_message(seed: int, n_vertices: int, stamp_ns: int,
+                                                    names: tuple[str, str]) -> None:
+    """``marker_array_cdr`` = ``serialize_message(numpy_to_marker_array(...))``: the same length,
+    equal bytes outside the alignment padding (rclpy leaves its padding bytes uninitialised),
+    and it decodes to the message a subscriber of the rclpy-built one receives (every field;
+    the colours are float32 on the wire, so the decoded rclpy message, not the built one)."""
+    rng = np.random.default_rng(seed)
+    centre, q, lengths = ellipsoid_marker_geometry(rng.normal(size=3) * 1e-4, _spd(rng))
+    tri = hull_triangles_arcsec(rng.normal(size=(n_vertices, 3)) * 1e-5)
+    frame_id, ns = names
+    args = (stamp_ns, frame_id, ns, centre, q, lengths, tri, 0.5)
+    msg = numpy_to_marker_array(*args)
+    ours = marker_array_cdr(*args)
+    theirs = serialize_message(msg)
+    assert len(ours) == len(theirs)
+    padding = np.zeros(len(ours), dtype=bool)
+    for start, length in _marker_array_writer(*args).padding:
+        padding[start:start + length] = True
+    a, b = np.frombuffer(ours, np.uint8), np.frombuffer(theirs, np.uint8)
+    assert np.array_equal(a[~padding], b[~padding])
+    assert not a[padding].any()
+    assert deserialize_message(ours, MarkerArray) == deserialize_message(theirs, MarkerArray)
+    np.testing.assert_array_equal(
+        marker_array_to_numpy(deserialize_message(ours, MarkerArray))['hull_triangles_m'], tri)
+
+
+def test_marker_array_cdr_refuses_what_the_message_builder_refuses() -> None:
+    rng = np.random.default_rng(4)
+    centre, q, lengths = ellipsoid_marker_geometry(rng.normal(size=3) * 1e-4, _spd(rng))
+    tri = np.zeros((0, 3, 3))
+    with pytest.raises(AdapterError, match='sizes > 0'):
+        marker_array_cdr(7, 'st1', 'st2', centre, q, -lengths, tri, 0.5)
+    with pytest.raises(AdapterError, match='not unit'):
+        marker_array_cdr(7, 'st1', 'st2', centre, 2 * q, lengths, tri, 0.5)
+    with pytest.raises(AdapterError, match='hull_triangles_m'):
+        marker_array_cdr(7, 'st1', 'st2', centre, q, lengths, np.zeros((2, 3)), 0.5)
+    with pytest.raises(AdapterError, match='non-empty frame'):
+        marker_array_cdr(7, '', 'st2', centre, q, lengths, tri, 0.5)

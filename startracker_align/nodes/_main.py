@@ -43,7 +43,7 @@ from typing import TypeVar
 
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.logging import get_logger, LoggingSeverity
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -107,7 +107,32 @@ def _known_failure(exc: Exception, failures: Sequence[Failure]) -> Failure | Non
     return next((f for f in failures if isinstance(exc, f.error)), None)
 
 
-def spin_until_stopped(executor: SingleThreadedExecutor, stop: StopRequest,
+def make_executor(events: bool) -> Executor:
+    """The executor of one node process: rclpy's ``EventsExecutor`` when ``events`` (and this
+    rclpy has it), else ``SingleThreadedExecutor``.
+
+    Why the events executor for the alignment node: ``SingleThreadedExecutor`` rebuilds its
+    wait set in Python on every wake-up -- every subscription, service, timer and the two QoS
+    event handlers of every publisher and subscription (26 waitables for two trackers) -- which
+    measured 1.0-1.3 ms of CPU per wake-up on the development machine, four or more wake-ups
+    per exposure: most of the node's CPU. ``EventsExecutor`` (C++, rmw listener callbacks, no
+    wait set) measured 0.17 ms a wake-up on the same node. It runs callbacks one at a time in
+    the calling thread as ``SingleThreadedExecutor`` does, ``spin_once(timeout_sec)`` returns
+    after at most one callback or the timeout, a callback's exception propagates out of
+    ``spin_once`` and a context shut down by someone else raises
+    ``ExternalShutdownException``: the contract of :func:`spin_until_stopped` holds unchanged.
+    """
+    if events:
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:  # an rclpy without it (before 7.1.x): the wait-set executor
+            pass
+        else:
+            return EventsExecutor()
+    return SingleThreadedExecutor()
+
+
+def spin_until_stopped(executor: Executor, stop: StopRequest,
                        finished: Callable[[], int | None]) -> int:
     """Run callbacks until a stop signal, ``finished()`` returning an exit code, or an external
     shutdown of the context. Returns the exit code (0 for a signal or an external shutdown)."""
@@ -125,7 +150,8 @@ def spin_until_stopped(executor: SingleThreadedExecutor, stop: StopRequest,
 def run_node(make_node: Callable[[], N], name: str, args: list[str] | None = None, *,
              finish: Callable[[N], tuple[bool, str]] | None = None,
              finished: Callable[[N], int | None] | None = None,
-             failures: Sequence[Failure] = PARAMETER_FAILURES) -> int:
+             failures: Sequence[Failure] = PARAMETER_FAILURES,
+             events_executor: bool = False) -> int:
     """Init, build the node, spin until SIGINT/SIGTERM, ``finish``, destroy, shut down.
 
     Args:
@@ -140,6 +166,7 @@ def run_node(make_node: Callable[[], N], name: str, args: list[str] | None = Non
             code (a refused parameter, a bag that cannot be opened). Any other exception, and
             any exception raised by a callback or ``finished``, is a bug: it propagates
             (traceback) after the teardown.
+        events_executor: spin with rclpy's ``EventsExecutor`` (:func:`make_executor`).
 
     Returns:
         0 after a stop signal or ``finished`` returning 0; otherwise the code of the failure.
@@ -147,7 +174,7 @@ def run_node(make_node: Callable[[], N], name: str, args: list[str] | None = Non
     stop = StopRequest()
     stop.install()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    executor: SingleThreadedExecutor | None = None
+    executor: Executor | None = None
     node: N | None = None
     code = 0
     lines: list[tuple[LoggingSeverity, str]] = []
@@ -161,7 +188,7 @@ def run_node(make_node: Callable[[], N], name: str, args: list[str] | None = Non
             lines.append((LoggingSeverity.FATAL, f'{failure.what}: {exc}'))
             code = failure.code
         else:
-            executor = SingleThreadedExecutor()
+            executor = make_executor(events_executor)
             executor.add_node(node)
             built = node
             code = spin_until_stopped(executor, stop,

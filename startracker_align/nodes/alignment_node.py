@@ -39,13 +39,17 @@ feasible set's vertices, x y z float64 rad, frame ``<ref>``; empty for a point e
 ``/alignment/<name>/markers`` (``MarkerArray``: ellipsoid, hull, estimate at 1 m per arcsec,
 ``core/markers.py``). The five outputs of one update are published together, back to back, all
 but the ellipsoid stamped with the stamp of the exposure used. The ellipsoid has no header:
-each of the five publishers publishes nothing but these updates, so the outputs of one update
-carry equal publication sequence numbers (rmw message info), which is how a subscriber pairs an
-ellipsoid with its stamp. An update whose outputs are not finite (or that the
-adapters refuse) is not published at all and is counted (``non_finite_output`` /
-``invalid_output``). The fused attitude of an exposure (``fused_attitude`` on), same QoS:
-``/alignment/attitude`` (``QuaternionStamped``, frame ``icrf``, orientation of ``<ref>``,
-stamped with the reference exposure) and ``/alignment/attitude_covariance``
+each of the first four publishers publishes nothing but these updates, so the outputs of one
+update carry equal publication sequence numbers (rmw message info), which is how a subscriber
+pairs an ellipsoid with its stamp. The markers (the costly one: a hull of some 600 points) are
+built and published only while ``/alignment/<name>/markers`` has a subscriber (a viewer or a
+recorder; nobody else could receive them): pair them by their stamp, their sequence numbers
+count only the updates published while someone listened. An update whose outputs are not
+finite (or that the adapters refuse, markers included, listened to or not) is not published at
+all and is counted (``non_finite_output`` / ``invalid_output``). The fused attitude of an
+exposure (``fused_attitude`` on), same QoS: ``/alignment/attitude`` (``QuaternionStamped``,
+frame ``icrf``, orientation of ``<ref>``, stamped with the reference exposure) and
+``/alignment/attitude_covariance``
 (``Float64MultiArray``, C 3 x 3 row-major, rad², the ellipsoid's layout; paired with its
 attitude by publication sequence number, as the ellipsoid), published back to back in the same
 callback right after the pair outputs of that exposure, every one (``publish_rate_limit_hz`` is
@@ -125,8 +129,9 @@ from startracker_align.core.reasons import DropReason
 from startracker_align.core.rotations import ARCSEC_PER_RAD
 from msg_adapters import (AdapterError, make_diagnostic_array,
                           numpy_to_attitude_covariance, numpy_to_diagnostic_status,
-                          numpy_to_ellipsoid, numpy_to_feasible_set, numpy_to_marker_array,
+                          numpy_to_ellipsoid, numpy_to_feasible_set,
                           numpy_to_quaternion_stamped)
+from msg_adapters.markers import check_marker_inputs, marker_array_cdr
 from msg_adapters.diagnostics import OK, WARN
 from startracker_align.nodes._main import run_node
 from startracker_align.nodes._ros_params import (declare_spec, merged_values, read_parameter,
@@ -161,6 +166,9 @@ NODE_PARAMETERS: tuple[ParameterSpec, ...] = tuple(
 
 #: Minimum time between two repeated WARN/ERROR lines of one kind from a callback, s.
 LOG_THROTTLE_S = 5.0
+
+#: The hull stand-in of a markers check without building them (``_markers``).
+_NO_TRIANGLES = np.zeros((0, 3, 3))
 
 
 def help_text() -> str:
@@ -259,6 +267,8 @@ class AlignmentNode(Node):
         self._state.at_start = self._state.summary
 
         ref = self.cfg.reference_tracker
+        #: per aligned tracker: (vertices bytes, hull triangles) of the last markers built
+        self._hulls: dict[str, tuple[bytes, np.ndarray]] = {}
         self._outputs: dict[str, tuple[Any, ...]] = {}
         for name in self.cfg.trackers:
             self._outputs[name] = (
@@ -449,9 +459,19 @@ class AlignmentNode(Node):
 
     def _publish_update(self, update: PairUpdate) -> bool:
         """Publish the five outputs of ``update`` together (relative attitude, misalignment,
-        ellipsoid, feasible set, markers; one stamp); ``False`` if refused or limited."""
+        ellipsoid, feasible set, markers; one stamp); ``False`` if refused or limited.
+
+        The markers are built (hull, then CDR bytes: ``marker_array_cdr``) only while their
+        publisher has a subscriber (RViz, Foxglove, a bag recorder -- each is one): a message
+        published to no matched reader reaches no one (volatile durability: a reader that
+        matches later does not get it either). Their inputs are checked in any case
+        (``check_marker_inputs``, the same checks), so whether an update is published or
+        refused does not depend on who listens. Cost: the hull alone (qhull) was ~0.2 ms an
+        update, the markers as rclpy messages ~1.3 ms.
+        """
         name, ref = update.tracker, update.reference
         status = self._pairs[name]
+        pubs = self._outputs[name]
         msgs = self._output_messages(
             name, f'{ref}-{name}: estimate', update.stamp_ns,
             (update.relative_attitude_xyzw, update.misalignment_xyzw,
@@ -462,23 +482,44 @@ class AlignmentNode(Node):
                 numpy_to_quaternion_stamped(update.stamp_ns, update.misalignment_xyzw, ref),
                 numpy_to_ellipsoid(update.ellipsoid_rad2),
                 numpy_to_feasible_set(update.stamp_ns, ref, update.feasible_set_vertices_rad),
-                numpy_to_marker_array(
-                    update.stamp_ns, ref, name,
-                    *ellipsoid_marker_geometry(update.misalignment_rotvec_rad,
-                                               update.ellipsoid_rad2),
-                    hull_triangles_arcsec(update.feasible_set_vertices_rad),
-                    ESTIMATE_DIAMETER_ARCSEC)))
+                self._markers(update, pubs[4].get_subscription_count() > 0)))
         if msgs is None:
             return False
         limit_hz = self.cfg.publish_rate_limit_hz
         if limit_hz > 0.0 and status.last_published_stamp_ns is not None and \
                 update.stamp_ns - status.last_published_stamp_ns < 1e9 / limit_hz:
             return False
-        for pub, msg in zip(self._outputs[name], msgs):
-            pub.publish(msg)
+        for pub, msg in zip(pubs, msgs):
+            if msg is not None:
+                pub.publish(msg)
         status.last_published_stamp_ns = update.stamp_ns
         status.published += 1
         return True
+
+    def _markers(self, update: PairUpdate, wanted: bool) -> bytes | None:
+        """The serialized ``MarkerArray`` of ``update`` (``None`` when not ``wanted``: only
+        checked). The hull of the previous update's vertices is reused when they are the same
+        (bit for bit: an exposure whose constraints cut nothing off).
+
+        Raises:
+            AdapterError: the adapters refuse the markers' inputs.
+        """
+        name = update.tracker
+        centre, q, axes = ellipsoid_marker_geometry(update.misalignment_rotvec_rad,
+                                                    update.ellipsoid_rad2)
+        if not wanted:
+            check_marker_inputs(update.stamp_ns, update.reference, name, centre, q, axes,
+                                _NO_TRIANGLES, ESTIMATE_DIAMETER_ARCSEC)
+            return None
+        key = np.ascontiguousarray(update.feasible_set_vertices_rad, dtype=np.float64).tobytes()
+        cached = self._hulls.get(name)
+        if cached is not None and cached[0] == key:
+            triangles = cached[1]
+        else:
+            triangles = hull_triangles_arcsec(update.feasible_set_vertices_rad)
+            self._hulls[name] = (key, triangles)
+        return marker_array_cdr(update.stamp_ns, update.reference, name, centre, q, axes,
+                                triangles, ESTIMATE_DIAMETER_ARCSEC)
 
     def _output_messages(self, tracker: str, what: str, stamp_ns: int,
                          arrays: tuple[Any, ...], build: Callable[[], tuple[Any, ...]]
@@ -856,7 +897,7 @@ def main(args: list[str] | None = None) -> int:
         print(help_text())
         return 0
     return run_node(AlignmentNode, NODE_NAME, args,
-                    finish=lambda node: node.save_state_on_shutdown())
+                    finish=lambda node: node.save_state_on_shutdown(), events_executor=True)
 
 
 if __name__ == '__main__':

@@ -124,7 +124,7 @@ def make_executor(events: bool) -> Executor:
     """
     if events:
         try:
-            from rclpy.experimental import EventsExecutor
+            from rclpy.experimental.events_executor import EventsExecutor
         except ImportError:  # an rclpy without it (before 7.1.x): the wait-set executor
             pass
         else:

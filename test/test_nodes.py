@@ -485,6 +485,54 @@ def test_feasible_set_and_markers_published_with_each_update(
         assert np.isin(np.round(vertices * ARCSEC_PER_RAD, 9), np.round(corners, 9)).all()
 
 
+def test_markers_built_only_while_subscribed_and_checked_always(
+        make_harness: Callable[..., Harness], monkeypatch: pytest.MonkeyPatch) -> None:
+    """No subscriber on ``/alignment/st2/markers``: no hull is computed (nothing is built) and
+    the other four outputs are published; with one, the markers come with every update. Their
+    inputs are checked in both cases: geometry the adapters refuse (a zero axis) refuses the
+    whole update, counted ``invalid_output``, whoever listens."""
+    import startracker_align.nodes.alignment_node as alignment_node
+
+    h = make_harness(AlignmentNode, paper_overrides())
+    node = h.node
+    misalignments: dict[int, QuaternionStamped] = {}
+    h.helper.create_subscription(QuaternionStamped, '/alignment/st2/misalignment',
+                                 partial(_keep, misalignments), RELIABLE_10)
+    feed = Feeder(h)
+    feed.exposures(2)
+    h.spin_until(lambda: len(misalignments) == 2, 'two misalignment updates')
+    assert node.count_subscribers('/alignment/st2/markers') == 0
+    assert node._hulls == {}  # no hull computed, no markers built
+    assert node._pairs['st2'].published == 2
+
+    markers: dict[int, MarkerArray] = {}
+    h.helper.create_subscription(MarkerArray, '/alignment/st2/markers',
+                                 partial(_keep, markers), RELIABLE_10)
+    h.spin_until(lambda: node._outputs['st2'][4].get_subscription_count() == 1,
+                 'the markers subscriber')
+    feed.exposures(2)
+    h.spin_until(lambda: len(markers) == 2 and len(misalignments) == 4, 'two marker arrays')
+    assert set(node._hulls) == {'st2'}
+
+    real = alignment_node.ellipsoid_marker_geometry
+
+    def zero_axis(theta: object, p: object) -> tuple[np.ndarray, ...]:
+        centre, q, axes = real(theta, p)
+        return centre, q, np.array([0.0, axes[1], axes[2]])
+
+    monkeypatch.setattr(alignment_node, 'ellipsoid_marker_geometry', zero_axis)
+    update = node._pairs['st2'].last_update
+    assert update is not None
+    assert not node._publish_update(update)  # subscribed
+    h.helper.destroy_subscription(next(s for s in h.helper.subscriptions
+                                       if s.topic_name == '/alignment/st2/markers'))
+    h.spin_until(lambda: node._outputs['st2'][4].get_subscription_count() == 0,
+                 'the markers subscriber gone')
+    assert not node._publish_update(update)  # not subscribed: refused all the same
+    assert node.engine.counters['st2']['invalid_output'] == 2
+    assert node._pairs['st2'].published == 4
+
+
 def test_non_finite_fused_attitude_not_published_and_counted(
         make_harness: Callable[..., Harness]) -> None:
     h = make_harness(AlignmentNode, paper_overrides())

@@ -6,6 +6,9 @@ Usage (from the repository root, after ``make venv``)::
     .venv/bin/python bench/latency.py                      # 10 Hz x 2 and 100 Hz x 3, 10 s each
     .venv/bin/python bench/latency.py --duration 30 --cases 10x2,50x3,100x3
     .venv/bin/python bench/latency.py --profile bench_out/latency   # + cProfile of the node
+    .venv/bin/python bench/latency.py --cases 10x2 --subscribe all  # + markers, feasible set...
+    git archive 5b30178 | tar -x -C /tmp/v010
+    .venv/bin/python bench/latency.py --cases 10x2 --node-tree /tmp/v010   # release 0.1.0's node
 
 For every case ``<rate>x<trackers>`` it starts ``alignment_node`` as its own process (the shipped
 ``config/alignment.yaml`` for two trackers, ``config/alignment_3trackers.yaml`` for three) on a
@@ -34,6 +37,11 @@ Dropped exposures: exposures published (per pair) minus updates received for the
 alignment node's ``utime + stime`` from ``/proc/<pid>/stat`` over the measured window (after the
 warm-up), in % of one core; the script's own CPU over the same window is printed too (it runs
 on the same machine and competes for the same cores).
+
+"node CPU per exposure" is that CPU divided by the exposure instants published in the window
+(one instant = one exposure of every tracker). ``--subscribe all`` also subscribes to the
+untimed outputs (``feasible_set``, ``markers``, the fused attitude and its covariance), as a
+viewer or a recorder would: the node builds the markers only while someone subscribes.
 
 Prints a markdown table (also written to ``<out>/latency.md`` with ``--out``). Targets (reported,
 never asserted): p99 < 5 ms at 10 Hz with two trackers; no exposure dropped at 100 Hz with three.
@@ -197,8 +205,10 @@ def start_alignment_node(case: Case, env: dict[str, str], log_path: Path,
         command = ['nice', '-n', str(nice), *command]  # nice execs: the pid stays the node's
     log_path.parent.mkdir(parents=True, exist_ok=True)
     log = open(log_path, 'wb')  # noqa: SIM115 - the child owns it
+    # cwd: `python -m` puts the working directory first on sys.path, so a node tree must be it
     return subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL)
+                            stdin=subprocess.DEVNULL,
+                            cwd=None if node_tree is None else node_tree)
 
 
 def stop(process: subprocess.Popen, timeout_s: float = 15.0) -> int:

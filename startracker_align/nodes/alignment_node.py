@@ -171,6 +171,24 @@ LOG_THROTTLE_S = 5.0
 _NO_TRIANGLES = np.zeros((0, 3, 3))
 
 
+def _warm_up_linalg() -> None:
+    """Call once, on a 3 x 3 matrix, the numpy LAPACK routines an update uses (solve, eigh,
+    eigvalsh, cholesky, det), before the node says it is ready.
+
+    Why: their first call in a process initialises LAPACK (thread pools, dispatch), which
+    measured 8-14 ms on the first exposure after start (13-19 ms instead of ~5 ms with three
+    trackers) -- longer than the 10 ms period at 100 Hz. Results are discarded; nothing of the
+    estimation changes.
+    """
+    a = np.diag([2.0, 3.0, 4.0])
+    np.linalg.solve(a, np.ones(3))
+    np.linalg.solve(a, np.ones((3, 2)))
+    np.linalg.eigh(a)
+    np.linalg.eigvalsh(a)
+    np.linalg.cholesky(a)
+    np.linalg.det(a)
+
+
 def help_text() -> str:
     """``alignment_node --help``: usage and the parameter table (units, ranges, read-only)."""
     return '\n'.join([
@@ -305,6 +323,7 @@ class AlignmentNode(Node):
         self.get_logger().info(
             f'aligning {list(self.cfg.trackers)} to {ref} with estimator {self.cfg.estimator}, '
             f'pairing {self.cfg.pairing}; state: {self._state.summary}')
+        _warm_up_linalg()
         self.get_logger().info(READY_MESSAGE)
         self.get_logger().info(f'waiting for {", ".join(self.cfg.all_trackers)}')
 
@@ -472,6 +491,10 @@ class AlignmentNode(Node):
         name, ref = update.tracker, update.reference
         status = self._pairs[name]
         pubs = self._outputs[name]
+        limit_hz = self.cfg.publish_rate_limit_hz
+        # a rate-limited update is still checked (and counted if refused), never built
+        limited = limit_hz > 0.0 and status.last_published_stamp_ns is not None and \
+            update.stamp_ns - status.last_published_stamp_ns < 1e9 / limit_hz
         msgs = self._output_messages(
             name, f'{ref}-{name}: estimate', update.stamp_ns,
             (update.relative_attitude_xyzw, update.misalignment_xyzw,
@@ -482,12 +505,8 @@ class AlignmentNode(Node):
                 numpy_to_quaternion_stamped(update.stamp_ns, update.misalignment_xyzw, ref),
                 numpy_to_ellipsoid(update.ellipsoid_rad2),
                 numpy_to_feasible_set(update.stamp_ns, ref, update.feasible_set_vertices_rad),
-                self._markers(update, pubs[4].get_subscription_count() > 0)))
-        if msgs is None:
-            return False
-        limit_hz = self.cfg.publish_rate_limit_hz
-        if limit_hz > 0.0 and status.last_published_stamp_ns is not None and \
-                update.stamp_ns - status.last_published_stamp_ns < 1e9 / limit_hz:
+                self._markers(update, not limited and pubs[4].get_subscription_count() > 0)))
+        if msgs is None or limited:
             return False
         for pub, msg in zip(pubs, msgs):
             if msg is not None:

@@ -80,6 +80,17 @@ sets take the numpy reference (the paper scenario: at most 52 facets + 100 half-
 vertices)."""
 
 
+def preload_rare_paths() -> None:
+    """Import now what the rare paths import on first use: Qhull (``scipy.spatial``, the vertex
+    enumeration) and the Chebyshev-centre LP (``scipy.optimize``), ~0.3 s together.
+
+    Offline runs leave them lazy (a bag that never needs them does not pay); a long-running
+    process — the alignment node — calls this at start-up, so that no exposure pays the import.
+    """
+    import scipy.optimize  # noqa: F401
+    import scipy.spatial  # noqa: F401
+
+
 def _ball_normals() -> FloatArray:
     d = np.array([v for v in itertools.product((-1.0, 0.0, 1.0), repeat=3) if any(v)])
     normals: FloatArray = d / np.linalg.norm(d, axis=1, keepdims=True)

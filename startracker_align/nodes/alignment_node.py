@@ -117,10 +117,12 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from startracker_align.core import kernels
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import (GLOBAL_PARAMETERS, NODE_ONLY_PARAMETERS,
                                            TRACKER_PARAMETERS, AlignmentConfig)
 from startracker_align.core.parameters import ParameterSpec, parameters_text
+from startracker_align.core.polytope import preload_rare_paths
 from startracker_align.core.engine import (AlignmentEngine, PairUpdate, StateError,
                                            load_state_file, save_state_file)
 from startracker_align.core.markers import (ESTIMATE_DIAMETER_ARCSEC, ellipsoid_marker_geometry,
@@ -324,6 +326,9 @@ class AlignmentNode(Node):
             f'aligning {list(self.cfg.trackers)} to {ref} with estimator {self.cfg.estimator}, '
             f'pairing {self.cfg.pairing}; state: {self._state.summary}')
         _warm_up_linalg()
+        preload_rare_paths()
+        self.get_logger().info('kernels: ' + ', '.join(
+            f'{name} {state}' for name, state in kernels.status().items()))
         self.get_logger().info(READY_MESSAGE)
         self.get_logger().info(f'waiting for {", ".join(self.cfg.all_trackers)}')
 

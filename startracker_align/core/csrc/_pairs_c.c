@@ -8,12 +8,13 @@
  *   strips()       core/estimators.py    FeasibleSetFilter._consistency, _strip_halfspaces
  *   gls_assimilate() core/estimators.py  GlsEstimator.assimilate (symmetrize, np.linalg.solve,
  *                                        np.linalg.inv of the 3 x 3 information), bit-identical
- *                                        to numpy's OpenBLAS on x86-64 (see gls_lu3)
+ *                                        to numpy's OpenBLAS on x86-64 (see lu3)
  * Arrays come through the buffer protocol (kernel_common.h); every shape is checked exactly and
  * every star index is range-checked before it is used, so nothing is read out of bounds.
  * No global mutable state; the loops run in one fixed order (deterministic).
  */
 #include "kernel_common.h"
+#include "kernel_lapack3.h"
 
 #include <float.h>
 #include <math.h>
@@ -567,126 +568,13 @@ fail:
 /* --- gls_assimilate ---------------------------------------------------------------------------- */
 
 /* The 3 x 3 LAPACK of GlsEstimator.assimilate reproduced bit for bit (numpy's OpenBLAS on
- * x86-64, its Haswell/SkylakeX kernels): gls_lu3 and gls_solve3 are copies of lu3 and solve3 of
- * _polytope_c.c (np.linalg.solve: dgesv = getf2 + two trsv; test_kernel_polytope checks them
- * there), gls_inv3 is np.linalg.inv (dgesv with the identity: the same LU, then two trsm; the
- * trsm kernel multiplies by the reciprocal pivot, fuses the forward updates and the last update
- * of row 0 only -- measured on 30000 random and SPD matrices, test_kernel_pairs checks it). */
-/* LU of the row-major 3 x 3 `m` as OpenBLAS getf2 does it on numpy's column-major copy:
- * c[col][row], partial pivoting by the first maximal |entry|, multipliers scaled by the
- * reciprocal pivot. Returns LAPACK's info (0, or 1 + the first zero pivot). */
-static int gls_lu3(const double *m, double c[3][3], int piv[2])
-{
-    int info = 0;
-    for (int i = 0; i < 3; i++) {
-        for (int j = 0; j < 3; j++) {
-            c[j][i] = m[3 * i + j];
-        }
-    }
-    /* column 0 */
-    int p = 0;
-    double best = fabs(c[0][0]);
-    for (int i = 1; i < 3; i++) {
-        if (fabs(c[0][i]) > best) {
-            best = fabs(c[0][i]);
-            p = i;
-        }
-    }
-    piv[0] = p;
-    double t = c[0][p];
-    if (t != 0.0) {
-        if (fabs(t) >= DBL_MIN) {
-            double r = 1.0 / t;
-            if (p != 0) {
-                double s = c[0][0];
-                c[0][0] = c[0][p];
-                c[0][p] = s;
-            }
-            c[0][1] *= r;
-            c[0][2] *= r;
-        }
-    } else {
-        info = 1;
-    }
-    /* column 1 */
-    if (piv[0] != 0) {
-        double s = c[1][0];
-        c[1][0] = c[1][piv[0]];
-        c[1][piv[0]] = s;
-    }
-    {
-        double t0 = c[0][1] * c[1][0];
-        double t1 = c[0][2] * c[1][0];
-        c[1][1] = c[1][1] - t0;
-        c[1][2] = c[1][2] - t1;
-    }
-    p = fabs(c[1][2]) > fabs(c[1][1]) ? 2 : 1;
-    piv[1] = p;
-    t = c[1][p];
-    if (t != 0.0) {
-        if (fabs(t) >= DBL_MIN) {
-            double r = 1.0 / t;
-            if (p != 1) {
-                for (int k = 0; k < 2; k++) {
-                    double s = c[k][1];
-                    c[k][1] = c[k][2];
-                    c[k][2] = s;
-                }
-            }
-            c[1][2] *= r;
-        }
-    } else if (!info) {
-        info = 2;
-    }
-    /* column 2 */
-    for (int i = 0; i < 2; i++) {
-        int ip = piv[i];
-        if (ip != i) {
-            double s = c[2][i];
-            c[2][i] = c[2][ip];
-            c[2][ip] = s;
-        }
-    }
-    {
-        double d = c[0][1] * c[2][0];
-        c[2][1] = c[2][1] - d;
-        double g = fma(c[1][2], c[2][1], c[0][2] * c[2][0]);
-        c[2][2] = c[2][2] - g;
-    }
-    if (c[2][2] == 0.0 && !info) {
-        info = 3;
-    }
-    return info;
-}
+ * x86-64, its Haswell/SkylakeX kernels): lu3 and solve3 of kernel_lapack3.h (np.linalg.solve:
+ * dgesv = getf2 + two trsv; shared with _polytope_c.c); gls_inv3 is np.linalg.inv (dgesv with
+ * the identity: the same LU, then two trsm; the trsm kernel multiplies by the reciprocal pivot,
+ * fuses the forward updates and the last update of row 0 only -- measured on 30000 random and
+ * SPD matrices, test_kernel_pairs checks it). */
 
-/* np.linalg.solve of one 3 x 3 system (dgesv after lu3: row swaps, unit-lower then upper
- * trsv by axpy). */
-static void gls_solve3(double c[3][3], const int piv[2], const double *rhs, double *x)
-{
-    double b[3] = {rhs[0], rhs[1], rhs[2]};
-    for (int i = 0; i < 2; i++) {
-        int ip = piv[i];
-        if (ip != i) {
-            double s = b[i];
-            b[i] = b[ip];
-            b[ip] = s;
-        }
-    }
-    b[1] = fma(-b[0], c[0][1], b[1]);
-    b[2] = fma(-b[0], c[0][2], b[2]);
-    b[2] = fma(-b[1], c[1][2], b[2]);
-    b[2] /= c[2][2];
-    b[0] = fma(-b[2], c[2][0], b[0]);
-    b[1] = fma(-b[2], c[2][1], b[1]);
-    b[1] /= c[1][1];
-    b[0] = fma(-b[1], c[1][0], b[0]);
-    b[0] /= c[0][0];
-    x[0] = b[0];
-    x[1] = b[1];
-    x[2] = b[2];
-}
-
-/* np.linalg.inv from the LU of gls_lu3: the identity's columns through the row swaps, the
+/* np.linalg.inv from the LU of lu3: the identity's columns through the row swaps, the
  * unit-lower then upper trsm (see above). out row-major. */
 static void gls_inv3(double c[3][3], const int piv[2], double *out)
 {
@@ -763,9 +651,9 @@ static PyObject *pairs_gls_assimilate(PyObject *self, PyObject *args)
     for (int k = 0; k < 3; k++) {
         e[k] = eta[k] + vec[k];
     }
-    int status = gls_lu3(sym, c, piv);
+    int status = lu3(sym, c, piv);
     if (status == 0) {
-        gls_solve3(c, piv, e, x);
+        solve3(c, piv, e, x);
         gls_inv3(c, piv, cov);
         memcpy(olam, sym, sizeof(sym));
         memcpy(oeta, e, sizeof(e));

@@ -25,6 +25,7 @@
  * same backward stability, the last bits may differ).
  */
 #include "kernel_common.h"
+#include "kernel_rotations.h"
 #include <math.h>
 #include <stdlib.h>
 
@@ -208,52 +209,15 @@ static void sym3(double *m)
 }
 
 /* ------------------------------------------------------------------------------------------ */
-/* rotations (the formulas of core/rotations.py, x y z w Hamilton, active) */
-
-/* R(q), quat_to_matrix */
-static void quat_to_matrix(const double *q, double *r)
-{
-    double x = q[0], y = q[1], z = q[2], w = q[3];
-    r[0] = 1 - 2 * (y * y + z * z);
-    r[1] = 2 * (x * y - z * w);
-    r[2] = 2 * (x * z + y * w);
-    r[3] = 2 * (x * y + z * w);
-    r[4] = 1 - 2 * (x * x + z * z);
-    r[5] = 2 * (y * z - x * w);
-    r[6] = 2 * (x * z - y * w);
-    r[7] = 2 * (y * z + x * w);
-    r[8] = 1 - 2 * (x * x + y * y);
-}
-
-/* exp([theta]x), rotvec_to_matrix (through rotvec_to_quat, with its series near 0) */
-static void rotvec_to_matrix(const double *t, double *r)
-{
-    double a = sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2]);
-    double k = a < 1e-6 ? 0.5 - a * a / 48.0 : sin(0.5 * a) / a;
-    double q[4] = {k * t[0], k * t[1], k * t[2], cos(0.5 * a)};
-    quat_to_matrix(q, r);
-}
+/* rotations: kernel_rotations.h (the formulas of core/rotations.py) */
 
 /* C = sym(J_l(theta) P J_l(theta)^T), the alignment covariance of the left error of q_rel
  * (_exposure_inputs; left_jacobian: J_l = I + c1 [theta]x + c2 [theta]x^2, series below 1e-5).
  * theta = 0 gives J_l = I exactly, so an already mapped, symmetric P comes back unchanged. */
 static void left_error_covariance(const double *theta, const double *p, double *c)
 {
-    double a = sqrt(theta[0] * theta[0] + theta[1] * theta[1] + theta[2] * theta[2]);
-    double c1, c2;
-    if (a < 1e-5) {
-        c1 = 0.5 - a * a / 24.0;
-        c2 = 1.0 / 6.0 - a * a / 120.0;
-    } else {
-        c1 = (1.0 - cos(a)) / (a * a);
-        c2 = (a - sin(a)) / (a * a * a);
-    }
-    double k[9] = {0.0, -theta[2], theta[1], theta[2], 0.0, -theta[0], -theta[1], theta[0], 0.0};
-    double kk[9], jl[9], tmp[9];
-    mul3(k, k, kk);
-    for (int j = 0; j < 9; j++) {
-        jl[j] = ((j % 4 == 0) ? 1.0 : 0.0) + c1 * k[j] + c2 * kk[j];
-    }
+    double jl[9], tmp[9];
+    left_jacobian(theta, jl);
     mul3(jl, p, tmp);
     mul3_t(tmp, jl, c);
     sym3(c);

@@ -13,7 +13,7 @@
 /* LU of the row-major 3 x 3 `m` as OpenBLAS getf2 does it on numpy's column-major copy:
  * c[col][row], partial pivoting by the first maximal |entry|, multipliers scaled by the
  * reciprocal pivot. Returns LAPACK's info (0, or 1 + the first zero pivot). */
-static int lu3(const double *m, double c[3][3], int piv[2])
+static inline int lu3(const double *m, double c[3][3], int piv[2])
 {
     int info = 0;
     for (int i = 0; i < 3; i++) {
@@ -99,7 +99,7 @@ static int lu3(const double *m, double c[3][3], int piv[2])
 
 /* np.linalg.solve of one 3 x 3 system (dgesv after lu3: row swaps, unit-lower then upper
  * trsv by axpy). */
-static void solve3(double c[3][3], const int piv[2], const double *rhs, double *x)
+static inline void solve3(double c[3][3], const int piv[2], const double *rhs, double *x)
 {
     double b[3] = {rhs[0], rhs[1], rhs[2]};
     for (int i = 0; i < 2; i++) {

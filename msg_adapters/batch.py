@@ -38,6 +38,7 @@ from msg_adapters.star_cloud import (
     _Layout,
     _layout,
     _layout_key,
+    star_columns,
 )
 
 #: Fast-path unit tests accept ``| ||v|| - 1 | <= tolerance - NORM_MARGIN`` only. The
@@ -216,17 +217,7 @@ def _decode_group(layout: _Layout, members: list[tuple[int, int, int, Any]],
     total = int(starts[-1])
     points = np.frombuffer(b''.join(data for _, _, _, data in members), dtype=layout.dtype,
                            count=total)
-    if layout.vectors_as_subarrays:
-        measured = np.array(points['measured'], dtype=np.float64, order='C')
-        catalog = np.array(points['catalog'], dtype=np.float64, order='C')
-    else:
-        measured = np.stack([points['x'], points['y'], points['z']], axis=1).astype(np.float64)
-        catalog = np.stack([points['cat_x'], points['cat_y'], points['cat_z']],
-                           axis=1).astype(np.float64)
-    star_id = (points['star_id'].astype(np.uint32) if layout.has_star_id
-               else np.zeros(total, np.uint32))
-    magnitude = (points['magnitude'].astype(np.float32) if layout.has_magnitude
-                 else np.full(total, np.nan, np.float32))
+    measured, catalog, star_id, magnitude = star_columns(points, layout, total)
     point_ok = np.ones(total, dtype=bool)
     limit = unit_tolerance - NORM_MARGIN
     with np.errstate(over='ignore', invalid='ignore'):

@@ -344,6 +344,26 @@ def _check_stars(
             )
 
 
+def star_columns(points: NDArray[Any], layout: _Layout, n_points: int
+                 ) -> tuple[FloatArray, FloatArray, NDArray[np.uint32], NDArray[np.float32]]:
+    """``(measured (n, 3), catalog (n, 3), star_id (n,), magnitude (n,))`` of structured
+    ``points`` decoded with ``layout``: fresh C-contiguous native arrays, whatever the layout
+    (the buffer may be read-only); absent ids are 0 (unknown), absent magnitudes NaN. One place
+    for the per-message adapter and the batch decoder (``msg_adapters.batch``)."""
+    if layout.vectors_as_subarrays:
+        measured = np.array(points['measured'], dtype=np.float64, order='C')
+        catalog = np.array(points['catalog'], dtype=np.float64, order='C')
+    else:
+        measured = np.stack([points['x'], points['y'], points['z']], axis=1).astype(np.float64)
+        catalog = np.stack([points['cat_x'], points['cat_y'], points['cat_z']],
+                           axis=1).astype(np.float64)
+    star_id = (points['star_id'].astype(np.uint32) if layout.has_star_id
+               else np.zeros(n_points, np.uint32))
+    magnitude = (points['magnitude'].astype(np.float32) if layout.has_magnitude
+                 else np.full(n_points, np.nan, np.float32))
+    return measured, catalog, star_id, magnitude
+
+
 def pointcloud2_to_stars(
     msg: Any,
     expected_frame_id: str | None = None,
@@ -409,18 +429,7 @@ def pointcloud2_to_stars(
         rows = raw.reshape(height, row_step)[:, :packed_row]
         points = np.ascontiguousarray(rows).view(dtype).reshape(n_points)
 
-    # fresh C-contiguous native arrays, whatever the layout (the buffer may be read-only)
-    if layout.vectors_as_subarrays:
-        measured = np.array(points['measured'], dtype=np.float64, order='C')
-        catalog = np.array(points['catalog'], dtype=np.float64, order='C')
-    else:
-        measured = np.stack([points['x'], points['y'], points['z']], axis=1).astype(np.float64)
-        catalog = np.stack([points['cat_x'], points['cat_y'], points['cat_z']],
-                           axis=1).astype(np.float64)
-    star_id = (points['star_id'].astype(np.uint32) if layout.has_star_id
-               else np.zeros(n_points, np.uint32))
-    magnitude = (points['magnitude'].astype(np.float32) if layout.has_magnitude
-                 else np.full(n_points, np.nan, np.float32))
+    measured, catalog, star_id, magnitude = star_columns(points, layout, n_points)
     _check_stars(measured, catalog, star_id, magnitude, unit_tolerance, prefix='')
     return StarArrays(measured_unit=measured, catalog_unit=catalog, star_id=star_id,
                       magnitude=magnitude)

@@ -263,14 +263,7 @@ class FeasiblePolytope:
             rows = np.concatenate([rows[src[src >= 0]], src[src < 0]])
         source: VertexSource | None = (self.vertices, rows)
         big_a, big_b, v, inc = _prune_with_incidence(big_a, big_b, v)
-        if not _euler_ok(big_a, big_b, v, inc):
-            v = _enumerate(big_a, big_b, v.mean(axis=0))
-            big_a, big_b, v = _prune(big_a, big_b, v)
-            source = None
-        if big_b.shape[0] > max_facets:
-            big_a, big_b, v = _cap(big_a, big_b, v, max_facets)
-            source = None
-        return FeasiblePolytope(big_a, big_b, v, source)
+        return _finish(big_a, big_b, v, source, _euler_ok(big_a, big_b, v, inc), max_facets)
 
     def _intersect_compiled(self, _c: Any, normals: FloatArray, offsets: FloatArray,
                             max_facets: int) -> "FeasiblePolytope":
@@ -300,14 +293,7 @@ class FeasiblePolytope:
             return self._intersect_reference(normals, offsets, max_facets)
         big_a, big_b, v = out_a[:m], out_b[:m], out_v[:n]
         source: VertexSource | None = (self.vertices, out_src[:n])
-        if status == _c.ST_EULER_FAILED:
-            v = _enumerate(big_a, big_b, v.mean(axis=0))
-            big_a, big_b, v = _prune(big_a, big_b, v)
-            source = None
-        if big_b.shape[0] > max_facets:
-            big_a, big_b, v = _cap(big_a, big_b, v, max_facets)
-            source = None
-        return FeasiblePolytope(big_a, big_b, v, source)
+        return _finish(big_a, big_b, v, source, status != _c.ST_EULER_FAILED, max_facets)
 
     # -- persistence ------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -338,6 +324,21 @@ class FeasiblePolytope:
 def _contiguous(x: FloatArray) -> FloatArray:
     """``x`` as a C-contiguous float64 array (no copy when it is one already)."""
     return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _finish(a: FloatArray, b: FloatArray, v: FloatArray, source: VertexSource | None,
+            euler_ok: bool, max_facets: int) -> FeasiblePolytope:
+    """The tail of :meth:`FeasiblePolytope.intersect`, shared by the reference and the kernel:
+    when the clipped vertices fail the Euler check, enumerate them again (Qhull) from their
+    mean; above ``max_facets``, cap. Either rare path ends the vertex provenance."""
+    if not euler_ok:
+        v = _enumerate(a, b, v.mean(axis=0))
+        a, b, v = _prune(a, b, v)
+        source = None
+    if b.shape[0] > max_facets:
+        a, b, v = _cap(a, b, v, max_facets)
+        source = None
+    return FeasiblePolytope(a, b, v, source)
 
 
 def _tolerance(v: FloatArray) -> float:

@@ -118,19 +118,34 @@ def check_unit_quat(q: Any, path: str, unit_tolerance: float) -> FloatArray:
         raise AdapterError(path, f'expected 4 numbers, got {type(q).__name__}') from None
     if a.shape != (4,):
         raise AdapterError(path, f'expected shape (4,), got {a.shape}')
-    if not np.all(np.isfinite(a)):
+    # np.linalg.norm of a 1-D float64 array is sqrt(x.dot(x)) (numpy's own code), so this is
+    # the same norm to the bit, without norm's overhead (a few µs). A finite dot product means
+    # every component is finite (a NaN or Inf component makes it NaN or Inf); a non-finite one
+    # (a bad component, or an overflow of huge ones) takes the explicit check.
+    x = a.ravel(order='K')  # as norm does: a strided view is copied contiguous first
+    sq = float(x.dot(x))
+    if not math.isfinite(sq) and not np.all(np.isfinite(a)):
         raise AdapterError(path, f'non-finite component: {a.tolist()}',
                            AdapterReason.NON_FINITE_VALUE)
-    n = float(np.linalg.norm(a))
+    n = math.sqrt(sq)
     if abs(n - 1.0) > unit_tolerance:
         raise AdapterError(path, f'not unit: norm {n:.9g} (tolerance {unit_tolerance:g})',
                            AdapterReason.NON_UNIT_QUATERNION)
     return a
 
 
-def make_header(stamp_ns: int, frame_id: str, allow_empty_frame: bool = False) -> Header:
-    """``std_msgs/Header`` for ``stamp_ns`` and ``frame_id`` (non-empty unless allowed)."""
+def check_header(stamp_ns: int, frame_id: str, allow_empty_frame: bool = False
+                 ) -> tuple[int, int]:
+    """The checks of :func:`make_header` (same arguments): ``(sec, nanosec)`` of the stamp, for
+    the CDR writers, which need no ``Header`` object."""
     as_str(frame_id, 'frame_id')
     if not frame_id and not allow_empty_frame:
         raise AdapterError('frame_id', 'expected a non-empty frame name, got an empty string')
-    return Header(stamp=stamp_ns_to_time(stamp_ns), frame_id=frame_id)
+    ns = as_int(stamp_ns, 'stamp_ns', 0, STAMP_NS_MAX)  # as stamp_ns_to_time checks it
+    return ns // NS_PER_S, ns % NS_PER_S
+
+
+def make_header(stamp_ns: int, frame_id: str, allow_empty_frame: bool = False) -> Header:
+    """``std_msgs/Header`` for ``stamp_ns`` and ``frame_id`` (non-empty unless allowed)."""
+    sec, nanosec = check_header(stamp_ns, frame_id, allow_empty_frame)
+    return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)

@@ -16,6 +16,7 @@ name in the writer's errors.
 from __future__ import annotations
 
 import array
+import math
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,7 @@ from numpy.typing import ArrayLike
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from msg_adapters._common import FloatArray, as_int, as_str, get_field
+from msg_adapters.cdr import U32, U32_U32, CdrWriter
 from msg_adapters.errors import AdapterError
 
 #: Largest accepted ``max|P - Pᵀ| / max|P|``.
@@ -32,10 +34,17 @@ _DIMS = (('rows', 3, 9), ('cols', 3, 3))
 
 
 def _validate_matrix(p: np.ndarray, path: str, symmetry_rtol: float) -> None:
-    if not np.all(np.isfinite(p)):
+    """Raise unless ``p`` ``(3, 3)`` float64 is finite, symmetric to ``symmetry_rtol`` and
+    positive definite (Cholesky)."""
+    # Finiteness, max|P| and max|P - Pᵀ| on the nine Python floats: the same IEEE operations
+    # as numpy's (abs, subtraction, max are exact or correctly rounded either way, and
+    # |a - b| = |b - a|), so the same values to the bit, at a fifth of numpy's per-call cost.
+    # The diagonal of P - Pᵀ is zero: max|P - Pᵀ| is over the three off-diagonal pairs.
+    f = p.ravel().tolist()
+    if not all(map(math.isfinite, f)):
         raise AdapterError(path, f'non-finite entry in {p.tolist()}')
-    scale = float(np.max(np.abs(p)))
-    asym = float(np.max(np.abs(p - p.T)))
+    scale = max(map(abs, f))
+    asym = max(abs(f[1] - f[3]), abs(f[2] - f[6]), abs(f[5] - f[7]))
     if asym > symmetry_rtol * scale:
         raise AdapterError(
             path, f'not symmetric: max|P - P^T| = {asym:.3g} > {symmetry_rtol:g} * max|P| '
@@ -98,9 +107,29 @@ def spd_matrix_to_numpy(msg: Any, symmetry_rtol: float = SYMMETRY_RTOL) -> Float
     return p
 
 
+def check_spd_matrix(m_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL,
+                     name: str = 'm_rad2') -> FloatArray:
+    """The checks of :func:`numpy_to_spd_matrix` and :func:`spd_matrix_cdr` (same arguments):
+    the matrix as float64 ``(3, 3)`` (not copied if it already is one), checked.
+
+    Raises:
+        AdapterError: as :func:`numpy_to_spd_matrix`.
+    """
+    try:
+        m = np.asarray(m_rad2, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AdapterError(name, f'expected a (3, 3) float matrix, got '
+                           f'{type(m_rad2).__name__}') from None
+    if m.shape != (3, 3):
+        raise AdapterError(name, f'expected shape (3, 3), got {m.shape}')
+    _validate_matrix(m, name, symmetry_rtol)
+    return m
+
+
 def numpy_to_spd_matrix(m_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL,
                         name: str = 'm_rad2') -> Float64MultiArray:
-    """Build the contract's ``Float64MultiArray`` for a symmetric positive definite matrix.
+    """Build the contract's ``Float64MultiArray`` for a symmetric positive definite matrix
+    (:func:`spd_matrix_cdr` gives its serialized bytes).
 
     Args:
         m_rad2: ``(3, 3)`` symmetric positive definite matrix, rad²; written row-major exactly
@@ -111,20 +140,45 @@ def numpy_to_spd_matrix(m_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL,
     Raises:
         AdapterError: wrong shape, non-finite, asymmetric or non-positive-definite matrix.
     """
-    try:
-        m = np.array(m_rad2, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise AdapterError(name, f'expected a (3, 3) float matrix, got '
-                           f'{type(m_rad2).__name__}') from None
-    if m.shape != (3, 3):
-        raise AdapterError(name, f'expected shape (3, 3), got {m.shape}')
-    _validate_matrix(m, name, symmetry_rtol)
+    m = check_spd_matrix(m_rad2, symmetry_rtol, name)
     layout = MultiArrayLayout(
         dim=[MultiArrayDimension(label=label, size=size, stride=stride)
              for label, size, stride in _DIMS],
         data_offset=0,
     )
     return Float64MultiArray(layout=layout, data=array.array('d', m.ravel(order='C').tolist()))
+
+
+def _layout_writer() -> CdrWriter:
+    """The CDR of the contract's ``layout`` and the count of ``data`` (9), the same for every
+    matrix: written once at import."""
+    w = CdrWriter()
+    w.pack(U32, 4, len(_DIMS))  # layout.dim
+    for label, size, stride in _DIMS:
+        w.string(label)
+        w.pack(U32_U32, 4, size, stride)
+    w.pack(U32, 4, 0)  # layout.data_offset
+    w.pack(U32, 4, 9)  # data: count, then the elements 8-aligned
+    w.align(8)
+    return w
+
+
+_LAYOUT = _layout_writer()
+_LAYOUT_CDR = bytes(_LAYOUT.buf)
+
+
+def spd_matrix_cdr(m_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL,
+                   name: str = 'm_rad2') -> bytes:
+    """:func:`numpy_to_spd_matrix`'s message as serialized CDR bytes, for ``Publisher.publish``:
+    ``serialize_message`` of that message's bytes, with zeros in the alignment padding
+    (:mod:`msg_adapters.cdr`); same arguments, same checks.
+
+    Raises:
+        AdapterError: as :func:`numpy_to_spd_matrix`.
+    """
+    m = check_spd_matrix(m_rad2, symmetry_rtol, name)
+    # the layout is constant; the data follow it 8-aligned, row-major (tobytes: C order)
+    return _LAYOUT_CDR + m.astype('<f8', copy=False).tobytes()
 
 
 def ellipsoid_to_numpy(msg: Any, symmetry_rtol: float = SYMMETRY_RTOL) -> FloatArray:
@@ -161,3 +215,15 @@ def numpy_to_attitude_covariance(c_rad2: ArrayLike, symmetry_rtol: float = SYMME
     As :func:`numpy_to_spd_matrix` (errors name ``c_rad2``).
     """
     return numpy_to_spd_matrix(c_rad2, symmetry_rtol, 'c_rad2')
+
+
+def ellipsoid_cdr(p_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL) -> bytes:
+    """:func:`numpy_to_ellipsoid`'s message as serialized CDR bytes (as :func:`spd_matrix_cdr`,
+    errors name ``p_rad2``)."""
+    return spd_matrix_cdr(p_rad2, symmetry_rtol, 'p_rad2')
+
+
+def attitude_covariance_cdr(c_rad2: ArrayLike, symmetry_rtol: float = SYMMETRY_RTOL) -> bytes:
+    """:func:`numpy_to_attitude_covariance`'s message as serialized CDR bytes (as
+    :func:`spd_matrix_cdr`, errors name ``c_rad2``)."""
+    return spd_matrix_cdr(c_rad2, symmetry_rtol, 'c_rad2')

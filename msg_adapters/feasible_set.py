@@ -11,12 +11,15 @@ from __future__ import annotations
 import array
 from typing import Any
 
+from builtin_interfaces.msg import Time
 import numpy as np
 from numpy.typing import ArrayLike
 from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import Header
 
-from msg_adapters._common import (UINT32_MAX, FloatArray, as_int, get_field, make_header,
+from msg_adapters._common import (UINT32_MAX, FloatArray, as_int, check_header, get_field,
                                   read_header)
+from msg_adapters.cdr import U32, U32_U32, CdrWriter
 from msg_adapters.errors import AdapterError, AdapterReason
 
 VERTEX_FIELDS = ('x', 'y', 'z')
@@ -38,24 +41,79 @@ def _vertices(vertices_rad: ArrayLike, path: str) -> FloatArray:
     return v
 
 
+def check_feasible_set_inputs(stamp_ns: int, frame_id: str, vertices_rad: ArrayLike
+                              ) -> tuple[int, int, FloatArray]:
+    """The checks of :func:`numpy_to_feasible_set` and :func:`feasible_set_cdr` (same
+    arguments): ``(sec, nanosec, vertices (N, 3) float64)``, checked.
+
+    Raises:
+        AdapterError: as :func:`numpy_to_feasible_set`.
+    """
+    sec, nanosec = check_header(stamp_ns, frame_id)
+    return sec, nanosec, _vertices(vertices_rad, 'vertices_rad')
+
+
 def numpy_to_feasible_set(stamp_ns: int, frame_id: str, vertices_rad: ArrayLike) -> PointCloud2:
     """Encode the vertices ``(N, 3)`` (rad, ``frame_id`` = the reference tracker) as the
-    contract's ``feasible_set`` cloud.
+    contract's ``feasible_set`` cloud (:func:`feasible_set_cdr` gives its serialized bytes).
 
     Raises:
         AdapterError: bad stamp or frame, wrong shape, non-finite coordinate.
     """
-    header = make_header(stamp_ns, frame_id)
-    v = _vertices(vertices_rad, 'vertices_rad')
+    sec, nanosec, v = check_feasible_set_inputs(stamp_ns, frame_id, vertices_rad)
     points = np.zeros(v.shape[0], dtype=_VERTEX_DTYPE)
     for i, name in enumerate(VERTEX_FIELDS):
         points[name] = v[:, i]
     fields = [PointField(name=name, offset=8 * i, datatype=PointField.FLOAT64, count=1)
               for i, name in enumerate(VERTEX_FIELDS)]
-    return PointCloud2(header=header, height=1, width=int(v.shape[0]), fields=fields,
+    return PointCloud2(header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id),
+                       height=1, width=int(v.shape[0]), fields=fields,
                        is_bigendian=False, point_step=VERTEX_POINT_STEP,
                        row_step=VERTEX_POINT_STEP * int(v.shape[0]),
                        data=array.array('B', points.tobytes()), is_dense=True)
+
+
+def _fields_writer() -> CdrWriter:
+    """The CDR of the contract's ``fields`` (x, y, z FLOAT64 at 0, 8, 16, count 1), written
+    once at import (its alignments are at most 4)."""
+    w = CdrWriter()
+    w.pack(U32, 4, len(VERTEX_FIELDS))
+    for i, name in enumerate(VERTEX_FIELDS):
+        w.string(name)
+        w.pack(U32, 4, 8 * i)  # offset
+        w.buf += bytes([PointField.FLOAT64])  # datatype (uint8)
+        w.pack(U32, 4, 1)  # count
+    return w
+
+
+_FIELDS = _fields_writer()
+
+
+def feasible_set_cdr(stamp_ns: int, frame_id: str, vertices_rad: ArrayLike) -> bytes:
+    """:func:`numpy_to_feasible_set`'s cloud as serialized CDR bytes, for ``Publisher.publish``:
+    ``serialize_message`` of that message's bytes, with zeros in the alignment padding
+    (:mod:`msg_adapters.cdr`); same arguments, same checks.
+
+    Raises:
+        AdapterError: as :func:`numpy_to_feasible_set`.
+    """
+    return bytes(_feasible_set_writer(stamp_ns, frame_id, vertices_rad).buf)
+
+
+def _feasible_set_writer(stamp_ns: int, frame_id: str, vertices_rad: ArrayLike) -> CdrWriter:
+    """:func:`feasible_set_cdr`'s writer (its padding runs: tests)."""
+    sec, nanosec, v = check_feasible_set_inputs(stamp_ns, frame_id, vertices_rad)
+    n = int(v.shape[0])
+    w = CdrWriter()
+    w.header(sec, nanosec, frame_id)
+    w.pack(U32_U32, 4, 1, n)  # height, width
+    w.extend(_FIELDS, 4)  # fields
+    w.boolean(False)  # is_bigendian
+    w.pack(U32_U32, 4, VERTEX_POINT_STEP, VERTEX_POINT_STEP * n)  # point_step, row_step
+    # data: the points x, y, z float64 at 0, 8, 16 of 24 bytes = the rows of v in C order
+    w.u8_sequence(v.astype('<f8', copy=False).tobytes())
+    w.boolean(True)  # is_dense
+    return w
 
 
 def feasible_set_to_numpy(msg: Any, expected_frame_id: str | None = None

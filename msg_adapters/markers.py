@@ -14,17 +14,16 @@ tools) and :func:`marker_array_cdr` (its serialized CDR bytes, written from the 
 directly, for ``Publisher.publish(bytes)``: the live node's path). Why the second: the hull is
 some 600 points, and a ``geometry_msgs/Point`` object per point (about 0.8 µs to build, then read
 back attribute by attribute by rclpy's C conversion at publish) made the markers the largest
-cost of a live update, about 1.3 ms of some 4 ms; the CDR writer puts the triangles in with one
-``tobytes`` (about 40 µs for the whole array). Both run the same checks
-(:func:`check_marker_inputs`), and the bytes are those ``rclpy.serialization.serialize_message``
-gives for the first's message, up to the alignment padding (zeros here; whatever the buffer
-held there): test_markers.py checks on random inputs that they decode to an equal message, have
-the same length and equal bytes outside the padding.
+cost of a live update, about 1.3 ms of some 4 ms; the CDR writer (:mod:`msg_adapters.cdr`)
+puts the triangles in with one ``tobytes`` (about 40 µs for the whole array). Both run the same
+checks (:func:`check_marker_inputs`), and the bytes are those
+``rclpy.serialization.serialize_message`` gives for the first's message, up to the alignment
+padding (zeros here; whatever the buffer held there): test_markers.py checks on random inputs
+that they decode to an equal message, have the same length and equal bytes outside the padding.
 """
 
 from __future__ import annotations
 
-import struct
 from typing import Any
 
 from builtin_interfaces.msg import Duration
@@ -36,6 +35,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from msg_adapters._common import (CONTRACT_UNIT_TOLERANCE, FloatArray, as_str, check_unit_quat,
                                   make_header)
+from msg_adapters.cdr import F32_4, F64_10, I32_U32, U32, CdrWriter
 from msg_adapters.errors import AdapterError, AdapterReason
 
 ELLIPSOID_ID, HULL_ID, ESTIMATE_ID = 0, 1, 2
@@ -135,79 +135,33 @@ def numpy_to_marker_array(
     return MarkerArray(markers=[ellipsoid, hull, estimate])
 
 
-#: Encapsulation header of little-endian plain CDR (what rmw_fastrtps_cpp writes).
-_CDR_LE = b'\x00\x01\x00\x00'
-_I32_U32 = struct.Struct('<iI')
-_U32 = struct.Struct('<I')
-_F64_10 = struct.Struct('<10d')
-_F32_4 = struct.Struct('<4f')
-_ZEROS = bytes(8)
-
-
-class _CdrWriter:
-    """Little-endian plain CDR (XCDR1) of fields written in declaration order: each primitive
-    aligned to its own size, relative to the start of the body (after the 4-byte encapsulation
-    header); a string is its uint32 length (terminating NUL included), UTF-8 bytes and the NUL;
-    a sequence its uint32 count, then its elements."""
-
-    def __init__(self) -> None:
-        self.buf = bytearray(_CDR_LE)
-        #: (offset, length) of every padding run written (tests)
-        self.padding: list[tuple[int, int]] = []
-
-    def align(self, n: int) -> None:
-        pad = -(len(self.buf) - len(_CDR_LE)) % n
-        if pad:
-            self.padding.append((len(self.buf), pad))
-            self.buf += _ZEROS[:pad]
-
-    def pack(self, fmt: struct.Struct, alignment: int, *values: Any) -> None:
-        self.align(alignment)
-        self.buf += fmt.pack(*values)
-
-    def string(self, text: str) -> None:
-        raw = text.encode('utf-8')
-        self.pack(_U32, 4, len(raw) + 1)
-        self.buf += raw
-        self.buf += b'\x00'
-
-    def boolean(self, value: bool) -> None:
-        self.buf += b'\x01' if value else b'\x00'
-
-    def f64_block(self, a: FloatArray) -> None:
-        """The elements of ``a`` as consecutive float64 (a sequence of Points: 8-aligned)."""
-        if a.size:
-            self.align(8)
-            self.buf += a.astype('<f8', copy=False).tobytes()
-
-
-def _write_marker(w: _CdrWriter, sec: int, nanosec: int, frame_id: str, ns: str,
+def _write_marker(w: CdrWriter, sec: int, nanosec: int, frame_id: str, ns: str,
                   marker_id: int, kind: int, pose_scale: tuple[float, ...],
                   points: FloatArray) -> None:
     """One ``visualization_msgs/Marker`` as :func:`_marker` builds it: ``pose_scale`` the 10
     float64 of position, orientation (x, y, z, w) and scale; ``points`` ``(T, 3, 3)``."""
-    w.pack(_I32_U32, 4, sec, nanosec)  # header.stamp
+    w.pack(I32_U32, 4, sec, nanosec)  # header.stamp
     w.string(frame_id)
     w.string(ns)
-    w.pack(_I32_U32, 4, marker_id, kind)  # id, type (both int32; kind >= 0)
-    w.pack(_U32, 4, Marker.ADD)  # action
-    w.pack(_F64_10, 8, *pose_scale)
-    w.pack(_F32_4, 4, *_COLOURS[marker_id])
-    w.pack(_I32_U32, 4, 0, 0)  # lifetime
+    w.pack(I32_U32, 4, marker_id, kind)  # id, type (both int32; kind >= 0)
+    w.pack(U32, 4, Marker.ADD)  # action
+    w.pack(F64_10, 8, *pose_scale)
+    w.pack(F32_4, 4, *_COLOURS[marker_id])
+    w.pack(I32_U32, 4, 0, 0)  # lifetime
     w.boolean(False)  # frame_locked
-    w.pack(_U32, 4, points.shape[0] * 3)  # points
+    w.pack(U32, 4, points.shape[0] * 3)  # points
     w.f64_block(points)
-    w.pack(_U32, 4, 0)  # colors
+    w.pack(U32, 4, 0)  # colors
     w.string('')  # texture_resource
-    w.pack(_I32_U32, 4, 0, 0)  # texture.header.stamp
+    w.pack(I32_U32, 4, 0, 0)  # texture.header.stamp
     w.string('')  # texture.header.frame_id
     w.string('')  # texture.format
-    w.pack(_U32, 4, 0)  # texture.data
-    w.pack(_U32, 4, 0)  # uv_coordinates
+    w.pack(U32, 4, 0)  # texture.data
+    w.pack(U32, 4, 0)  # uv_coordinates
     w.string('')  # text
     w.string('')  # mesh_resource
     w.string('')  # mesh_file.filename
-    w.pack(_U32, 4, 0)  # mesh_file.data
+    w.pack(U32, 4, 0)  # mesh_file.data
     w.boolean(False)  # mesh_use_embedded_materials
 
 
@@ -238,15 +192,15 @@ def marker_array_cdr(
 def _marker_array_writer(stamp_ns: int, frame_id: str, ns: str, center_m: ArrayLike,
                          orientation_xyzw: ArrayLike, axis_lengths_m: ArrayLike,
                          hull_triangles_m: ArrayLike, estimate_diameter_m: float
-                         ) -> _CdrWriter:
+                         ) -> CdrWriter:
     """:func:`marker_array_cdr`'s writer (its padding runs: tests)."""
     header, c, q, axes, tri, d = check_marker_inputs(
         stamp_ns, frame_id, ns, center_m, orientation_xyzw, axis_lengths_m, hull_triangles_m,
         estimate_diameter_m)
     sec, nanosec = header.stamp.sec, header.stamp.nanosec
     cx, cy, cz = c.tolist()
-    w = _CdrWriter()
-    w.pack(_U32, 4, 3)  # markers
+    w = CdrWriter()
+    w.pack(U32, 4, 3)  # markers
     _write_marker(w, sec, nanosec, frame_id, ns, ELLIPSOID_ID, Marker.SPHERE,
                   (cx, cy, cz, *q.tolist(), *axes.tolist()), _NO_POINTS)
     _write_marker(w, sec, nanosec, frame_id, ns, HULL_ID, Marker.TRIANGLE_LIST,

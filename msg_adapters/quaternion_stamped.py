@@ -11,19 +11,22 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Quaternion, QuaternionStamped
 import numpy as np
 from numpy.typing import ArrayLike
+from std_msgs.msg import Header
 
 from msg_adapters._common import (
     CONTRACT_UNIT_TOLERANCE,
     FloatArray,
     as_finite_float,
+    check_header,
     check_unit_quat,
     get_field,
-    make_header,
     read_header,
 )
+from msg_adapters.cdr import CdrWriter
 
 _COMPONENTS = ('x', 'y', 'z', 'w')
 _COMPONENT_PATHS = tuple(f'quaternion.{c}' for c in _COMPONENTS)
@@ -65,13 +68,30 @@ def quaternion_stamped_to_numpy(
     return stamp_ns, check_unit_quat(q, 'quaternion', unit_tolerance)
 
 
+def check_quaternion_stamped_inputs(
+    stamp_ns: int,
+    q_xyzw: ArrayLike,
+    frame_id: str,
+    unit_tolerance: float = CONTRACT_UNIT_TOLERANCE,
+) -> tuple[int, int, FloatArray]:
+    """The checks of :func:`numpy_to_quaternion_stamped` and :func:`quaternion_stamped_cdr`
+    (same arguments): ``(sec, nanosec, q (4,))``, checked.
+
+    Raises:
+        AdapterError: as :func:`numpy_to_quaternion_stamped`.
+    """
+    sec, nanosec = check_header(stamp_ns, frame_id)
+    return sec, nanosec, check_unit_quat(q_xyzw, 'q_xyzw', unit_tolerance)
+
+
 def numpy_to_quaternion_stamped(
     stamp_ns: int,
     q_xyzw: ArrayLike,
     frame_id: str,
     unit_tolerance: float = CONTRACT_UNIT_TOLERANCE,
 ) -> QuaternionStamped:
-    """Build a ``QuaternionStamped``.
+    """Build a ``QuaternionStamped`` (:func:`quaternion_stamped_cdr` gives its serialized
+    bytes).
 
     Args:
         stamp_ns: stamp in integer nanoseconds, ``0 <= stamp_ns`` (``sec`` must fit int32).
@@ -82,7 +102,34 @@ def numpy_to_quaternion_stamped(
     Raises:
         AdapterError: bad stamp, empty frame, wrong shape, non-finite or non-unit quaternion.
     """
-    header = make_header(stamp_ns, frame_id)
-    q = check_unit_quat(q_xyzw, 'q_xyzw', unit_tolerance)
-    x, y, z, w = (float(c) for c in q)
-    return QuaternionStamped(header=header, quaternion=Quaternion(x=x, y=y, z=z, w=w))
+    sec, nanosec, q = check_quaternion_stamped_inputs(stamp_ns, q_xyzw, frame_id, unit_tolerance)
+    x, y, z, w = q.tolist()  # Python floats, the same values as float() of each
+    return QuaternionStamped(header=Header(stamp=Time(sec=sec, nanosec=nanosec),
+                                           frame_id=frame_id),
+                             quaternion=Quaternion(x=x, y=y, z=z, w=w))
+
+
+def quaternion_stamped_cdr(
+    stamp_ns: int,
+    q_xyzw: ArrayLike,
+    frame_id: str,
+    unit_tolerance: float = CONTRACT_UNIT_TOLERANCE,
+) -> bytes:
+    """:func:`numpy_to_quaternion_stamped`'s message as serialized CDR bytes, for
+    ``Publisher.publish``: ``serialize_message`` of that message's bytes, with zeros in the
+    alignment padding (:mod:`msg_adapters.cdr`); same arguments, same checks.
+
+    Raises:
+        AdapterError: as :func:`numpy_to_quaternion_stamped`.
+    """
+    return bytes(_quaternion_stamped_writer(stamp_ns, q_xyzw, frame_id, unit_tolerance).buf)
+
+
+def _quaternion_stamped_writer(stamp_ns: int, q_xyzw: ArrayLike, frame_id: str,
+                               unit_tolerance: float) -> CdrWriter:
+    """:func:`quaternion_stamped_cdr`'s writer (its padding runs: tests)."""
+    sec, nanosec, q = check_quaternion_stamped_inputs(stamp_ns, q_xyzw, frame_id, unit_tolerance)
+    w = CdrWriter()
+    w.header(sec, nanosec, frame_id)
+    w.f64_block(q)  # quaternion: x, y, z, w
+    return w

@@ -36,7 +36,7 @@ def _vertices(vertices_rad: ArrayLike, path: str) -> FloatArray:
                            f'{type(vertices_rad).__name__}') from None
     if v.ndim != 2 or v.shape[1] != 3:
         raise AdapterError(path, f'expected shape (N, 3), got {v.shape}')
-    if not np.all(np.isfinite(v)):
+    if not np.isfinite(v).all():  # (the method: np.all's dispatch costs a microsecond)
         raise AdapterError(path, 'non-finite vertex coordinate', AdapterReason.NON_FINITE_VALUE)
     return v
 

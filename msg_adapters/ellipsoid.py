@@ -10,7 +10,9 @@ Two topics of the contract carry one, in the same layout: the matrix row-major i
   :func:`numpy_to_attitude_covariance`).
 
 Both pairs are :func:`spd_matrix_to_numpy` / :func:`numpy_to_spd_matrix`, with the argument's
-name in the writer's errors.
+name in the writer's errors. Each writer has a serialized twin (:func:`spd_matrix_cdr`,
+:func:`ellipsoid_cdr`, :func:`attitude_covariance_cdr`: the CDR bytes for
+``Publisher.publish``), running the same checks (:func:`check_spd_matrix`).
 """
 
 from __future__ import annotations

@@ -3,7 +3,9 @@
 Contract (``docs/interfaces.md``, version 2): ``/alignment/<name>/feasible_set`` lists the
 vertices of the exact feasible set of θ as points with fields ``x, y, z`` (FLOAT64, offsets 0, 8,
 16, ``point_step = 24``), in rad, in the ``<ref>`` frame; ``height = 1``, ``width = N``,
-little-endian, ``is_dense = true``.
+little-endian, ``is_dense = true``. The writer has a serialized twin, :func:`feasible_set_cdr`
+(the CDR bytes for ``Publisher.publish``), running the same checks
+(:func:`check_feasible_set_inputs`).
 """
 
 from __future__ import annotations

@@ -3,7 +3,9 @@
 Quaternions are in ROS order ``(x, y, z, w)`` (Hamilton; the project's conventions are in
 ``docs/conventions.md``).
 Used for ``/<name>/attitude`` (frame ``icrf``) and the alignment node's
-``relative_attitude`` / ``misalignment`` outputs (frame ``<ref>``).
+``relative_attitude`` / ``misalignment`` outputs (frame ``<ref>``). The writer has a serialized
+twin, :func:`quaternion_stamped_cdr` (the CDR bytes for ``Publisher.publish``), running the same
+checks (:func:`check_quaternion_stamped_inputs`).
 """
 
 from __future__ import annotations

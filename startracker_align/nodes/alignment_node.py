@@ -55,6 +55,12 @@ attitude by publication sequence number, as the ellipsoid), published back to ba
 callback right after the pair outputs of that exposure, every one (``publish_rate_limit_hz`` is
 per aligned tracker and does not apply), exactly the rows of ``process --attitude``; a
 non-finite (or refused) one is not published and is counted under the reference tracker.
+Every output but the diagnostics is published as its serialized CDR bytes, written straight
+from the numpy arrays by the adapters' ``*_cdr`` twins (``quaternion_stamped_cdr``,
+``ellipsoid_cdr``, ``feasible_set_cdr``, ``attitude_covariance_cdr``, ``marker_array_cdr``):
+the same checks as the rclpy-message builders and the bytes ``serialize_message`` gives for
+their messages (zeros in the alignment padding), without an rclpy message object per output
+(about 10-30 µs each to build and convert).
 ``/diagnostics`` (``DiagnosticArray``, every ``diagnostics_period_s``): one status per pair,
 named ``<ref>-<name>``, see :meth:`AlignmentNode.pair_status`.
 
@@ -129,10 +135,9 @@ from startracker_align.core.markers import (ESTIMATE_DIAMETER_ARCSEC, ellipsoid_
                                             hull_triangles_arcsec)
 from startracker_align.core.reasons import DropReason
 from startracker_align.core.rotations import ARCSEC_PER_RAD
-from msg_adapters import (AdapterError, make_diagnostic_array,
-                          numpy_to_attitude_covariance, numpy_to_diagnostic_status,
-                          numpy_to_ellipsoid, numpy_to_feasible_set,
-                          numpy_to_quaternion_stamped)
+from msg_adapters import (AdapterError, attitude_covariance_cdr, ellipsoid_cdr,
+                          feasible_set_cdr, make_diagnostic_array, numpy_to_diagnostic_status,
+                          quaternion_stamped_cdr)
 from msg_adapters.markers import check_marker_inputs, marker_array_cdr
 from msg_adapters.diagnostics import OK, WARN
 from startracker_align.nodes._main import run_node
@@ -506,10 +511,10 @@ class AlignmentNode(Node):
              update.misalignment_rotvec_rad, update.ellipsoid_rad2,
              update.feasible_set_vertices_rad),
             lambda: (
-                numpy_to_quaternion_stamped(update.stamp_ns, update.relative_attitude_xyzw, ref),
-                numpy_to_quaternion_stamped(update.stamp_ns, update.misalignment_xyzw, ref),
-                numpy_to_ellipsoid(update.ellipsoid_rad2),
-                numpy_to_feasible_set(update.stamp_ns, ref, update.feasible_set_vertices_rad),
+                quaternion_stamped_cdr(update.stamp_ns, update.relative_attitude_xyzw, ref),
+                quaternion_stamped_cdr(update.stamp_ns, update.misalignment_xyzw, ref),
+                ellipsoid_cdr(update.ellipsoid_rad2),
+                feasible_set_cdr(update.stamp_ns, ref, update.feasible_set_vertices_rad),
                 self._markers(update, not limited and pubs[4].get_subscription_count() > 0)))
         if msgs is None or limited:
             return False
@@ -571,9 +576,9 @@ class AlignmentNode(Node):
         msgs = self._output_messages(
             ref, f'{ref}: fused attitude', fused.stamp_ns,
             (fused.q_ref_in_icrf_xyzw, fused.covariance_rad2),
-            lambda: (numpy_to_quaternion_stamped(fused.stamp_ns, fused.q_ref_in_icrf_xyzw,
-                                                 ATTITUDE_FRAME_ID),
-                     numpy_to_attitude_covariance(fused.covariance_rad2)))
+            lambda: (quaternion_stamped_cdr(fused.stamp_ns, fused.q_ref_in_icrf_xyzw,
+                                            ATTITUDE_FRAME_ID),
+                     attitude_covariance_cdr(fused.covariance_rad2)))
         if msgs is None:
             return False
         for pub, msg in zip(self._attitude_outputs, msgs):

@@ -71,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
             wire.append(('stars', t, serialize_message(
                 stars_to_pointcloud2(e.stamp_ns, t, e.stars))))
     doc = yaml.safe_load((config / 'alignment.yaml').read_text(encoding='utf-8'))
-    overrides = [Parameter(k, value=v) for k, v in doc['alignment_node']['ros__parameters'].items()]
+    params = doc['alignment_node']['ros__parameters']
+    overrides = [Parameter(k, value=v) for k, v in params.items()]
     rclpy.init()
 
     def calls(node: Any) -> list[tuple[Any, Any]]:
@@ -98,8 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         node.destroy_node()
         best_w, best_c = min(best_w, w), min(best_c, c)
     n = args.exposures
-    print(f'| node tree | exposures | updates published | µs per exposure, wall | CPU |')
-    print(f'|---|---|---|---|---|')
+    print('| node tree | exposures | updates published | µs per exposure, wall | CPU |')
+    print('|---|---|---|---|---|')
     print(f'| {tree} | {n} | {published} | {1e6 * best_w / n:.0f} | {1e6 * best_c / n:.0f} |')
     if args.profile:
         import cProfile

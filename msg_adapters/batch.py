@@ -23,6 +23,7 @@ import array
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from msg_adapters._common import (
     CONTRACT_UNIT_TOLERANCE,
@@ -208,6 +209,29 @@ def pointcloud2_batch(
     return out
 
 
+def _unit_rows(vectors: FloatArray, unit_tolerance: float) -> NDArray[np.bool_]:
+    """Per row of ``vectors`` ``(k, 3)``: ``| ||v|| - 1 | <= unit_tolerance - NORM_MARGIN``, the
+    unit test of ``_check_stars`` with the margin to spare (a NaN or Inf fails it: the row is
+    then also proven finite)."""
+    with np.errstate(over='ignore', invalid='ignore'):
+        norm = np.sqrt(np.einsum('ij,ij->i', vectors, vectors))
+        unit: NDArray[np.bool_] = np.abs(norm - 1.0) <= unit_tolerance - NORM_MARGIN
+    return unit
+
+
+def _stars_proven(measured: FloatArray, catalog: FloatArray, star_id: NDArray[np.uint32],
+                  magnitude: NDArray[np.float32], unit_tolerance: float) -> bool:
+    """Every value check of ``_check_stars`` passes for one cloud's columns, with the rules
+    :func:`_decode_group` proves for a group: both vectors of every star by
+    :func:`_unit_rows`, no infinite magnitude, distinct non-zero ids."""
+    if not _unit_rows(np.concatenate((measured, catalog)), unit_tolerance).all():
+        return False
+    if np.isinf(magnitude).any():
+        return False
+    known = [i for i in star_id.tolist() if i != 0]  # a few stars: a set beats numpy masking
+    return len(set(known)) == len(known)
+
+
 def _decode_group(layout: _Layout, members: list[tuple[int, int, int, Any]],
                   unit_tolerance: float) -> list[tuple[int, int, StarArrays]]:
     """Clouds of one validated layout: one decode of all their points, the value checks of
@@ -218,13 +242,8 @@ def _decode_group(layout: _Layout, members: list[tuple[int, int, int, Any]],
     points = np.frombuffer(b''.join(data for _, _, _, data in members), dtype=layout.dtype,
                            count=total)
     measured, catalog, star_id, magnitude = star_columns(points, layout, total)
-    point_ok = np.ones(total, dtype=bool)
-    limit = unit_tolerance - NORM_MARGIN
-    with np.errstate(over='ignore', invalid='ignore'):
-        for vectors in (measured, catalog):
-            norm = np.sqrt(np.einsum('ij,ij->i', vectors, vectors))
-            point_ok &= np.abs(norm - 1.0) <= limit
-    point_ok &= ~np.isinf(magnitude)
+    unit = _unit_rows(np.concatenate((measured, catalog)), unit_tolerance)
+    point_ok = unit[:total] & unit[total:] & ~np.isinf(magnitude)
     cloud = np.repeat(np.arange(len(members), dtype=np.int64), counts)
     cloud_ok = np.logical_and.reduceat(point_ok, starts[:-1])  # every cloud has >= 1 point
     # duplicate non-zero ids within one cloud: sort (cloud, id) pairs, compare neighbours

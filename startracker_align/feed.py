@@ -16,6 +16,13 @@ A message the adapters refuse is counted with :meth:`AlignmentEngine.reject` und
 adapter's :class:`~msg_adapters.AdapterReason` to (one table), and reported to the optional
 ``on_refused`` callback (the node logs it, throttled); it leaves the estimate unchanged.
 Clouds of more than ``max_stars_per_frame`` points are refused by the adapter before decoding.
+
+Serialized messages (their CDR bytes: a raw subscription, a bag) go through
+:meth:`EngineFeed.attitude_cdr` / :meth:`EngineFeed.stars_cdr` / :meth:`EngineFeed.many_cdr`:
+``msg_adapters.wire`` reads the values straight from the bytes when it proves them valid, and
+anything else is deserialized by the caller's function and fed as a message: the outcome of
+every message is that of :meth:`EngineFeed.attitude` / :meth:`EngineFeed.stars` on the
+deserialized message.
 """
 
 from __future__ import annotations
@@ -35,6 +42,12 @@ from msg_adapters import (
 from msg_adapters._common import CONTRACT_UNIT_TOLERANCE
 from msg_adapters.batch import NORM_MARGIN, pointcloud2_batch, quaternion_stamped_batch
 from msg_adapters.star_cloud import STAR_UNIT_TOLERANCE
+from msg_adapters.wire import (
+    quaternion_stamped_batch_cdr,
+    quaternion_stamped_from_cdr,
+    stars_batch_cdr,
+    stars_from_cdr,
+)
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
 from startracker_align.core.reasons import DropReason
@@ -46,10 +59,15 @@ ATTITUDE_FRAME_ID = 'icrf'
 
 # What the adapters prove, so that the engine need not check it again (``prevalidated``):
 #: A quaternion the adapters accept (per message: ``| sqrt(q.q) - 1 | <= tolerance``, the very
-#: test of ``validate_unit_quat``; batch: the same with NORM_MARGIN to spare) passes the
-#: engine's unit-quaternion check when the adapters' tolerance is not larger.
+#: test of ``validate_unit_quat``; batch: the same with NORM_MARGIN to spare; the wire readers
+#: ``msg_adapters.wire``: the same with NORM_MARGIN to spare, the norm a sum of four squares
+#: whose rounding differs from the dot product's by ~1e-16, far inside the margin) is a finite
+#: float64 ``(4,)`` array that passes the engine's unit-quaternion check when the adapters'
+#: tolerance is not larger.
 _ADAPTERS_PROVE_QUATERNION = CONTRACT_UNIT_TOLERANCE <= UNIT_QUAT_TOLERANCE
-#: A cloud the batch adapter accepts has finite vectors with ``| ||v|| - 1 | <= e``,
+#: A cloud the batch adapter accepts (and the wire readers, which prove it with the batch's own
+#: functions: ``batch._unit_rows``, the same id rule) has finite vectors with
+#: ``| ||v|| - 1 | <= e``,
 #: ``e = STAR_UNIT_TOLERANCE - NORM_MARGIN`` (plus 1e-15 for the norm's rounding) and distinct
 #: non-zero ids; the engine's test is ``| ||v||^2 - 1 | <= 2 UNIT_VECTOR_TOLERANCE`` (rounding
 #: ~1e-15): implied when ``2 e + e^2`` stays below it with that to spare. (The per-message
@@ -171,6 +189,39 @@ class EngineFeed:
         return self._output(self.engine.add_stars(tracker, stamp_ns, star_frame(arrays),
                                                   receive_ns))
 
+    def attitude_cdr(self, tracker: str, raw: bytes | memoryview, receive_ns: int | None,
+                     deserialize: Callable[[bytes | memoryview], Any]) -> FeedOutput:
+        """:meth:`attitude` of a serialized message (its CDR bytes), read in one step.
+
+        Args:
+            tracker, receive_ns: as :meth:`attitude`.
+            raw: the message's CDR bytes.
+            deserialize: ``deserialize(raw) -> message``, called only when the wire reader
+                (:func:`~msg_adapters.wire.quaternion_stamped_from_cdr`) does not prove the
+                bytes valid; the message then goes through :meth:`attitude` (the per-message
+                adapter refuses it with its own error, or accepts it). Its exceptions propagate
+                unchanged, nothing counted: as when the caller deserializes before feeding.
+
+        Returns:
+            As :meth:`attitude`: the same outcome as :meth:`attitude` of the deserialized
+            message.
+        """
+        read = quaternion_stamped_from_cdr(raw, expected_frame_id=ATTITUDE_FRAME_ID)
+        if read is None:
+            return self.attitude(tracker, deserialize(raw), receive_ns)
+        return self._proven_attitude(tracker, read, receive_ns)
+
+    def stars_cdr(self, tracker: str, raw: bytes | memoryview, receive_ns: int | None,
+                  deserialize: Callable[[bytes | memoryview], Any]) -> FeedOutput:
+        """:meth:`stars` of a serialized message, read in one step
+        (:func:`~msg_adapters.wire.stars_from_cdr`); args and returns as
+        :meth:`attitude_cdr`."""
+        read = stars_from_cdr(raw, expected_frame_id=tracker,
+                              max_points=self.engine.cfg.max_stars_per_frame)
+        if read is None:
+            return self.stars(tracker, deserialize(raw), receive_ns)
+        return self._proven_stars(tracker, read, receive_ns)
+
     def many(self, items: Sequence[tuple[str, str, Any, int | None]]) -> list[FeedOutput]:
         """Feed many messages in order, read by the batch adapters (``msg_adapters.batch``):
         the same outcome per message as :meth:`attitude` / :meth:`stars` one by one.
@@ -189,6 +240,30 @@ class EngineFeed:
         in ``items`` order either way. ``max_stars_per_frame`` is the engine's at the call
         (:attr:`engine` must not be replaced during it).
         """
+        return self._many(items, quaternion_stamped_batch, pointcloud2_batch, None)
+
+    def many_cdr(self, items: Sequence[tuple[str, str, bytes | memoryview, int | None]],
+                 deserialize: Callable[[str, bytes | memoryview], Any]) -> list[FeedOutput]:
+        """:meth:`many` of serialized messages, read in one step by the wire readers
+        (:func:`~msg_adapters.wire.quaternion_stamped_batch_cdr`,
+        :func:`~msg_adapters.wire.stars_batch_cdr`): the same outcome per message as
+        :meth:`attitude_cdr` / :meth:`stars_cdr` one by one.
+
+        Args:
+            items: ``(kind, tracker, raw, receive_ns)`` in arrival order, ``raw`` the CDR bytes.
+            deserialize: ``deserialize(kind, raw) -> message`` for the messages the wire
+                readers do not prove valid (then fed through :meth:`attitude` / :meth:`stars`);
+                called in ``items`` order as they are fed, its exceptions propagate unchanged.
+        """
+        return self._many(items, quaternion_stamped_batch_cdr, stars_batch_cdr, deserialize)
+
+    def _many(self, items: Sequence[tuple[str, str, Any, int | None]],
+              read_attitudes: Callable[..., Sequence[Any]],
+              read_stars: Callable[..., Sequence[Any]],
+              deserialize: Callable[[str, Any], Any] | None) -> list[FeedOutput]:
+        """:meth:`many` with the given batch readers; a payload they leave (``None``) goes
+        through :meth:`attitude` / :meth:`stars`, ``deserialize(kind, payload)`` first if
+        given."""
         groups: dict[tuple[str, str], list[int]] = {}
         for i, (kind, tracker, _, _) in enumerate(items):
             if kind not in ('attitude', 'stars'):
@@ -197,28 +272,37 @@ class EngineFeed:
         values: list[Any] = [None] * len(items)
         max_points = self.engine.cfg.max_stars_per_frame
         for (kind, tracker), idx in groups.items():
-            msgs = [items[i][2] for i in idx]
+            payloads = [items[i][2] for i in idx]
             read: Sequence[Any]
             if kind == 'attitude':
-                read = quaternion_stamped_batch(msgs, expected_frame_id=ATTITUDE_FRAME_ID)
+                read = read_attitudes(payloads, expected_frame_id=ATTITUDE_FRAME_ID)
             else:
-                read = pointcloud2_batch(msgs, expected_frame_id=tracker, max_points=max_points)
+                read = read_stars(payloads, expected_frame_id=tracker, max_points=max_points)
             for i, v in zip(idx, read):
                 values[i] = v
         out = []
-        for (kind, tracker, msg, receive_ns), v in zip(items, values):
-            if v is None:
-                out.append((self.attitude if kind == 'attitude' else self.stars)(
-                    tracker, msg, receive_ns))
-            elif kind == 'attitude':
-                out.append(self._output(self.engine.add_attitude(
-                    tracker, v[0], v[1], receive_ns,
-                    prevalidated=_ADAPTERS_PROVE_QUATERNION)))
-            else:
-                out.append(self._output(self.engine.add_stars(
-                    tracker, v[0], star_frame(v[1]), receive_ns,
-                    prevalidated=_BATCH_PROVES_STARS)))
+        for (kind, tracker, payload, receive_ns), v in zip(items, values):
+            if v is not None:
+                out.append((self._proven_attitude if kind == 'attitude' else self._proven_stars)(
+                    tracker, v, receive_ns))
+                continue
+            msg = payload if deserialize is None else deserialize(kind, payload)
+            out.append((self.attitude if kind == 'attitude' else self.stars)(
+                tracker, msg, receive_ns))
         return out
+
+    def _proven_attitude(self, tracker: str, read: tuple[int, FloatArray],
+                         receive_ns: int | None) -> FeedOutput:
+        """An attitude the batch or wire readers proved valid: ``(stamp_ns, q_xyzw)``."""
+        return self._output(self.engine.add_attitude(
+            tracker, read[0], read[1], receive_ns, prevalidated=_ADAPTERS_PROVE_QUATERNION))
+
+    def _proven_stars(self, tracker: str, read: tuple[int, StarArrays],
+                      receive_ns: int | None) -> FeedOutput:
+        """A cloud the batch or wire readers proved valid: ``(stamp_ns, stars)``."""
+        return self._output(self.engine.add_stars(
+            tracker, read[0], star_frame(read[1]), receive_ns,
+            prevalidated=_BATCH_PROVES_STARS))
 
     def _output(self, updates: list[PairUpdate]) -> FeedOutput:
         """The updates and every fused attitude the engine holds: taken after every message

@@ -137,6 +137,11 @@ def process_bag(
         ProcessError: wrong topic types, missing topics, one tracker only, no usable exposure.
     """
     decode = message_decoder(decoder)
+    msgtypes = {'attitude': ATTITUDE_MSGTYPE, 'stars': STARS_MSGTYPE}
+
+    def fallback(kind: str, raw: bytes | memoryview) -> Any:
+        return decode(msgtypes[kind], raw)
+
     result = OfflineResult(config=cfg, bag=str(bag_path))
     with open_bag(bag_path) as bag:
         _check_tracker_topics(bag.topics, cfg)
@@ -148,12 +153,18 @@ def process_bag(
             route[f'/{name}/stars'] = ('stars', name)
         total = sum(bag.message_counts.get(t, 0) for t in route)
         messages = iter(bag.messages([t for t in route if t in bag.topics]))
-        # BATCH_MESSAGES at a time through the batch adapters (EngineFeed.many: the same
-        # outcome per message as one by one, fewer numpy calls); the engine sees them in order
+        # BATCH_MESSAGES at a time through the batch readers (the same outcome per message as
+        # one by one, fewer numpy calls); the engine sees them in order. The built-in decoder:
+        # the wire readers straight from the CDR bytes (EngineFeed.many_cdr), the built-in
+        # decoder for what they leave; the others: decoded, then the batch adapters (many).
         while chunk := list(itertools.islice(messages, BATCH_MESSAGES)):
-            items = [(*route[m.topic], decode(m.msgtype, m.cdr_bytes), m.log_time_ns)
-                     for m in chunk]
-            for out in feed.many(items):
+            if decoder == 'builtin':
+                outs = feed.many_cdr([(*route[m.topic], m.cdr_bytes, m.log_time_ns)
+                                      for m in chunk], fallback)
+            else:
+                outs = feed.many([(*route[m.topic], decode(m.msgtype, m.cdr_bytes),
+                                   m.log_time_ns) for m in chunk])
+            for out in outs:
                 for update in out.updates:
                     result.history.append(update)
                     result.final[update.tracker] = update

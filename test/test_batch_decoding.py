@@ -181,6 +181,13 @@ def _stream(bag, cfg):
             first[('attitude', tracker)]).values()]
     bad += [('stars', 'st2', m) for m in _bad_clouds(
         first[('stars', 'st2')], 'st2', cfg.max_stars_per_frame).values()]
+    return with_malformations(items, bad)
+
+
+def with_malformations(items, bad):
+    """``items`` (``(kind, tracker, msg, receive_ns)``) with every ``(kind, tracker, msg)`` of
+    ``bad`` replacing one message of its kind and tracker in the second half, and inserted once
+    more early on."""
     out = list(items)
     for j, (kind, tracker, msg) in enumerate(bad):
         # replace a message of that kind and tracker somewhere in the second half ...

@@ -49,14 +49,12 @@ from startracker_align.bags import (  # noqa: E402
     decode_tracker_message,
     open_bag,
 )
-from startracker_align.core.config import AlignmentConfig  # noqa: E402
 from startracker_align.core.engine import AlignmentEngine  # noqa: E402
-from startracker_align.core.simulator import load_scenario  # noqa: E402
-from startracker_align.demo import config_path  # noqa: E402
 from startracker_align.feed import EngineFeed  # noqa: E402
-from startracker_align.offline.simulate import write_scenario_bag  # noqa: E402
+# the paper bag of 60 exposures and the node's configuration, the refusal and update keys
+import test_batch_decoding  # noqa: E402
+from test_batch_decoding import EXPOSURES, _refusal, _update_key  # noqa: E402
 
-EXPOSURES = 60
 TOL = CONTRACT_UNIT_TOLERANCE
 MAX_POINTS = 100
 #: Inside the tolerance by far more than NORM_MARGIN (1e-12): such values must be read.
@@ -267,22 +265,14 @@ def test_random_valid_clouds_are_read_with_the_adapters_values(cases):
 
 
 # -- (b) malformed messages -------------------------------------------------------------------
-@pytest.fixture(scope='module')
-def bag(tmp_path_factory):
-    path = tmp_path_factory.mktemp('wire') / 'paper'
-    scenario = load_scenario('paper')
-    write_scenario_bag(scenario, EXPOSURES * scenario.period_ns / 1e9, path, 'mcap')
-    return path
+#: The paper bag of EXPOSURES exposures and the node's configuration (module fixtures).
+bag = test_batch_decoding.bag
+cfg = test_batch_decoding.cfg
 
 
-@pytest.fixture(scope='module')
-def cfg():
-    return AlignmentConfig.from_yaml(config_path('alignment.yaml'))
-
-
-def _raw_items(bag):
+def _raw_items(path):
     """``(kind, tracker, cdr_bytes, log_time_ns)`` of every tracker message."""
-    with open_bag(bag) as reader:
+    with open_bag(path) as reader:
         return [(m.topic.split('/')[2], m.topic.split('/')[1], m.cdr_bytes, m.log_time_ns)
                 for m in reader.messages()]
 
@@ -475,57 +465,55 @@ def _first(items, kind, tracker):
     return next(r for k, t, r, _ in items if (k, t) == (kind, tracker))
 
 
-def test_malformed_attitudes_are_none_or_the_adapters_values(bag):
-    raw = _first(_raw_items(bag), 'attitude', 'st1')
-    cases = bad_attitudes(raw)
+def _check_malformed(cases, read_one, read_batch, reference, assert_rule, left, not_plain):
+    """Every case read alone and in one batch: None or the adapter's values; the ``ok: `` cases
+    and ``left`` are accepted by rclpy + the adapter (``left`` not proven by the wire reader,
+    the others read); ``not_plain`` are left to rclpy whatever it makes of them; every other
+    case is refused by the adapter or undecodable, and None."""
     assert len(cases) >= 30
-    # accepted by rclpy and the adapter, not proven here (within the margin; big-endian CDR)
-    left = ('ok: norm inside tolerance by less than the margin', 'big-endian encapsulation')
-    values = quaternion_stamped_batch_cdr(list(cases.values()), 'icrf')
+    values = read_batch(list(cases.values()))
     for (name, bad), batch in zip(cases.items(), values):
-        value = quaternion_stamped_from_cdr(bad, 'icrf')
-        assert_attitude_rule(bad, value)
-        assert_attitude_rule(bad, batch)
-        ref = adapter_attitude(bad)
+        value = read_one(bad)
+        assert_rule(bad, value)
+        assert_rule(bad, batch)
+        ref = reference(bad)
         if name.startswith('ok: ') or name in left:
             assert not isinstance(ref, str), name
             if name in left:
                 assert value is None and batch is None, name
             else:  # a plain valid message is read, not left to the adapter
                 assert value is not None and batch is not None, name
-        elif name in ('frame without NUL', 'frame with inner NUL', 'frame not UTF-8',
-                      'frame length one longer'):
-            assert value is None, name  # not plain: left to rclpy, whatever it makes of it
+        elif name in not_plain:
+            assert value is None, name
         else:
-            assert isinstance(ref, str), name  # the adapter refuses, or rclpy cannot decode
+            assert isinstance(ref, str), name
             assert value is None and batch is None, name
+
+
+def test_malformed_attitudes_are_none_or_the_adapters_values(bag):
+    raw = _first(_raw_items(bag), 'attitude', 'st1')
+    _check_malformed(
+        bad_attitudes(raw), lambda r: quaternion_stamped_from_cdr(r, 'icrf'),
+        lambda rs: quaternion_stamped_batch_cdr(rs, 'icrf'), adapter_attitude,
+        assert_attitude_rule,
+        left=('ok: norm inside tolerance by less than the margin', 'big-endian encapsulation'),
+        not_plain=('frame without NUL', 'frame with inner NUL', 'frame not UTF-8',
+                   'frame length one longer'))
 
 
 def test_malformed_clouds_are_none_or_the_adapters_values(bag, cfg):
     raw = _first(_raw_items(bag), 'stars', 'st2')
-    cases = bad_clouds(raw, 'st2', cfg.max_stars_per_frame)
-    assert len(cases) >= 30
-    left = ('ok: norm inside tolerance by less than the margin', 'ok: padded row',
-            'ok: empty cloud')  # accepted by the adapter, not proven here
-    values = stars_batch_cdr(list(cases.values()), 'st2', cfg.max_stars_per_frame)
-    for (name, bad), batch in zip(cases.items(), values):
-        value = stars_from_cdr(bad, 'st2', cfg.max_stars_per_frame)
-        assert_stars_rule(bad, value, 'st2', cfg.max_stars_per_frame)
-        assert_stars_rule(bad, batch, 'st2', cfg.max_stars_per_frame)
-        ref = adapter_stars(bad, 'st2', cfg.max_stars_per_frame)
-        if name.startswith('ok: '):
-            assert not isinstance(ref, str), name
-            if name in left:
-                assert value is None and batch is None, name
-            else:
-                assert value is not None and batch is not None, name
-        elif name in ('is_dense byte 2', 'is_bigendian byte 2', 'field name without NUL',
-                      'field name not UTF-8', 'big-endian encapsulation flag on little-endian '
-                      'bytes'):
-            assert value is None, name  # not plain: left to rclpy, whatever it makes of it
-        else:
-            assert isinstance(ref, str), name  # the adapter refuses, or rclpy cannot decode
-            assert value is None and batch is None, name
+    max_points = cfg.max_stars_per_frame
+    _check_malformed(
+        bad_clouds(raw, 'st2', max_points), lambda r: stars_from_cdr(r, 'st2', max_points),
+        lambda rs: stars_batch_cdr(rs, 'st2', max_points),
+        lambda r: adapter_stars(r, 'st2', max_points),
+        lambda r, v: assert_stars_rule(r, v, 'st2', max_points),
+        left=('ok: norm inside tolerance by less than the margin', 'ok: padded row',
+              'ok: empty cloud'),
+        not_plain=('is_dense byte 2', 'is_bigendian byte 2', 'field name without NUL',
+                   'field name not UTF-8', 'big-endian encapsulation flag on little-endian '
+                   'bytes'))
 
 
 def _stream(bag, cfg):
@@ -538,15 +526,8 @@ def _stream(bag, cfg):
             _first(items, 'attitude', tracker)).values()]
         bad += [('stars', tracker, r) for r in bad_clouds(
             _first(items, 'stars', tracker), tracker, cfg.max_stars_per_frame).values()]
-    bad = [(k, t, r) for k, t, r in bad if _decodes(k, r)]
-    out = list(items)
-    for j, (kind, tracker, raw) in enumerate(bad):
-        slots = [i for i, (k, t, _, _) in enumerate(out) if (k, t) == (kind, tracker)]
-        i = slots[len(slots) // 2 + j % (len(slots) // 2)]
-        out[i] = (kind, tracker, raw, out[i][3])
-        at = 5 + 2 * j
-        out.insert(at, (kind, tracker, raw, out[at][3]))
-    return out
+    return test_batch_decoding.with_malformations(
+        items, [(k, t, r) for k, t, r in bad if _decodes(k, r)])
 
 
 def _decodes(kind, raw):
@@ -563,15 +544,6 @@ def _rclpy(kind):
 
 def _builtin(kind, raw):
     return decode_tracker_message(MSGTYPE[kind], raw)
-
-
-def _refusal(tracker, kind, reason, error):
-    return tracker, kind, reason, error.field, error.problem, error.reason
-
-
-def _update_key(u):
-    return (u.tracker, u.stamp_ns, u.frames, u.pairs_used, u.misalignment_xyzw.tobytes(),
-            u.ellipsoid_rad2.tobytes())
 
 
 def _feed(cfg):

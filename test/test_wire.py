@@ -697,3 +697,21 @@ def test_random_byte_flips_never_raise_nor_read_what_the_fallback_refuses(bag, k
             assert_stars_rule(v, value, tracker)
     read = sum(v is not None for v in values)
     assert 100 < read < len(variants) - 100
+
+
+def test_other_buffer_types_read_alike_and_non_buffers_are_none(bag):
+    """bytearray, a memoryview (also of another item size), a uint8 array: the same values as
+    the bytes; a str, None, an int, a 2-D non-contiguous view: None, no exception."""
+    items = _raw_items(bag)
+    att, cloud = _first(items, 'attitude', 'st1'), _first(items, 'stars', 'st2')
+    ref_att, ref_cloud = adapter_attitude(att), adapter_stars(cloud, 'st2')
+    padded = bytes(cloud) + b'\0' * (-len(cloud) % 8)  # trailing bytes are ignored
+    for raw in (bytearray(att), memoryview(att), np.frombuffer(att, np.uint8)):
+        assert same_attitude(quaternion_stamped_from_cdr(raw, 'icrf'), ref_att)
+    for raw in (bytearray(cloud), memoryview(cloud), np.frombuffer(cloud, np.uint8),
+                memoryview(padded).cast('d')):
+        assert same_stars(stars_from_cdr(raw, 'st2', MAX_POINTS), ref_cloud)
+    strided = np.frombuffer(bytes(cloud) * 2, np.uint8).reshape(2, -1)[:, ::2]
+    for odd in (att.decode('latin-1'), None, 7, strided):
+        assert quaternion_stamped_from_cdr(odd, 'icrf') is None
+        assert stars_from_cdr(odd, 'st2', MAX_POINTS) is None

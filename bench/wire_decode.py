@@ -5,7 +5,8 @@
 
 On the same messages of one paper-scenario bag (``--bag``, else a bag of ``--exposures``
 exposures simulated into a temporary directory), in one run, pinned to the least busy core
-(``startracker_align.benchmarks.throughput.one_core``), the minimum of ``--repeats`` runs:
+(``startracker_align.benchmarks.throughput.one_core``), the minimum of ``--repeats`` runs, timed
+by the CPU time of the process (:data:`CLOCK`):
 
 * offline, old: ``decode_tracker_message`` of every message, then the batch adapters
   (``quaternion_stamped_batch`` / ``pointcloud2_batch``) per topic over chunks of
@@ -54,12 +55,18 @@ from startracker_align.offline.process import BATCH_MESSAGES, process_bag
 from startracker_align.offline.simulate import write_scenario_bag
 
 
+#: The clock: this process's CPU time, not wall time. The machine is shared (2 cores, several
+#: jobs): wall time swings by +-30 % from run to run with the other jobs, the CPU time of a
+#: single-threaded pinned process much less (what is left: cache and frequency effects).
+CLOCK = time.process_time
+
+
 def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
     best, out = float('inf'), None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, CLOCK() - t0)
     return best, out
 
 
@@ -186,15 +193,15 @@ def main(argv: list[str] | None = None) -> int:
         for k in range(args.process_repeats):
             for label in ('old', 'new') if k % 2 == 0 else ('new', 'old'):
                 with old_process_path() if label == 'old' else contextlib.nullcontext():
-                    t0 = time.perf_counter()
+                    t0 = CLOCK()
                     result = process_bag(bag, cfg)
-                    runs[label].append(time.perf_counter() - t0)
+                    runs[label].append(CLOCK() - t0)
                 u = result.final['st2']
                 finals[label] = (u.frames, u.misalignment_xyzw.tobytes(),
                                  u.ellipsoid_rad2.tobytes())
         same = finals['old'] == finals['new']
     print(f'{len(msgs)} messages, {exposures} exposures (2 trackers: 4 messages each); '
-          f'{pinning}; min of {args.repeats}')
+          f'{pinning}; CPU time of this process, min of {args.repeats}')
     print()
     print('| decode + adapt | µs / exposure |')
     print('| --- | ---: |')

@@ -128,7 +128,12 @@ def process_bag(
     Args:
         bag_path: rosbag2 bag (mcap or sqlite3).
         cfg: alignment configuration (reference, aligned trackers, ...).
-        decoder: one of :data:`DECODERS` (``"builtin"``, ``"rclpy"``, ``"rosbags"``).
+        decoder: one of :data:`DECODERS` (``"builtin"``, ``"rclpy"``, ``"rosbags"``). With
+            ``"builtin"`` the messages are read straight from their CDR bytes by
+            ``msg_adapters.wire`` (:meth:`EngineFeed.many_cdr`) and only those it leaves are
+            decoded (:func:`~startracker_align.bags.decode_tracker_message`); the others decode
+            every message, then the batch adapters (:meth:`EngineFeed.many`). The same
+            outcome either way.
         progress: called as ``progress(done, total)`` (tracker messages) now and then.
 
     Raises:

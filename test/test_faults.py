@@ -33,6 +33,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
 
@@ -516,22 +517,23 @@ def test_a_bug_in_the_message_path_does_not_stop_the_node(ros_domain_id: int) ->
     try:
         node = AlignmentNode(context=context, parameter_overrides=overrides)
 
-        def broken(tracker: str, msg: Any, receive_ns: int | None = None) -> list:
+        def broken(tracker: str, raw: bytes, receive_ns: int | None, deserialize: Any) -> list:
             raise RuntimeError('a decoder bug')
 
         scenario = scenario_from_files([CONFIG / f'{t}.yaml' for t in ('st1', 'st2')])
         exposures = {t: TrackerSimulator(scenario, t).exposure(5) for t in ('st1', 'st2')}
-        node._feed.stars = broken  # type: ignore[method-assign]
-        node._on_stars('st2', stars_to_pointcloud2(exposures['st2'].stamp_ns, 'st2',
-                                                   exposures['st2'].stars))
-        del node._feed.stars  # the class's method again
+        node._feed.stars_cdr = broken  # type: ignore[method-assign]
+        node._on_stars('st2', serialize_message(stars_to_pointcloud2(
+            exposures['st2'].stamp_ns, 'st2', exposures['st2'].stars)))
+        del node._feed.stars_cdr  # the class's method again
         assert dict(node.engine.counters['st2']) == {'internal_error': 1}
         status = node.pair_status('st2')
         values = {kv.key: kv.value for kv in status.values}
         assert status.level == bytes([1]) and values['drops.internal_error'] == '1'
         for t, e in exposures.items():
-            node._on_attitude(t, numpy_to_quaternion_stamped(e.stamp_ns, e.attitude_xyzw, 'icrf'))
-            node._on_stars(t, stars_to_pointcloud2(e.stamp_ns, t, e.stars))
+            node._on_attitude(t, serialize_message(
+                numpy_to_quaternion_stamped(e.stamp_ns, e.attitude_xyzw, 'icrf')))
+            node._on_stars(t, serialize_message(stars_to_pointcloud2(e.stamp_ns, t, e.stars)))
         assert node.engine.pairs['st2'].frames == 1
     finally:
         if node is not None:

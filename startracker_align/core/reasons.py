@@ -70,6 +70,9 @@ class DropReason(StrEnum):
     """A reference exposure whose fused attitude could not be computed (counted on the
     reference; the alignment updates are unaffected)."""
     # -- the shell --
+    UNDECODABLE_MESSAGE = "undecodable_message"
+    """Bytes delivered on a tracker topic that rclpy cannot deserialize as the topic's type
+    (a publisher of a different or corrupt layout under the same type name)."""
     INTERNAL_ERROR = "internal_error"
     """An unexpected exception while handling one message (a bug; the node goes on)."""
     NON_FINITE_OUTPUT = "non_finite_output"

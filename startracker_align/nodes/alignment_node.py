@@ -19,7 +19,12 @@ the ``qos_overrides./<name>/<topic>.subscription.{reliability,history,depth}`` p
 (``QoSOverridingOptions.with_default_policies()``). A message the adapters refuse is counted in
 the engine's drop counters under a short reason (:func:`rejection_reason`, re-exported from
 :mod:`startracker_align.feed`) and logged (WARN, throttled); it leaves the estimate
-unchanged. Any other exception raised while a message is processed is a bug: the message is
+unchanged. The subscriptions are raw (``raw=True``): a callback gets the serialized bytes, which
+the feed reads in one step (``msg_adapters.wire``: the adapter's values when every check
+provably passes) or deserializes with rclpy and hands to the per-message adapter (anything the
+one-step reader does not prove valid): the same outcome as for the rclpy message, without
+building one. Bytes rclpy cannot deserialize as the topic's type (which the middleware would
+have discarded silently before a typed callback) are counted as ``undecodable_message``. Any other exception raised while a message is processed is a bug: the message is
 counted as ``internal_error``, the traceback logged (ERROR, throttled), and the node carries on.
 
 Silent trackers. The node notes the node-clock arrival of every tracker message. A tracker with
@@ -117,6 +122,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.serialization import deserialize_message
 from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
@@ -176,6 +182,27 @@ LOG_THROTTLE_S = 5.0
 
 #: The hull stand-in of a markers check without building them (``_markers``).
 _NO_TRIANGLES = np.zeros((0, 3, 3))
+
+
+class UndecodableMessage(Exception):
+    """rclpy cannot deserialize the bytes of a raw subscription as the topic's type."""
+
+
+def _deserializer(msg_type: Any) -> Callable[[bytes], Any]:
+    """``deserialize(raw) -> msg_type`` message for the feed's fallback; any failure of
+    rclpy's deserialization (``RMWError`` for truncated or mis-encapsulated bytes) raises
+    :class:`UndecodableMessage`."""
+    def deserialize(raw: bytes) -> Any:
+        try:
+            return deserialize_message(bytes(raw), msg_type)
+        except Exception as exc:  # noqa: BLE001 - rclpy's errors are RuntimeError subclasses
+            raise UndecodableMessage(f'{type(exc).__name__}: {exc}') from None
+    return deserialize
+
+
+#: The fallback deserializer of each tracker topic kind (``EngineFeed.*_cdr``).
+_DESERIALIZERS = {'attitude': _deserializer(QuaternionStamped),
+                  'stars': _deserializer(PointCloud2)}
 
 
 def _warm_up_linalg() -> None:
@@ -315,11 +342,13 @@ class AlignmentNode(Node):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         overrides = QoSOverridingOptions.with_default_policies()
         for name in self.cfg.all_trackers:
+            # raw: the callbacks get the serialized bytes (no rclpy message object to build
+            # at take and to walk attribute by attribute in the adapters; _on_message)
             self.create_subscription(QuaternionStamped, f'/{name}/attitude',
                                      partial(self._on_attitude, name), INPUT_QOS,
-                                     qos_overriding_options=overrides)
+                                     qos_overriding_options=overrides, raw=True)
             self.create_subscription(PointCloud2, f'/{name}/stars', partial(self._on_stars, name),
-                                     INPUT_QOS, qos_overriding_options=overrides)
+                                     INPUT_QOS, qos_overriding_options=overrides, raw=True)
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_service(Trigger, '~/save', self._on_save)
         self.create_timer(self.cfg.diagnostics_period_s, self._on_diagnostics_timer)
@@ -435,17 +464,22 @@ class AlignmentNode(Node):
         link.last_receive_ns = receive_ns
         link.messages += 1
 
-    def _on_attitude(self, tracker: str, msg: QuaternionStamped) -> None:
-        self._on_message(tracker, 'attitude', self._feed.attitude, msg)
+    def _on_attitude(self, tracker: str, raw: bytes) -> None:
+        self._on_message(tracker, 'attitude', self._feed.attitude_cdr, raw)
 
-    def _on_stars(self, tracker: str, msg: PointCloud2) -> None:
-        self._on_message(tracker, 'stars', self._feed.stars, msg)
+    def _on_stars(self, tracker: str, raw: bytes) -> None:
+        self._on_message(tracker, 'stars', self._feed.stars_cdr, raw)
 
     def _on_message(self, tracker: str, kind: str, feed: Callable[..., FeedOutput],
-                    msg: Any) -> None:
-        """One tracker message: bookkeeping, the feed, publishing what it returns.
+                    raw: bytes) -> None:
+        """One tracker message (its serialized bytes: the subscriptions are raw): bookkeeping,
+        the feed, publishing what it returns.
 
-        An exception other than the adapters' (which the feed counts itself) is a bug in the
+        The feed reads the bytes in one step (``msg_adapters.wire``) or, when that reader does
+        not prove them valid, deserializes them with rclpy and runs the per-message adapter:
+        the outcome is the adapter's either way. Bytes rclpy cannot deserialize as the topic's
+        type are dropped and counted (``undecodable_message``, WARN, throttled). An exception
+        other than these and the adapters' (which the feed counts itself) is a bug in the
         decoding or estimation path: the message is dropped and counted (``internal_error``),
         the traceback logged (ERROR, throttled), and the node goes on with the next message
         rather than dying on it.
@@ -453,7 +487,13 @@ class AlignmentNode(Node):
         receive_ns = self._now_ns()
         self._heard(tracker, receive_ns)
         try:
-            out = feed(tracker, msg, receive_ns)
+            out = feed(tracker, raw, receive_ns, _DESERIALIZERS[kind])
+        except UndecodableMessage as exc:
+            self.engine.reject(tracker, DropReason.UNDECODABLE_MESSAGE)
+            self.get_logger().warning(
+                f'/{tracker}/{kind} message dropped (undecodable_message): {exc}',
+                throttle_duration_sec=LOG_THROTTLE_S)
+            return
         except Exception as exc:  # noqa: BLE001 - one message must never stop the node
             self.engine.reject(tracker, DropReason.INTERNAL_ERROR)
             self.get_logger().error(

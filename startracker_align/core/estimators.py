@@ -783,12 +783,29 @@ class FeasibleSetFilter:
         report = ExposureReport(pairs_total=meas.count)
         if meas.count == 0:
             return SetAssimilation(report, np.zeros(0, dtype=bool), False)
-        keep = np.zeros(meas.count, dtype=bool)
         start = self.polytope
-        delta = meas.noise_bound
+        first = self._consistency(meas)
+        delta, bad, all_strips = first
+        n_bad = int(np.count_nonzero(bad))
+        if n_bad == 0 and all_strips is not None:
+            # The usual exposure, the first attempt of the loop below without its machinery:
+            # no strip misses the set, so screen_pairs keeps every pair and rejects no star (its
+            # early return) and the half-spaces are all_strips; when their intersection is not
+            # empty that is the loop's result (else the loop takes over, from the same `first`).
+            try:
+                poly = start.intersect(*all_strips)
+            except EmptySetError:
+                poly = None
+            if poly is not None:
+                self.polytope = poly
+                return SetAssimilation(ExposureReport(pairs_total=meas.count,
+                                                      pairs_used=meas.count),
+                                       ~bad, poly is not start, *all_strips)
+        keep = np.zeros(meas.count, dtype=bool)
         strips: tuple[FloatArray, FloatArray] | None = None
         for attempt in range(MAX_INFLATIONS + 1):
-            delta, bad, all_strips = self._consistency(meas)
+            # (the first attempt's consistency is `first`: the set has not changed since)
+            delta, bad, all_strips = first if attempt == 0 else self._consistency(meas)
             n_bad = int(np.count_nonzero(bad))
             if attempt == 0:
                 report.inconsistent_pairs = n_bad
@@ -890,7 +907,7 @@ class _PolytopeEstimator(Estimator):
             w = np.where(rows >= 0, prev_w[rows], 0.0)       # rows −1 (new) read a dummy
         else:
             w = _match_weights(v, prev_v, prev_w)
-        if np.sum(w) >= 0.5:
+        if w.sum() >= 0.5:      # (the method: np.sum's reduction without its wrapper)
             return w
         d = v - self.theta_rad
         m = np.einsum("ij,ij->i", d, np.linalg.solve(self.shape_rad2, d.T).T)

@@ -106,7 +106,8 @@ class PairMeasurements:
         """The pairs where ``keep`` is true (``self`` when that is all of them: the arrays
         are only read, and a copy would hold the same values)."""
         k = np.asarray(keep, dtype=bool)
-        if k.shape == (self.count,) and k.all():
+        # (every element true, counted: np.count_nonzero is cheaper than k.all() on a few pairs)
+        if k.shape == (self.count,) and np.count_nonzero(k) == k.shape[0]:
             return self
         return PairMeasurements(
             self.theta_lin_rad, self.innovation[k], self.h[k], self.noise_bound[k],

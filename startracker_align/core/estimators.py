@@ -66,9 +66,9 @@ from . import observers as obs
 from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
 from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements,
                           as_index_array, as_kernel_array, build_pair_measurements,
-                          pair_noise_factor, tangent_covariances, tangent_factors)
+                          pair_indices, pair_noise_factor, tangent_covariances, tangent_factors)
 from .mvee import MveeResult, mvee, mvee_centered
-from .polytope import EmptySetError, FeasiblePolytope
+from .polytope import KERNEL_MAX_ROWS, EmptySetError, FeasiblePolytope
 from .rotations import (matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix,
                         quat_to_rotvec, rotvec_to_quat, skew)
 from .types import FloatArray, TrackerExposure
@@ -477,6 +477,13 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
             c64(meas.h), c64(meas.linear_measurement), info, vec)
         if status == 0:
             return info, vec
+    return _pair_information_reference(ctx, meas)
+
+
+def _pair_information_reference(ctx: ExposureContext, meas: PairMeasurements
+                                ) -> tuple[FloatArray, FloatArray]:
+    """:func:`_pair_information` in numpy (the reference of ``_pairs_c.information``, and
+    what runs when it declines)."""
     rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
     l_r = tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
                           ctx.noise_ref.model)
@@ -578,26 +585,31 @@ class GlsEstimator(Estimator):
         information goes to the numpy code, which raises)."""
         sub = meas.subset(keep)
         if sub.count:
-            info, vec = _pair_information(ctx, sub)
-            _c = kernels.get("pairs_c")
-            if _c is not None:
-                lam, eta, theta = np.empty((3, 3)), np.empty(3), np.empty(3)
-                cov, shape = np.empty((3, 3)), np.empty((3, 3))
-                if _c.gls_assimilate(as_kernel_array(self.information),
-                                     as_kernel_array(self.info_vector),
-                                     as_kernel_array(info), as_kernel_array(vec),
-                                     COVARIANCE_ELLIPSOID_SCALE, lam, eta, theta, cov,
-                                     shape) == 0:
-                    self.information, self.info_vector, self.theta_rad = lam, eta, theta
-                    self._covariance_of = (lam, cov)
-                    self.shape_rad2 = shape
-                    return sub.count
-            self.information = symmetrize(self.information + info)
-            self.info_vector = self.info_vector + vec
-            self.theta_rad = np.asarray(np.linalg.solve(self.information, self.info_vector),
-                                        dtype=np.float64)
-        self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
+            self._add_information(*_pair_information(ctx, sub))
+        else:
+            self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
         return sub.count
+
+    def _add_information(self, info: FloatArray, vec: FloatArray) -> None:
+        """:meth:`assimilate` of one exposure's information ``(Hᵀ C⁺ H, Hᵀ C⁺ y)`` (3, 3), (3,)."""
+        _c = kernels.get("pairs_c")
+        if _c is not None:
+            lam, eta, theta = np.empty((3, 3)), np.empty(3), np.empty(3)
+            cov, shape = np.empty((3, 3)), np.empty((3, 3))
+            if _c.gls_assimilate(as_kernel_array(self.information),
+                                 as_kernel_array(self.info_vector),
+                                 as_kernel_array(info), as_kernel_array(vec),
+                                 COVARIANCE_ELLIPSOID_SCALE, lam, eta, theta, cov,
+                                 shape) == 0:
+                self.information, self.info_vector, self.theta_rad = lam, eta, theta
+                self._covariance_of = (lam, cov)
+                self.shape_rad2 = shape
+                return
+        self.information = symmetrize(self.information + info)
+        self.info_vector = self.info_vector + vec
+        self.theta_rad = np.asarray(np.linalg.solve(self.information, self.info_vector),
+                                    dtype=np.float64)
+        self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         self.predict(ctx.dt_s)
@@ -1068,11 +1080,14 @@ class HybridEstimator(_PolytopeEstimator):
         try:
             self._predict_set(ctx.dt_s)
             self.point.predict(ctx.dt_s)
-            meas = _measurements(ctx, self.point.theta_rad)
-            step = self.feasible.assimilate(meas)
-            self.point.assimilate(ctx, meas, step.keep)
-            self._combine()
-            return step.report
+            report = self._update_compiled(ctx)
+            if report is None:        # not the usual exposure, or no kernels: the general steps
+                meas = _measurements(ctx, self.point.theta_rad)
+                step = self.feasible.assimilate(meas)
+                self.point.assimilate(ctx, meas, step.keep)
+                self._combine()
+                report = step.report
+            return report
         except (EmptySetError, np.linalg.LinAlgError):
             self.feasible.polytope, self.fit_vertices, self.fit_weights = before[:3]
             self.point.restore(before[3])
@@ -1084,6 +1099,79 @@ class HybridEstimator(_PolytopeEstimator):
             except np.linalg.LinAlgError:      # publish the Fogel–Huang ellipsoid itself
                 self.theta_rad, self.shape_rad2 = fh_theta, fh_shape
             return report
+
+    def _update_compiled(self, ctx: ExposureContext) -> ExposureReport | None:
+        """The steps of :meth:`update` after the prediction for the usual exposure, by the
+        compiled kernels back to back; ``None``, with nothing changed, for any other (the
+        general steps then run): ``pairs_c`` or ``polytope_c`` not built, a set outside their
+        range, no
+        pair, a strip that misses the set, an empty intersection.
+
+        The same kernel calls on the same inputs as the general steps, so the same numbers:
+        ``build_pair_measurements``' ``build``, ``FeasibleSetFilter._consistency``'s
+        ``radius_about``, ``support_range`` and ``strips``, ``FeasiblePolytope.intersect``,
+        ``_pair_information``'s ``information``, then :meth:`GlsEstimator._add_information`
+        and :meth:`_combine` themselves. Left out, each because what is known here settles it:
+        the :class:`PairMeasurements` (its arrays are only read here, by the kernels), the
+        conversions of arrays allocated here (C-contiguous float64 by construction), and the
+        screening: every strip is consistent, so ``screen_pairs`` keeps every pair and rejects
+        no star (its early return), the half-spaces are all the strips (``strips``' output),
+        and ``meas.subset(keep)`` is every pair. State changes in the general steps' order (the
+        set, the GLS, the fit), so an exception leaves what they would leave.
+        """
+        pc, yc = kernels.get("pairs_c"), kernels.get("polytope_c")
+        if pc is None or yc is None:
+            return None
+        start = self.feasible.polytope
+        verts = as_kernel_array(start.vertices)
+        if not 2 <= verts.shape[0] <= KERNEL_MAX_ROWS:     # support_range takes numpy then
+            return None
+        ref, other, point = ctx.ref.stars, ctx.other.stars, self.point
+        # build_pair_measurements (compiled)
+        theta = as_kernel_array(point.theta_rad).reshape(3)
+        i, j = pair_indices(ref.count, other.count, ctx.pairing)
+        n = i.shape[0]
+        if n == 0:
+            return None
+        d = float(ctx.noise_ref.bound_rad) + float(ctx.noise_other.bound_rad)
+        innovation, noise_bound, cos_cat, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        h, r_meas, s_hat = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        ref_m, other_m = as_kernel_array(ref.measured_unit), as_kernel_array(other.measured_unit)
+        q_nom = as_kernel_array(ctx.q_nom_xyzw)
+        i64, j64 = as_index_array(i), as_index_array(j)
+        pc.build(ref_m, as_kernel_array(ref.catalog_unit), other_m,
+                 as_kernel_array(other.catalog_unit), q_nom, theta, d, i64, j64,
+                 innovation, h, noise_bound, cos_cat, r_meas, s_hat, y)
+        # FeasibleSetFilter._consistency (compiled): δ with the remainder over the set, `bad`
+        rad = float(yc.radius_about(verts, theta))
+        lin_term = LINEARIZATION_CONSTANT * rad * rad
+        lo, hi = np.empty(n), np.empty(n)
+        yc.support_range(h, verts, lo, hi)
+        delta, bad = np.empty(n), np.empty(n, dtype=bool)
+        rows, offsets = np.empty((2 * n, 3)), np.empty(2 * n)
+        pc.strips(h, y, noise_bound, lo, hi, lin_term, obs.CONSISTENCY_RTOL, delta, bad, rows,
+                  offsets)
+        if np.count_nonzero(bad):
+            return None
+        try:
+            poly = start.intersect(rows, offsets)
+        except EmptySetError:
+            return None
+        self.feasible.polytope = poly
+        # the GLS takes every pair: _pair_information (compiled; numpy when it declines)
+        info, vec = np.empty((3, 3)), np.empty(3)
+        if pc.information(ref_m, other_m, q_nom, theta,
+                          float(ctx.noise_ref.sigma_rad), _noise_model_code(ctx.noise_ref.model),
+                          float(ctx.noise_other.sigma_rad),
+                          _noise_model_code(ctx.noise_other.model),
+                          i64, j64, r_meas, s_hat, h, y, info, vec) != 0:
+            meas = PairMeasurements(theta, innovation, h, noise_bound, np.full(n, d), cos_cat,
+                                    i, j, r_meas, s_hat)
+            vars(meas)["linear_measurement"] = y
+            info, vec = _pair_information_reference(ctx, meas)
+        point._add_information(info, vec)
+        self._combine()
+        return ExposureReport(pairs_total=n, pairs_used=n)
 
     def _combine(self) -> None:
         fit = mvee_centered(self.feasible.polytope.vertices, self.point.theta_rad,

@@ -1,0 +1,93 @@
+"""The per-exposure fast paths of issue 11's glue (``HybridEstimator._update_compiled``,
+``FeasibleSetFilter.assimilate``'s usual case, the engine's prepared fused attitude) give the
+bits of the general code they short-cut, on exposures that take them and on ones that do not
+(misidentified stars, drift, ``paper`` pairing)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from startracker_align.benchmarks.attitude import engine_config
+from startracker_align.core import estimators, kernels
+from startracker_align.core.engine import AlignmentEngine
+from startracker_align.core.simulator import load_scenario
+
+#: (scenario overrides, configuration overrides): the usual case; outliers (strips that miss
+#: the set: the general screening); drift (the set and the GLS predicted every exposure);
+#: ``paper`` pairing.
+CASES = [
+    ({}, {}),
+    ({"seed": 3, "trackers": {"st2": {"misid_rate_per_exposure": 0.3}}}, {}),
+    ({"seed": 5}, {"misalignment_rate_bound_arcsec_s": 0.01}),
+    ({"seed": 7}, {"pairing": "paper"}),
+]
+EXPOSURES = 120
+
+
+def _run(overrides, cfg_overrides, general):
+    """Every pair update and fused attitude of the engine on one scenario, and the final
+    estimator states; ``general``: with the fast paths switched off (the general code)."""
+    scn = load_scenario("paper", overrides)
+    cfg = dataclasses.replace(engine_config(scn), **cfg_overrides)
+    sims = {n: scn.simulator(n) for n in scn.tracker_names}
+    eng = AlignmentEngine(cfg)
+    if general:
+        for p in eng.pairs.values():
+            p.estimator._update_compiled = lambda ctx: None
+        eng._fusion_plans = None
+    out = []
+    for k in range(EXPOSURES):
+        for n in scn.tracker_names:
+            e = sims[n].exposure(k)
+            out += eng.add_attitude(e.tracker, e.stamp_ns, e.attitude_xyzw)
+            out += eng.add_stars(e.tracker, e.stamp_ns, e.stars)
+        out += eng.take_fused_attitudes()
+    return out, eng
+
+
+def _fields(obj):
+    return [(f.name, getattr(obj, f.name)) for f in dataclasses.fields(obj)]
+
+
+def _same(a, b):
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.shape == b.shape and a.tobytes() == b.tobytes()
+    return a == b
+
+
+@pytest.mark.parametrize("overrides, cfg_overrides", CASES)
+def test_fast_paths_give_the_general_bits(overrides, cfg_overrides):
+    assert kernels.all_compiled()
+    fast, eng_f = _run(overrides, cfg_overrides, general=False)
+    slow, eng_s = _run(overrides, cfg_overrides, general=True)
+    assert len(fast) == len(slow) > EXPOSURES
+    for a, b in zip(fast, slow):
+        assert type(a) is type(b)
+        for (name, x), (_, y) in zip(_fields(a), _fields(b)):
+            assert _same(x, y), name
+    for n in eng_f.pairs:
+        assert eng_f.pairs[n].estimator.state_dict() == eng_s.pairs[n].estimator.state_dict()
+    assert eng_f.counters == eng_s.counters
+    assert eng_f.info_counts == eng_s.info_counts
+
+
+def test_outlier_case_leaves_the_fast_path():
+    """The misidentification case exercises the general screening (else it tests nothing)."""
+    _, eng = _run(*CASES[1], general=False)
+    assert sum(eng.info_counts["st2"].values()) + sum(eng.counters["st2"].values()) > 0
+
+
+def test_usual_case_takes_the_fast_path(monkeypatch):
+    """The paper scenario takes ``_update_compiled`` for every exposure after the first."""
+    calls = {"fast": 0, "general": 0}
+    fast = estimators.HybridEstimator._update_compiled
+
+    def counted(self, ctx):
+        r = fast(self, ctx)
+        calls["general" if r is None else "fast"] += 1
+        return r
+
+    monkeypatch.setattr(estimators.HybridEstimator, "_update_compiled", counted)
+    _run(*CASES[0], general=False)
+    assert calls["fast"] == EXPOSURES and calls["general"] == 0

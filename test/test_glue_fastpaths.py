@@ -1,7 +1,7 @@
-"""The per-exposure fast paths of issue 11's glue (``HybridEstimator._update_compiled``,
-``FeasibleSetFilter.assimilate``'s usual case, the engine's prepared fused attitude) give the
-bits of the general code they short-cut, on exposures that take them and on ones that do not
-(misidentified stars, drift, ``paper`` pairing)."""
+"""The per-exposure fast paths of issue 11's glue (``HybridEstimator._update_compiled``, the
+engine's prepared fused attitude :class:`ExposureFusion`) give the bits of the general code they
+short-cut, on exposures that take them and on ones that do not (misidentified stars, drift,
+``paper`` pairing)."""
 
 import dataclasses
 
@@ -10,6 +10,7 @@ import pytest
 
 from startracker_align.benchmarks.attitude import engine_config
 from startracker_align.core import estimators, kernels
+from startracker_align.core.attitude import ExposureFusion, fuse_exposure
 from startracker_align.core.engine import AlignmentEngine
 from startracker_align.core.simulator import load_scenario
 
@@ -25,7 +26,13 @@ CASES = [
 EXPOSURES = 120
 
 
-def _run(overrides, cfg_overrides, general):
+def _general_fuse(self, exposures, estimates):
+    """:meth:`ExposureFusion.fuse` as its doc defines it: the general call."""
+    return fuse_exposure(self.reference, dict(zip(self.names, exposures)), self.noise,
+                         dict(zip(self.names[1:], estimates)), validate=False)
+
+
+def _run(overrides, cfg_overrides, general, monkeypatch=None):
     """Every pair update and fused attitude of the engine on one scenario, and the final
     estimator states; ``general``: with the fast paths switched off (the general code)."""
     scn = load_scenario("paper", overrides)
@@ -35,7 +42,7 @@ def _run(overrides, cfg_overrides, general):
     if general:
         for p in eng.pairs.values():
             p.estimator._update_compiled = lambda ctx: None
-        eng._fusion_plans = None
+        monkeypatch.setattr(ExposureFusion, "fuse", _general_fuse)
     out = []
     for k in range(EXPOSURES):
         for n in scn.tracker_names:
@@ -57,10 +64,10 @@ def _same(a, b):
 
 
 @pytest.mark.parametrize("overrides, cfg_overrides", CASES)
-def test_fast_paths_give_the_general_bits(overrides, cfg_overrides):
+def test_fast_paths_give_the_general_bits(overrides, cfg_overrides, monkeypatch):
     assert kernels.all_compiled()
     fast, eng_f = _run(overrides, cfg_overrides, general=False)
-    slow, eng_s = _run(overrides, cfg_overrides, general=True)
+    slow, eng_s = _run(overrides, cfg_overrides, general=True, monkeypatch=monkeypatch)
     assert len(fast) == len(slow) > EXPOSURES
     for a, b in zip(fast, slow):
         assert type(a) is type(b)

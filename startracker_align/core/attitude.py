@@ -462,6 +462,61 @@ def fuse_exposure(reference: str, exposures: Mapping[str, TrackerExposure],
                          sol.stars_used, rejected)
 
 
+class ExposureFusion:
+    """:func:`fuse_exposure` with ``validate=False`` for one fixed list of trackers and their
+    noise models (the engine's: one per set of pairs that takes an exposure), what does not
+    change between exposures prepared once.
+
+    ``fuse(exposures, estimates)`` is ``fuse_exposure(reference, dict(zip(names, exposures)),
+    noise, dict(zip(names[1:], estimates)), validate=False)``, the same result: compiled, the
+    same kernel call on the same inputs (the noise arrays made here, not per exposure, and no
+    mappings built); else that call itself.
+
+    Args:
+        reference: ``<ref>``, the first of ``names``.
+        names: the trackers, reference first (names unique).
+        noise: each tracker's noise model, by name.
+    Raises:
+        ValueError: ``names`` not starting with the reference, a tracker without noise model.
+    """
+
+    def __init__(self, reference: str, names: Sequence[str],
+                 noise: Mapping[str, NoiseLike]) -> None:
+        if not names or names[0] != reference:
+            raise ValueError(f"the trackers must start with the reference {reference!r}")
+        missing = [n for n in names if n not in noise]
+        if missing:
+            raise ValueError(f"no noise model for tracker {missing[0]!r}")
+        self.reference = reference
+        self.names = list(names)
+        self.noise = {n: noise[n] for n in names}
+        models = [self.noise[n] for n in names]
+        self._noise_arrays = _noise_arrays([m.sigma_rad for m in models],
+                                           [m.model for m in models],
+                                           [m.bound_rad for m in models])
+
+    def fuse(self, exposures: Sequence[TrackerExposure],
+             estimates: Sequence[AlignmentEstimate]) -> FusedAttitude:
+        """The fused attitude of one matched exposure: ``exposures`` in the order of
+        ``names``, ``estimates`` of ``names[1:]`` (see the class doc)."""
+        kc = kernels.get("attitude_c")
+        if kc is None:
+            return fuse_exposure(self.reference, dict(zip(self.names, exposures)), self.noise,
+                                 dict(zip(self.names[1:], estimates)), validate=False)
+        # _fuse_exposure_compiled's inputs, in the same order (the reference: q = 1, θ = 0,
+        # P = 0), and fuse_exposure's record of the solution
+        sol = _run_kernel(kc, self.names, [e.stars.measured_unit for e in exposures],
+                          [e.stars.catalog_unit for e in exposures],
+                          [_IDENTITY_XYZW, *(e.relative_attitude_xyzw for e in estimates)],
+                          [_ZERO_3, *(e.misalignment_rotvec_rad for e in estimates)],
+                          [_ZERO_33, *(e.covariance_rad2 for e in estimates)],
+                          self._noise_arrays, True, True)[0]
+        used = sol.stars_used
+        rejected = {n: e.stars.count - used[n] for n, e in zip(self.names, exposures)}
+        return FusedAttitude(int(exposures[0].stamp_ns), self.reference, sol.q_ref_in_icrf_xyzw,
+                             sol.covariance_rad2, used, rejected)
+
+
 def _solve_exposure(inputs: Sequence[TrackerStars], bounds: Sequence[float],
                     weight_alignment: bool, reject_outliers: bool
                     ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
@@ -515,7 +570,8 @@ def _solve_exposure_compiled(kc: Any, inputs: Sequence[TrackerStars], bounds: Se
     return _run_kernel(kc, [t.name for t in inputs], [t.measured_unit for t in inputs],
                        [t.catalog_unit for t in inputs], [t.q_rel_xyzw for t in inputs], zeros,
                        [t.alignment_covariance_rad2 for t in inputs],
-                       [t.sigma_rad for t in inputs], [t.noise_model for t in inputs], bounds,
+                       _noise_arrays([t.sigma_rad for t in inputs],
+                                     [t.noise_model for t in inputs], bounds),
                        weight_alignment, reject_outliers)
 
 
@@ -550,8 +606,8 @@ def _fuse_exposure_compiled(kc: Any, reference: str, exposures: Mapping[str, Tra
         sigma.append(nm.sigma_rad)
         model.append(nm.model)
         bound.append(nm.bound_rad)
-    return _run_kernel(kc, list(exposures), measured, catalog, q_rel, theta, cov, sigma, model,
-                       bound, weight_alignment, reject_outliers)[0]
+    return _run_kernel(kc, list(exposures), measured, catalog, q_rel, theta, cov,
+                       _noise_arrays(sigma, model, bound), weight_alignment, reject_outliers)[0]
 
 
 _IDENTITY_XYZW: FloatArray = np.array([0.0, 0.0, 0.0, 1.0])
@@ -559,16 +615,28 @@ _ZERO_3: FloatArray = np.zeros(3)
 _ZERO_33: FloatArray = np.zeros((3, 3))
 
 
+NoiseArrays = tuple[FloatArray, NDArray[np.int64], FloatArray]
+"""The kernel's per-tracker noise inputs, each ``(T,)``: σ (rad), model code, bound (rad)."""
+
+
+def _noise_arrays(sigma: Sequence[float], model: Sequence[str],
+                  bound: Sequence[float]) -> NoiseArrays:
+    """:data:`NoiseArrays` of the trackers' σ, noise models and bounds (in tracker order)."""
+    return (np.array(sigma, dtype=np.float64), np.array([_NOISE_MODEL_CODE[m] for m in model]),
+            np.array(bound, dtype=np.float64))
+
+
 def _run_kernel(kc: Any, names: list[str], measured: Sequence[FloatArray],
                 catalog: Sequence[FloatArray], q_rel: Sequence[FloatArray],
                 theta: Sequence[FloatArray] | FloatArray, cov: Sequence[FloatArray],
-                sigma: Sequence[float], model: Sequence[str], bound: Sequence[float],
-                weight_alignment: bool, reject_outliers: bool
+                noise: NoiseArrays, weight_alignment: bool, reject_outliers: bool
                 ) -> tuple[AttitudeSolution, NDArray[np.bool_]]:
     """One call of ``attitude_c.fuse``: the per-tracker inputs stacked into contiguous float64 /
     int64 arrays, the outputs preallocated; ``(solution, kept stars (n,))``. Per tracker:
     ``(m_t, 3)`` measured and catalogue vectors, ``q_rel`` ``(4,)``, ``θ̂`` ``(3,)`` and ``P``
-    ``(3, 3)`` (the kernel forms ``C_t = sym(J_l(θ̂) P J_l(θ̂)ᵀ)``), σ, model, bound."""
+    ``(3, 3)`` (the kernel forms ``C_t = sym(J_l(θ̂) P J_l(θ̂)ᵀ)``), ``noise``
+    (:func:`_noise_arrays`; only read)."""
+    sigma, model, bound = noise
     counts = [len(m) for m in measured]
     n, n_tr = sum(counts), len(names)
     start = np.array([0, *itertools.accumulate(counts)], dtype=np.int64)  # (T + 1,)
@@ -581,8 +649,7 @@ def _run_kernel(kc: Any, names: list[str], measured: Sequence[FloatArray],
         np.array(q_rel, dtype=np.float64).reshape(n_tr, 4),
         np.array(theta, dtype=np.float64).reshape(n_tr, 3),
         np.array(cov, dtype=np.float64).reshape(n_tr, 3, 3),
-        np.array(sigma, dtype=np.float64), np.array([_NOISE_MODEL_CODE[m] for m in model]),
-        np.array(bound, dtype=np.float64), weight_alignment, reject_outliers,
+        sigma, model, bound, weight_alignment, reject_outliers,
         _KERNEL_CONSTANTS, keep, used, q, c, c_stars, c_align)
     stars_used = dict(zip(names, used.tolist()))
     if status == _KERNEL_TOO_FEW_STARS:

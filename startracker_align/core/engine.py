@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 
 from .atomic import write_text_atomic
-from .attitude import AlignmentEstimate, FusedAttitude, estimate_covariance_rad2, fuse_exposure
+from .attitude import (AlignmentEstimate, ExposureFusion, FusedAttitude,
+                       estimate_covariance_rad2)
 from .config import AlignmentConfig
 from .ellipsoid import is_spd, semi_axes_rad, semi_axes_rad_many
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
@@ -278,6 +279,8 @@ class AlignmentEngine:
         #: fused attitudes not yet taken, the newest FUSED_BUFFER (a caller that never takes
         #: them must not grow the engine's memory)
         self._fused: deque[FusedAttitude] = deque(maxlen=FUSED_BUFFER)
+        #: :meth:`_fusion`'s prepared fusions, by tracker list
+        self._fusion_plans: dict[tuple[str, ...], ExposureFusion] = {}
 
     # -- counting ---------------------------------------------------------------------
     def reject(self, tracker: str, reason: DropReason) -> None:
@@ -419,22 +422,34 @@ class AlignmentEngine:
         matched, slot.matched = slot.matched, None
         ref = self.cfg.reference_tracker
         names = [n for n in self.cfg.trackers if n in matched and self.pairs[n].q_nom is not None]
-        noise = {ref: self.pairs[self.cfg.trackers[0]].noise_ref}
-        estimates: dict[str, AlignmentEstimate] = {}
+        estimates: list[AlignmentEstimate] = []
         for n in names:
             p = self.pairs[n]
-            # what output() published (the same arrays: fuse_exposure only reads them)
+            # what output() published (the same arrays: fusing only reads them)
             theta, _, q_rel = p._relative_attitude()
-            noise[n] = p.noise_other
-            estimates[n] = AlignmentEstimate(q_rel, theta, estimate_covariance_rad2(p.estimator))
+            estimates.append(AlignmentEstimate(q_rel, theta,
+                                               estimate_covariance_rad2(p.estimator)))
+        exposures = [matched[ref], *(matched[n] for n in names)]
         try:
-            # validate=False: the stars passed _star_problem, q_rel is unit by construction and
-            # the covariance is that of an estimator state that passed the SPD check
-            self._fused.append(fuse_exposure(
-                ref, {ref: matched[ref], **{n: matched[n] for n in names}}, noise, estimates,
-                validate=False))
+            # validate=False (ExposureFusion's): the stars passed _star_problem, q_rel is unit
+            # by construction and the covariance is that of an estimator state that passed the
+            # SPD check
+            self._fused.append(self._fusion(names).fuse(exposures, estimates))
         except (ValueError, np.linalg.LinAlgError):
             self.reject(ref, DropReason.ATTITUDE_NOT_FUSED)
+
+    def _fusion(self, names: list[str]) -> ExposureFusion:
+        """The prepared :func:`fuse_exposure` of the reference and the aligned trackers
+        ``names`` (the noise models of the pairs: fixed by the configuration), made at the
+        first exposure that needs it (usually one for the engine's life)."""
+        key = tuple(names)
+        fusion = self._fusion_plans.get(key)
+        if fusion is None:
+            ref = self.cfg.reference_tracker
+            noise = {ref: self.pairs[self.cfg.trackers[0]].noise_ref,
+                     **{n: self.pairs[n].noise_other for n in names}}
+            fusion = self._fusion_plans[key] = ExposureFusion(ref, [ref, *names], noise)
+        return fusion
 
     def take_fused_attitudes(self) -> list[FusedAttitude]:
         """The fused attitudes completed since the last call (oldest first), then forgotten.

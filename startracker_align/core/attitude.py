@@ -640,7 +640,8 @@ def _run_kernel(kc: Any, names: list[str], measured: Sequence[FloatArray],
     counts = [len(m) for m in measured]
     n, n_tr = sum(counts), len(names)
     start = np.array([0, *itertools.accumulate(counts)], dtype=np.int64)  # (T + 1,)
-    keep = np.ones(n, dtype=np.int64)
+    keep = np.empty(n, dtype=np.int64)
+    keep.fill(1)                                        # every star kept to begin with
     used = np.empty(n_tr, dtype=np.int64)
     q, c, c_stars, c_align = np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     status, iterations, _ = kc.fuse(

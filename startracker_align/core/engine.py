@@ -387,10 +387,15 @@ class AlignmentEngine:
     def _last_stamp_for(self, tracker: str) -> int | None:
         """Stamp below which nothing of ``tracker`` can still be used."""
         if tracker == self.cfg.reference_tracker:
-            lasts = [p.last_stamp_ns for p in self.pairs.values()]
-            if any(x is None for x in lasts):
-                return None
-            return min(lasts)  # type: ignore[type-var]
+            # the oldest pair's last stamp; None while some pair has none (one pass, no lists)
+            floor: int | None = None
+            for p in self.pairs.values():
+                last = p.last_stamp_ns
+                if last is None:
+                    return None
+                if floor is None or last < floor:
+                    floor = last
+            return floor
         return self.pairs[tracker].last_stamp_ns
 
     def _try_complete(self, tracker: str, stamp_ns: int) -> list[PairUpdate]:
@@ -465,10 +470,10 @@ class AlignmentEngine:
 
     def _find(self, tracker: str, stamp_ns: int) -> int | None:
         pend = self._pending[tracker]
-        if stamp_ns in pend:
-            cands = [stamp_ns]
-        else:
-            cands = [s for s in pend if abs(s - stamp_ns) <= self._tol_ns]
+        slot = pend.get(stamp_ns)
+        if slot is not None:        # the identical stamp: the only candidate (no sort of one)
+            return stamp_ns if slot.attitude is not None and slot.stars is not None else None
+        cands = [s for s in pend if abs(s - stamp_ns) <= self._tol_ns]
         for s in sorted(cands, key=lambda s: abs(s - stamp_ns)):
             slot = pend[s]
             if slot.attitude is not None and slot.stars is not None:

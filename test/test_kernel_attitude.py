@@ -31,6 +31,7 @@ not of the solution alone.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import numpy as np
 import pytest
@@ -205,20 +206,30 @@ def test_fuse_exposure_compiled_equals_its_readable_reference(seed):
 
 
 def _engine_inputs(scenario, n, misid_rate):
-    """The inputs ``AlignmentEngine`` gives :func:`fuse_exposure` on the first ``n`` exposures
-    of ``scenario`` (the bench's configuration: hybrid, the assumed noise), with misidentified
-    stars at ``misid_rate`` per exposure: ``[(inputs, bounds), ...]``."""
+    """The inputs ``AlignmentEngine`` gives :func:`fuse_exposure` (through its prepared
+    :class:`attitude.ExposureFusion`, whose result must be that call's, bit for bit) on the
+    first ``n`` exposures of ``scenario`` (the bench's configuration: hybrid, the assumed
+    noise), with misidentified stars at ``misid_rate`` per exposure:
+    ``[(reference, exposures, noise, estimates), ...]``."""
     scn = load_scenario(scenario, overrides={"misid_rate_per_exposure": misid_rate})
     engine = AlignmentEngine(engine_config(scn))
     sims = {name: scn.simulator(name) for name in scn.tracker_names}
     recorded = []
+    prepared_fuse = attitude.ExposureFusion.fuse
 
-    def record(reference, exposures, noise, estimates, *args, **kwargs):
-        recorded.append((reference, dict(exposures), dict(noise), dict(estimates)))
-        return fuse_exposure(reference, exposures, noise, estimates, *args, **kwargs)
+    def record(self, exposures, estimates):
+        args = (self.reference, dict(zip(self.names, exposures)), dict(self.noise),
+                dict(zip(self.names[1:], estimates)))
+        recorded.append(args)
+        out = prepared_fuse(self, exposures, estimates)
+        general = fuse_exposure(*args, validate=False)
+        for f in dataclasses.fields(out):
+            a, b = getattr(out, f.name), getattr(general, f.name)
+            assert (a.tobytes() == b.tobytes() if isinstance(a, np.ndarray) else a == b), f.name
+        return out
 
     mp = pytest.MonkeyPatch()
-    mp.setattr("startracker_align.core.engine.fuse_exposure", record)
+    mp.setattr(attitude.ExposureFusion, "fuse", record)
     try:
         for k in range(n):
             for name, sim in sims.items():

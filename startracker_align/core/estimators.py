@@ -1051,6 +1051,31 @@ class GuaranteedEstimator(_PolytopeEstimator):
         self._load_common(d)
 
 
+_BUFFER_SIZES: int = 16
+"""Pair counts whose work arrays a hybrid keeps (:meth:`HybridEstimator._buffers`)."""
+
+
+class _PairBuffers:
+    """The work arrays of one exposure of ``n`` pairs in :meth:`HybridEstimator._update_compiled`,
+    reused from exposure to exposure: only the kernels write them, and nothing they are handed
+    to keeps them past the exposure (the set, the GLS state and the fit are new arrays made by a
+    kernel or by numpy from them; the intersection copies the half-spaces it keeps). Named as
+    in :class:`PairMeasurements` and ``FeasibleSetFilter._consistency``."""
+
+    __slots__ = ("innovation", "noise_bound", "cos_catalog", "y", "h", "r_meas", "s_hat", "lo",
+                 "hi", "delta", "bad", "rows", "offsets", "info", "vec")
+
+    def __init__(self, n: int) -> None:
+        self.innovation, self.noise_bound, self.cos_catalog = np.empty(n), np.empty(n), \
+            np.empty(n)
+        self.y = np.empty(n)                                    # (n,) y = z̃ + h θ_lin
+        self.h, self.r_meas, self.s_hat = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        self.lo, self.hi = np.empty(n), np.empty(n)             # support range of each h
+        self.delta, self.bad = np.empty(n), np.empty(n, dtype=bool)
+        self.rows, self.offsets = np.empty((2 * n, 3)), np.empty(2 * n)   # the strips
+        self.info, self.vec = np.empty((3, 3)), np.empty(3)     # Hᵀ C⁺ H, Hᵀ C⁺ y
+
+
 class HybridEstimator(_PolytopeEstimator):
     """GLS centre, shaped by the exact feasible set: published as one guaranteed ellipsoid.
 
@@ -1073,6 +1098,7 @@ class HybridEstimator(_PolytopeEstimator):
     def reset(self) -> None:
         super().reset()
         self.point = GlsEstimator(self.initial_radius_rad, self.process_rate_rad_s)
+        self._scratch: dict[int, _PairBuffers] = {}
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
@@ -1113,7 +1139,7 @@ class HybridEstimator(_PolytopeEstimator):
         ``_pair_information``'s ``information``, then :meth:`GlsEstimator._add_information`
         and :meth:`_combine` themselves. Left out, each because what is known here settles it:
         the :class:`PairMeasurements` (its arrays are only read here, by the kernels), the
-        conversions of arrays allocated here (C-contiguous float64 by construction), and the
+        conversions of the work arrays (:class:`_PairBuffers`: C-contiguous float64), and the
         screening: every strip is consistent, so ``screen_pairs`` keeps every pair and rejects
         no star (its early return), the half-spaces are all the strips (``strips``' output),
         and ``meas.subset(keep)`` is every pair. State changes in the general steps' order (the
@@ -1127,51 +1153,59 @@ class HybridEstimator(_PolytopeEstimator):
         if not 2 <= verts.shape[0] <= KERNEL_MAX_ROWS:     # support_range takes numpy then
             return None
         ref, other, point = ctx.ref.stars, ctx.other.stars, self.point
+        c64 = np.ascontiguousarray         # (as_kernel_array: float64, no copy when it is one)
         # build_pair_measurements (compiled)
-        theta = as_kernel_array(point.theta_rad).reshape(3)
+        theta = c64(point.theta_rad, dtype=np.float64).reshape(3)
         i, j = pair_indices(ref.count, other.count, ctx.pairing)
         n = i.shape[0]
         if n == 0:
             return None
+        b = self._buffers(n)
         d = float(ctx.noise_ref.bound_rad) + float(ctx.noise_other.bound_rad)
-        innovation, noise_bound, cos_cat, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-        h, r_meas, s_hat = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-        ref_m, other_m = as_kernel_array(ref.measured_unit), as_kernel_array(other.measured_unit)
-        q_nom = as_kernel_array(ctx.q_nom_xyzw)
+        ref_m = c64(ref.measured_unit, dtype=np.float64)
+        other_m = c64(other.measured_unit, dtype=np.float64)
+        q_nom = c64(ctx.q_nom_xyzw, dtype=np.float64)
         i64, j64 = as_index_array(i), as_index_array(j)
-        pc.build(ref_m, as_kernel_array(ref.catalog_unit), other_m,
-                 as_kernel_array(other.catalog_unit), q_nom, theta, d, i64, j64,
-                 innovation, h, noise_bound, cos_cat, r_meas, s_hat, y)
+        pc.build(ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
+                 c64(other.catalog_unit, dtype=np.float64), q_nom, theta, d, i64, j64,
+                 b.innovation, b.h, b.noise_bound, b.cos_catalog, b.r_meas, b.s_hat, b.y)
         # FeasibleSetFilter._consistency (compiled): δ with the remainder over the set, `bad`
         rad = float(yc.radius_about(verts, theta))
         lin_term = LINEARIZATION_CONSTANT * rad * rad
-        lo, hi = np.empty(n), np.empty(n)
-        yc.support_range(h, verts, lo, hi)
-        delta, bad = np.empty(n), np.empty(n, dtype=bool)
-        rows, offsets = np.empty((2 * n, 3)), np.empty(2 * n)
-        pc.strips(h, y, noise_bound, lo, hi, lin_term, obs.CONSISTENCY_RTOL, delta, bad, rows,
-                  offsets)
-        if np.count_nonzero(bad):
+        yc.support_range(b.h, verts, b.lo, b.hi)
+        pc.strips(b.h, b.y, b.noise_bound, b.lo, b.hi, lin_term, obs.CONSISTENCY_RTOL, b.delta,
+                  b.bad, b.rows, b.offsets)
+        if np.count_nonzero(b.bad):
             return None
         try:
-            poly = start.intersect(rows, offsets)
+            poly = start.intersect(b.rows, b.offsets)
         except EmptySetError:
             return None
         self.feasible.polytope = poly
         # the GLS takes every pair: _pair_information (compiled; numpy when it declines)
-        info, vec = np.empty((3, 3)), np.empty(3)
+        info, vec = b.info, b.vec
         if pc.information(ref_m, other_m, q_nom, theta,
                           float(ctx.noise_ref.sigma_rad), _noise_model_code(ctx.noise_ref.model),
                           float(ctx.noise_other.sigma_rad),
                           _noise_model_code(ctx.noise_other.model),
-                          i64, j64, r_meas, s_hat, h, y, info, vec) != 0:
-            meas = PairMeasurements(theta, innovation, h, noise_bound, np.full(n, d), cos_cat,
-                                    i, j, r_meas, s_hat)
-            vars(meas)["linear_measurement"] = y
+                          i64, j64, b.r_meas, b.s_hat, b.h, b.y, info, vec) != 0:
+            meas = PairMeasurements(theta, b.innovation, b.h, b.noise_bound, np.full(n, d),
+                                    b.cos_catalog, i, j, b.r_meas, b.s_hat)
+            vars(meas)["linear_measurement"] = b.y
             info, vec = _pair_information_reference(ctx, meas)
         point._add_information(info, vec)
         self._combine()
         return ExposureReport(pairs_total=n, pairs_used=n)
+
+    def _buffers(self, n: int) -> "_PairBuffers":
+        """:meth:`_update_compiled`'s work arrays for ``n`` pairs, made at the first exposure
+        with ``n`` pairs (a pair sees few distinct counts; at most :data:`_BUFFER_SIZES` kept)."""
+        buffers = self._scratch.get(n)
+        if buffers is None:
+            if len(self._scratch) >= _BUFFER_SIZES:
+                self._scratch.clear()
+            buffers = self._scratch[n] = _PairBuffers(n)
+        return buffers
 
     def _combine(self) -> None:
         fit = mvee_centered(self.feasible.polytope.vertices, self.point.theta_rad,

@@ -162,16 +162,17 @@ class PairAligner:
         dt_s = 0.0 if self.last_stamp_ns is None else (other.stamp_ns - self.last_stamp_ns) * 1e-9
         ctx = ExposureContext(ref, other, self.q_nom, self.noise_ref, self.noise_other,
                               self.cfg.pairing, dt_s)
-        before = self.estimator.snapshot()
-        report = self.estimator.update(ctx)
-        if not (all(map(math.isfinite, np.asarray(self.estimator.theta_rad).ravel().tolist()))
-                and is_spd(self.estimator.shape_rad2)):
+        est = self.estimator
+        before = est.snapshot()
+        report = est.update(ctx)
+        if not (all(map(math.isfinite, np.asarray(est.theta_rad).ravel().tolist()))
+                and is_spd(est.shape_rad2)):
             # never publish NaN or a broken P: roll back this exposure (counted by the caller)
-            self.estimator.restore(before)
+            est.restore(before)
             raise FloatingPointError("estimator produced a non-finite or non-SPD state")
         self.last_report = report
         self.last_stamp_ns = other.stamp_ns
-        if report.pairs_used == 0 and self.estimator.uses_pairs:
+        if report.pairs_used == 0 and est.uses_pairs:
             return None
         self.frames += 1
         self.total_pairs_used += report.pairs_used
@@ -209,13 +210,12 @@ class PairAligner:
     def output(self, stamp_ns: int) -> PairUpdate:
         """The current estimate as a :class:`PairUpdate`."""
         theta, q_err, q_rel = self.relative_attitude()
-        p = self.estimator.shape_rad2.copy()
-        r = self.last_report
-        return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta, p,
-                          self.frames, r.pairs_used,
+        est, r = self.estimator, self.last_report
+        return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta,
+                          est.shape_rad2.copy(), self.frames, r.pairs_used,
                           r.pairs_rejected, r.stars_rejected, r.ellipsoid_consistent,
-                          r.inflations, bool(self.estimator.guaranteed),
-                          self.estimator.feasible_set_vertices_rad.copy())
+                          r.inflations, bool(est.guaranteed),
+                          est.feasible_set_vertices_rad.copy())
 
     def state_dict(self) -> dict[str, Any]:
         """JSON-able state of this pair."""
@@ -613,13 +613,17 @@ def _star_problem(stars: StarFrame, max_stars: int,
     ``values_checked``: the caller proved the value checks (finite, unit, distinct ids; see
     :meth:`AlignmentEngine.add_stars`); only the count is checked.
     """
-    if stars.count > max_stars:
+    count = stars.count
+    if count > max_stars:
         return DropReason.TOO_MANY_STARS
-    if stars.count == 0 or values_checked:
+    if count == 0 or values_checked:
         return None
-    v = np.concatenate([stars.measured_unit, stars.catalog_unit])
-    # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root
-    deviation = float(np.abs(np.einsum("ij,ij->i", v, v) - 1.0).max())
+    v = np.concatenate((stars.measured_unit, stars.catalog_unit))
+    # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root (formed
+    # in place in the array of the norms: the same values as np.abs(‖v‖² − 1.0))
+    sq = np.einsum("ij,ij->i", v, v)
+    sq -= 1.0
+    deviation = float(np.abs(sq, out=sq).max())
     # A deviation within the tolerance (not NaN) proves every component finite (a NaN or an
     # infinity makes its ‖v‖² NaN or infinite): the finite test is only needed otherwise, and
     # comes first there (a huge finite vector is not unit, an infinite one is not finite).

@@ -195,6 +195,8 @@ def screen_pairs(meas: PairMeasurements, bad: np.ndarray) -> ScreenResult:
     return res
 
 
+_ZERO_WEIGHT: FloatArray = np.zeros(1)
+"""The weight of a new vertex in :meth:`_PolytopeEstimator._warm_weights`."""
 NO_VERTICES: FloatArray = np.zeros((0, 3))
 """``(0, 3)``: the ``feasible_set_vertices_rad`` of an estimator without a polytope."""
 
@@ -915,8 +917,8 @@ class _PolytopeEstimator(Estimator):
         elif v is prev_v:
             w = prev_w
         elif poly.source is not None and poly.source[0] is prev_v:
-            rows = poly.source[1]
-            w = np.where(rows >= 0, prev_w[rows], 0.0)       # rows −1 (new) read a dummy
+            # prev_w[row] for a carried-over vertex, 0 for a new one (row −1: the appended 0)
+            w = np.concatenate((prev_w, _ZERO_WEIGHT))[poly.source[1]]
         else:
             w = _match_weights(v, prev_v, prev_w)
         if w.sum() >= 0.5:      # (the method: np.sum's reduction without its wrapper)

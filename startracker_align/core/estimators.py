@@ -1054,20 +1054,28 @@ class GuaranteedEstimator(_PolytopeEstimator):
 
 
 _BUFFER_SIZES: int = 16
-"""Pair counts whose work arrays a hybrid keeps (:meth:`HybridEstimator._buffers`)."""
+"""Star counts whose work arrays a hybrid keeps (:meth:`HybridEstimator._buffers`)."""
 
 
 class _PairBuffers:
-    """The work arrays of one exposure of ``n`` pairs in :meth:`HybridEstimator._update_compiled`,
-    reused from exposure to exposure: only the kernels write them, and nothing they are handed
-    to keeps them past the exposure (the set, the GLS state and the fit are new arrays made by a
-    kernel or by numpy from them; the intersection copies the half-spaces it keeps). Named as
-    in :class:`PairMeasurements` and ``FeasibleSetFilter._consistency``."""
+    """The pairs of one exposure geometry (:func:`~.measurement.pair_indices`, ``(n,)`` each, as
+    given and as the kernels' int64) and the work arrays of
+    :meth:`HybridEstimator._update_compiled` for them, reused from exposure to exposure: only
+    the kernels write them,
+    and nothing they are handed to keeps them past the exposure (the set, the GLS state and the
+    fit are new arrays made by a kernel or by numpy from them; the intersection copies the
+    half-spaces it keeps). Named as in :class:`PairMeasurements` and
+    ``FeasibleSetFilter._consistency``."""
 
-    __slots__ = ("innovation", "noise_bound", "cos_catalog", "y", "h", "r_meas", "s_hat", "lo",
-                 "hi", "delta", "bad", "rows", "offsets", "info", "vec")
+    __slots__ = ("ref_index", "other_index", "ref_index64", "other_index64", "n", "innovation",
+                 "noise_bound", "cos_catalog", "y", "h", "r_meas", "s_hat", "lo", "hi", "delta",
+                 "bad", "rows", "offsets", "info", "vec")
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, ref_index: NDArray[np.intp], other_index: NDArray[np.intp]) -> None:
+        self.ref_index, self.other_index = ref_index, other_index
+        self.ref_index64, self.other_index64 = as_index_array(ref_index), \
+            as_index_array(other_index)
+        n = self.n = int(ref_index.shape[0])
         self.innovation, self.noise_bound, self.cos_catalog = np.empty(n), np.empty(n), \
             np.empty(n)
         self.y = np.empty(n)                                    # (n,) y = z̃ + h θ_lin
@@ -1100,7 +1108,7 @@ class HybridEstimator(_PolytopeEstimator):
     def reset(self) -> None:
         super().reset()
         self.point = GlsEstimator(self.initial_radius_rad, self.process_rate_rad_s)
-        self._scratch: dict[int, _PairBuffers] = {}
+        self._scratch: dict[tuple[int, int, str], _PairBuffers] = {}
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
@@ -1158,16 +1166,15 @@ class HybridEstimator(_PolytopeEstimator):
         c64 = np.ascontiguousarray         # (as_kernel_array: float64, no copy when it is one)
         # build_pair_measurements (compiled)
         theta = c64(point.theta_rad, dtype=np.float64).reshape(3)
-        i, j = pair_indices(ref.count, other.count, ctx.pairing)
-        n = i.shape[0]
+        b = self._buffers(ref.count, other.count, ctx.pairing)
+        i, j, n = b.ref_index, b.other_index, b.n
         if n == 0:
             return None
-        b = self._buffers(n)
         d = float(ctx.noise_ref.bound_rad) + float(ctx.noise_other.bound_rad)
         ref_m = c64(ref.measured_unit, dtype=np.float64)
         other_m = c64(other.measured_unit, dtype=np.float64)
         q_nom = c64(ctx.q_nom_xyzw, dtype=np.float64)
-        i64, j64 = as_index_array(i), as_index_array(j)
+        i64, j64 = b.ref_index64, b.other_index64
         pc.build(ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
                  c64(other.catalog_unit, dtype=np.float64), q_nom, theta, d, i64, j64,
                  b.innovation, b.h, b.noise_bound, b.cos_catalog, b.r_meas, b.s_hat, b.y)
@@ -1199,14 +1206,16 @@ class HybridEstimator(_PolytopeEstimator):
         self._combine()
         return ExposureReport(pairs_total=n, pairs_used=n)
 
-    def _buffers(self, n: int) -> "_PairBuffers":
-        """:meth:`_update_compiled`'s work arrays for ``n`` pairs, made at the first exposure
-        with ``n`` pairs (a pair sees few distinct counts; at most :data:`_BUFFER_SIZES` kept)."""
-        buffers = self._scratch.get(n)
+    def _buffers(self, m_ref: int, m_other: int, pairing: str) -> "_PairBuffers":
+        """:meth:`_update_compiled`'s pair indices and work arrays for ``m_ref`` and ``m_other``
+        stars, made at the first exposure with these counts (a pair sees few; at most
+        :data:`_BUFFER_SIZES` kept)."""
+        key = (m_ref, m_other, pairing)
+        buffers = self._scratch.get(key)
         if buffers is None:
             if len(self._scratch) >= _BUFFER_SIZES:
                 self._scratch.clear()
-            buffers = self._scratch[n] = _PairBuffers(n)
+            buffers = self._scratch[key] = _PairBuffers(*pair_indices(m_ref, m_other, pairing))
         return buffers
 
     def _combine(self) -> None:

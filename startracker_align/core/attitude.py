@@ -469,8 +469,9 @@ class ExposureFusion:
 
     ``fuse(exposures, estimates)`` is ``fuse_exposure(reference, dict(zip(names, exposures)),
     noise, dict(zip(names[1:], estimates)), validate=False)``, the same result: compiled, the
-    same kernel call on the same inputs (the noise arrays made here, not per exposure, and no
-    mappings built); else that call itself.
+    same kernel call on the same inputs (the noise arrays made here, not per exposure, the
+    per-tracker estimates copied into arrays kept for them, no mappings built); else that call
+    itself. One fusion at a time per instance (the engine's are its own).
 
     Args:
         reference: ``<ref>``, the first of ``names``.
@@ -494,6 +495,10 @@ class ExposureFusion:
         self._noise_arrays = _noise_arrays([m.sigma_rad for m in models],
                                            [m.model for m in models],
                                            [m.bound_rad for m in models])
+        n_tr = len(self.names)
+        self._q_rel, self._theta = np.zeros((n_tr, 4)), np.zeros((n_tr, 3))    # (T, 4), (T, 3)
+        self._cov = np.zeros((n_tr, 3, 3))                                      # (T, 3, 3)
+        self._q_rel[0] = _IDENTITY_XYZW
 
     def fuse(self, exposures: Sequence[TrackerExposure],
              estimates: Sequence[AlignmentEstimate]) -> FusedAttitude:
@@ -503,18 +508,27 @@ class ExposureFusion:
         if kc is None:
             return fuse_exposure(self.reference, dict(zip(self.names, exposures)), self.noise,
                                  dict(zip(self.names[1:], estimates)), validate=False)
-        # _fuse_exposure_compiled's inputs, in the same order (the reference: q = 1, θ = 0,
-        # P = 0), and fuse_exposure's record of the solution
-        sol = _run_kernel(kc, self.names, [e.stars.measured_unit for e in exposures],
-                          [e.stars.catalog_unit for e in exposures],
-                          [_IDENTITY_XYZW, *(e.relative_attitude_xyzw for e in estimates)],
-                          [_ZERO_3, *(e.misalignment_rotvec_rad for e in estimates)],
-                          [_ZERO_33, *(e.covariance_rad2 for e in estimates)],
-                          self._noise_arrays, True, True)[0]
-        used = sol.stars_used
-        rejected = {n: e.stars.count - used[n] for n, e in zip(self.names, exposures)}
-        return FusedAttitude(int(exposures[0].stamp_ns), self.reference, sol.q_ref_in_icrf_xyzw,
-                             sol.covariance_rad2, used, rejected)
+        # _fuse_exposure_compiled's inputs, in the same order, stacked as _run_kernel stacks
+        # them; the estimates into the rows 1.. of the arrays kept for them (row 0, the
+        # reference: q = 1, θ = 0, P = 0; only the kernel reads them), then fuse_exposure's
+        # record of the solution
+        q_rel, theta, cov = self._q_rel, self._theta, self._cov
+        for k, est in enumerate(estimates, 1):
+            q_rel[k] = est.relative_attitude_xyzw
+            theta[k] = est.misalignment_rotvec_rad
+            cov[k] = est.covariance_rad2
+        stars = [e.stars for e in exposures]
+        counts = [len(s.measured_unit) for s in stars]
+        n = sum(counts)
+        out = _fuse_call(kc, self.names, counts,
+                         np.concatenate([s.measured_unit for s in stars],
+                                        dtype=np.float64).reshape(n, 3),
+                         np.concatenate([s.catalog_unit for s in stars],
+                                        dtype=np.float64).reshape(n, 3),
+                         q_rel, theta, cov, self._noise_arrays, True, True)
+        q, c, used = out[1], out[2], out[5]
+        rejected = {n: m - used[n] for n, m in zip(self.names, counts)}
+        return FusedAttitude(int(exposures[0].stamp_ns), self.reference, q, c, used, rejected)
 
 
 def _solve_exposure(inputs: Sequence[TrackerStars], bounds: Sequence[float],
@@ -636,30 +650,43 @@ def _run_kernel(kc: Any, names: list[str], measured: Sequence[FloatArray],
     ``(m_t, 3)`` measured and catalogue vectors, ``q_rel`` ``(4,)``, ``θ̂`` ``(3,)`` and ``P``
     ``(3, 3)`` (the kernel forms ``C_t = sym(J_l(θ̂) P J_l(θ̂)ᵀ)``), ``noise``
     (:func:`_noise_arrays`; only read)."""
-    sigma, model, bound = noise
     counts = [len(m) for m in measured]
     n, n_tr = sum(counts), len(names)
+    out = _fuse_call(kc, names, counts, np.concatenate(measured, dtype=np.float64).reshape(n, 3),
+                     np.concatenate(catalog, dtype=np.float64).reshape(n, 3),
+                     np.array(q_rel, dtype=np.float64).reshape(n_tr, 4),
+                     np.array(theta, dtype=np.float64).reshape(n_tr, 3),
+                     np.array(cov, dtype=np.float64).reshape(n_tr, 3, 3), noise,
+                     weight_alignment, reject_outliers)
+    keep, q, c, c_stars, c_align, stars_used, iterations = out
+    return (AttitudeSolution(q, c, c_stars, c_align, stars_used, iterations), keep.astype(bool))
+
+
+def _fuse_call(kc: Any, names: list[str], counts: list[int], measured: FloatArray,
+               catalog: FloatArray, q_rel: FloatArray, theta: FloatArray, cov: FloatArray,
+               noise: NoiseArrays, weight_alignment: bool, reject_outliers: bool
+               ) -> tuple[NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray,
+                          dict[str, int], int]:
+    """The kernel call of :func:`_run_kernel` on its stacked inputs (C-contiguous float64:
+    ``(n, 3)`` stars of the ``T`` trackers in order, ``counts`` per tracker, ``(T, 4)``,
+    ``(T, 3)``, ``(T, 3, 3)``): ``(keep (n,) 0/1, q, C, C_stars, C_align, stars_used,
+    iterations)``; ``ValueError`` / ``LinAlgError`` as the reference raises them."""
+    sigma, model, bound = noise
     start = np.array([0, *itertools.accumulate(counts)], dtype=np.int64)  # (T + 1,)
-    keep = np.empty(n, dtype=np.int64)
+    keep = np.empty(measured.shape[0], dtype=np.int64)
     keep.fill(1)                                        # every star kept to begin with
-    used = np.empty(n_tr, dtype=np.int64)
+    used = np.empty(len(names), dtype=np.int64)
     q, c, c_stars, c_align = np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     status, iterations, _ = kc.fuse(
-        np.concatenate(measured, dtype=np.float64).reshape(n, 3),
-        np.concatenate(catalog, dtype=np.float64).reshape(n, 3), start,
-        np.array(q_rel, dtype=np.float64).reshape(n_tr, 4),
-        np.array(theta, dtype=np.float64).reshape(n_tr, 3),
-        np.array(cov, dtype=np.float64).reshape(n_tr, 3, 3),
-        sigma, model, bound, weight_alignment, reject_outliers,
-        _KERNEL_CONSTANTS, keep, used, q, c, c_stars, c_align)
+        measured, catalog, start, q_rel, theta, cov, sigma, model, bound, weight_alignment,
+        reject_outliers, _KERNEL_CONSTANTS, keep, used, q, c, c_stars, c_align)
     stars_used = dict(zip(names, used.tolist()))
     if status == _KERNEL_TOO_FEW_STARS:
         raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, got "
                          f"{int(used.sum())} ({stars_used})")
     if status != _KERNEL_OK:        # what np.linalg.inv raises in the reference
         raise np.linalg.LinAlgError("Singular matrix")
-    return (AttitudeSolution(q, c, c_stars, c_align, stars_used, int(iterations)),
-            keep.astype(bool))
+    return keep, q, c, c_stars, c_align, stars_used, int(iterations)
 
 
 def fuse_exposure_reference(reference: str, exposures: Mapping[str, TrackerExposure],

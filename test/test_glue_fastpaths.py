@@ -98,3 +98,13 @@ def test_usual_case_takes_the_fast_path(monkeypatch):
     monkeypatch.setattr(estimators.HybridEstimator, "_update_compiled", counted)
     _run(*CASES[0], general=False)
     assert calls["fast"] == EXPOSURES and calls["general"] == 0
+
+
+def test_gls_snapshot_holds_the_state_arrays_in_the_order_restore_reads_them():
+    est = estimators.GlsEstimator(1e-3)
+    est.theta_rad, est.info_vector = np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0])
+    snap = est.snapshot()
+    assert all(a is getattr(est, k) for a, k in zip(snap, est._SNAPSHOT, strict=True))
+    other = estimators.GlsEstimator(1e-3)
+    other.restore(snap)
+    assert all(getattr(other, k) is getattr(est, k) for k in est._SNAPSHOT)

@@ -640,8 +640,9 @@ class GlsEstimator(Estimator):
     _SNAPSHOT = ("theta_rad", "shape_rad2", "information", "info_vector")
 
     def snapshot(self) -> Any:
-        """The state arrays themselves (each update replaces them, none is written in place)."""
-        return tuple(getattr(self, k) for k in self._SNAPSHOT)
+        """The state arrays themselves (each update replaces them, none is written in place),
+        in the order of ``_SNAPSHOT``."""
+        return (self.theta_rad, self.shape_rad2, self.information, self.info_vector)
 
     def restore(self, snap: Any) -> None:
         for k, v in zip(self._SNAPSHOT, snap):

@@ -1,17 +1,21 @@
 """The per-exposure fast paths of issue 11's glue (``HybridEstimator._update_compiled``, the
 engine's prepared fused attitude :class:`ExposureFusion`) give the bits of the general code they
 short-cut, on exposures that take them and on ones that do not (misidentified stars, drift,
-``paper`` pairing)."""
+``paper`` pairing); the plain-float star screen gives the numpy test's verdict."""
 
 import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from startracker_align.benchmarks.attitude import engine_config
 from startracker_align.core import estimators, kernels
 from startracker_align.core.attitude import ExposureFusion, fuse_exposure
-from startracker_align.core.engine import AlignmentEngine
+from startracker_align.core.engine import (_PLAIN_SCREEN_LIMIT, _PLAIN_SCREEN_MAX_STARS,
+                                           AlignmentEngine, _plainly_unit, _star_problem)
+from startracker_align.core.reasons import DropReason
+from startracker_align.core.types import UNIT_VECTOR_TOLERANCE, StarFrame
 from startracker_align.core.simulator import load_scenario
 
 #: (scenario overrides, configuration overrides): the usual case; outliers (strips that miss
@@ -108,3 +112,40 @@ def test_gls_snapshot_holds_the_state_arrays_in_the_order_restore_reads_them():
     other = estimators.GlsEstimator(1e-3)
     other.restore(snap)
     assert all(getattr(other, k) is getattr(est, k) for k in est._SNAPSHOT)
+
+
+def _unit_verdict_numpy(stars):
+    """The engine's numpy unit test of a frame (before its plain-float screen): the reason or
+    None."""
+    v = np.concatenate((stars.measured_unit, stars.catalog_unit))
+    if not np.abs(np.einsum("ij,ij->i", v, v) - 1.0).max() <= 2 * UNIT_VECTOR_TOLERANCE:
+        return DropReason.NON_FINITE_VALUE if not np.isfinite(v).all() \
+            else DropReason.NON_UNIT_VECTOR
+    return None
+
+
+_TOL2 = 2 * UNIT_VECTOR_TOLERANCE
+#: ‖v‖² − 1 of a row: at the screen's limit, at the tolerance, a few ulps either side of both
+_DEVIATIONS = [0.0, 1e-9, _PLAIN_SCREEN_LIMIT, _TOL2, 1e-3, np.nan, np.inf]
+
+
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(st.integers(1, _PLAIN_SCREEN_MAX_STARS + 2), st.integers(0, 2**32 - 1),
+       st.lists(st.tuples(st.sampled_from(_DEVIATIONS), st.integers(-4, 4),
+                          st.sampled_from([1.0, -1.0])), min_size=1, max_size=4))
+def test_the_plain_star_screen_gives_the_numpy_verdict(m, seed, changes):
+    """:func:`_star_problem` with its plain-float screen gives the numpy test's verdict, also for
+    rows a few ulps from the screen's limit and from the tolerance, and non-finite ones; and
+    the screen accepts only frames the numpy test accepts."""
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(2 * m, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    for k, (dev, ulps, sign) in enumerate(changes):
+        row = int(rng.integers(2 * m))
+        target = sign * dev
+        target = target + ulps * np.spacing(target) if np.isfinite(target) else target
+        v[row] *= np.sqrt(1.0 + target) if np.isfinite(target) else target
+    stars = StarFrame(v[:m].copy(), v[m:].copy(), np.arange(1, m + 1, dtype=np.uint32))
+    assert _star_problem(stars, 100) == _unit_verdict_numpy(stars)
+    if _plainly_unit(stars.measured_unit, stars.catalog_unit):
+        assert _unit_verdict_numpy(stars) is None

@@ -604,6 +604,36 @@ class AlignmentEngine:
             raise
 
 
+#: Frames of at most this many stars are first screened by :func:`_plainly_unit` (plain
+#: floats beat numpy's per-call overhead up to about this count; measured: 1.5 µs against
+#: 4.3 µs at 5 stars, 4.1 against 4.6 at 16).
+_PLAIN_SCREEN_MAX_STARS = 16
+#: :func:`_plainly_unit`'s acceptance limit on ``|‖v‖² − 1|``: the engine's tolerance less a
+#: margin far above the two evaluations' possible difference (< 1e-15, see there).
+_PLAIN_SCREEN_LIMIT = 2 * UNIT_VECTOR_TOLERANCE - 1e-12
+
+
+def _plainly_unit(measured: FloatArray, catalog: FloatArray) -> bool:
+    """True only when :func:`_star_problem`'s numpy test certainly finds every row of the
+    ``(m, 3)`` ``measured`` and ``catalog`` unit (``|‖v‖² − 1| <= 2 UNIT_VECTOR_TOLERANCE``,
+    all finite); False = not known, the numpy test decides.
+
+    Proof that True implies the numpy verdict: ``p = fl(x² + y² + z²)`` (this order) and
+    numpy's ``e`` (einsum's order, possibly fused) are each within ``γ₃ s`` of the exact
+    ``s = x² + y² + z²`` (three non-negative products in any order; ``γ₃ = 3u / (1 − 3u) <
+    3.4e-16``), so ``|p − e| < 6.8e-16 s``. Accepted rows have ``|p − 1| <=`` the limit, so
+    ``s < 1.01`` and ``|e − 1| < 2 UNIT_VECTOR_TOLERANCE − 1e-12 + 7e-16``: within the
+    tolerance (both ``p − 1`` and ``e − 1`` are exact, Sterbenz, ``p, e ∈ [0.5, 2]``). A NaN or
+    an infinity fails the comparison here, so it goes to the numpy test (which says which).
+    """
+    limit = _PLAIN_SCREEN_LIMIT
+    for rows in (measured.tolist(), catalog.tolist()):
+        for x, y, z in rows:
+            if not abs(x * x + y * y + z * z - 1.0) <= limit:
+                return False
+    return True
+
+
 def _star_problem(stars: StarFrame, max_stars: int,
                   values_checked: bool = False) -> DropReason | None:
     """Drop reason when a star frame is unusable, else ``None``.
@@ -618,19 +648,22 @@ def _star_problem(stars: StarFrame, max_stars: int,
         return DropReason.TOO_MANY_STARS
     if count == 0 or values_checked:
         return None
-    v = np.concatenate((stars.measured_unit, stars.catalog_unit))
-    # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root (formed
-    # in place in the array of the norms: the same values as np.abs(‖v‖² − 1.0))
-    sq = np.einsum("ij,ij->i", v, v)
-    sq -= 1.0
-    deviation = float(np.abs(sq, out=sq).max())
-    # A deviation within the tolerance (not NaN) proves every component finite (a NaN or an
-    # infinity makes its ‖v‖² NaN or infinite): the finite test is only needed otherwise, and
-    # comes first there (a huge finite vector is not unit, an infinite one is not finite).
-    if not deviation <= 2 * UNIT_VECTOR_TOLERANCE:
-        if not np.isfinite(v).all():
-            return DropReason.NON_FINITE_VALUE
-        return DropReason.NON_UNIT_VECTOR
+    if not (count <= _PLAIN_SCREEN_MAX_STARS
+            and _plainly_unit(stars.measured_unit, stars.catalog_unit)):
+        v = np.concatenate((stars.measured_unit, stars.catalog_unit))
+        # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root
+        # (formed in place in the array of the norms: the same values as np.abs(‖v‖² − 1.0))
+        sq = np.einsum("ij,ij->i", v, v)
+        sq -= 1.0
+        deviation = float(np.abs(sq, out=sq).max())
+        # A deviation within the tolerance (not NaN) proves every component finite (a NaN or
+        # an infinity makes its ‖v‖² NaN or infinite): the finite test is only needed
+        # otherwise, and comes first there (a huge finite vector is not unit, an infinite one
+        # is not finite).
+        if not deviation <= 2 * UNIT_VECTOR_TOLERANCE:
+            if not np.isfinite(v).all():
+                return DropReason.NON_FINITE_VALUE
+            return DropReason.NON_UNIT_VECTOR
     # plain ints: a set of the non-zero ids of a few stars is cheaper than numpy masking
     ids = [i for i in stars.star_id.tolist() if i != 0]
     if len(set(ids)) != len(ids):

@@ -505,7 +505,8 @@ class ExposureFusion:
         """The fused attitude of one matched exposure: ``exposures`` in the order of
         ``names``, ``estimates`` of ``names[1:]`` (see the class doc)."""
         kc = kernels.get("attitude_c")
-        if kc is None:
+        if kc is None or len(exposures) != len(self.names) or \
+                len(estimates) != len(self.names) - 1:        # (the latter: its errors)
             return fuse_exposure(self.reference, dict(zip(self.names, exposures)), self.noise,
                                  dict(zip(self.names[1:], estimates)), validate=False)
         # _fuse_exposure_compiled's inputs, in the same order, stacked as _run_kernel stacks
@@ -527,7 +528,7 @@ class ExposureFusion:
                                         dtype=np.float64).reshape(n, 3),
                          q_rel, theta, cov, self._noise_arrays, True, True)
         q, c, used = out[1], out[2], out[5]
-        rejected = {n: m - used[n] for n, m in zip(self.names, counts)}
+        rejected = {name: m - used[name] for name, m in zip(self.names, counts)}
         return FusedAttitude(int(exposures[0].stamp_ns), self.reference, q, c, used, rejected)
 
 

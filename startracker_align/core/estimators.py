@@ -1055,18 +1055,18 @@ class GuaranteedEstimator(_PolytopeEstimator):
 
 
 _BUFFER_SIZES: int = 16
-"""Star counts whose work arrays a hybrid keeps (:meth:`HybridEstimator._buffers`)."""
+"""Exposure geometries (star counts, pairing) whose work arrays a hybrid keeps
+(:meth:`HybridEstimator._buffers`)."""
 
 
 class _PairBuffers:
     """The pairs of one exposure geometry (:func:`~.measurement.pair_indices`, ``(n,)`` each, as
     given and as the kernels' int64) and the work arrays of
     :meth:`HybridEstimator._update_compiled` for them, reused from exposure to exposure: only
-    the kernels write them,
-    and nothing they are handed to keeps them past the exposure (the set, the GLS state and the
-    fit are new arrays made by a kernel or by numpy from them; the intersection copies the
-    half-spaces it keeps). Named as in :class:`PairMeasurements` and
-    ``FeasibleSetFilter._consistency``."""
+    the kernels write them, and nothing they are handed to keeps them past the exposure (the
+    set, the GLS state and the fit are new arrays made by a kernel or by numpy from them; the
+    intersection copies the half-spaces it keeps, its numpy path normalises them into new
+    arrays). Named as in :class:`PairMeasurements` and ``FeasibleSetFilter._consistency``."""
 
     __slots__ = ("ref_index", "other_index", "ref_index64", "other_index64", "n", "innovation",
                  "noise_bound", "cos_catalog", "y", "h", "r_meas", "s_hat", "lo", "hi", "delta",
@@ -1141,8 +1141,7 @@ class HybridEstimator(_PolytopeEstimator):
         """The steps of :meth:`update` after the prediction for the usual exposure, by the
         compiled kernels back to back; ``None``, with nothing changed, for any other (the
         general steps then run): ``pairs_c`` or ``polytope_c`` not built, a set outside their
-        range, no
-        pair, a strip that misses the set, an empty intersection.
+        range, no pair, a strip that misses the set, an empty intersection.
 
         The same kernel calls on the same inputs as the general steps, so the same numbers:
         ``build_pair_measurements``' ``build``, ``FeasibleSetFilter._consistency``'s

@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 
 from .atomic import write_text_atomic
-from .attitude import AlignmentEstimate, FusedAttitude, estimate_covariance_rad2, fuse_exposure
+from .attitude import (AlignmentEstimate, ExposureFusion, FusedAttitude,
+                       estimate_covariance_rad2)
 from .config import AlignmentConfig
 from .ellipsoid import is_spd, semi_axes_rad, semi_axes_rad_many
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
@@ -161,16 +162,17 @@ class PairAligner:
         dt_s = 0.0 if self.last_stamp_ns is None else (other.stamp_ns - self.last_stamp_ns) * 1e-9
         ctx = ExposureContext(ref, other, self.q_nom, self.noise_ref, self.noise_other,
                               self.cfg.pairing, dt_s)
-        before = self.estimator.snapshot()
-        report = self.estimator.update(ctx)
-        if not (all(map(math.isfinite, np.asarray(self.estimator.theta_rad).ravel().tolist()))
-                and is_spd(self.estimator.shape_rad2)):
+        est = self.estimator
+        before = est.snapshot()
+        report = est.update(ctx)
+        if not (all(map(math.isfinite, np.asarray(est.theta_rad).ravel().tolist()))
+                and is_spd(est.shape_rad2)):
             # never publish NaN or a broken P: roll back this exposure (counted by the caller)
-            self.estimator.restore(before)
+            est.restore(before)
             raise FloatingPointError("estimator produced a non-finite or non-SPD state")
         self.last_report = report
         self.last_stamp_ns = other.stamp_ns
-        if report.pairs_used == 0 and self.estimator.uses_pairs:
+        if report.pairs_used == 0 and est.uses_pairs:
             return None
         self.frames += 1
         self.total_pairs_used += report.pairs_used
@@ -208,13 +210,12 @@ class PairAligner:
     def output(self, stamp_ns: int) -> PairUpdate:
         """The current estimate as a :class:`PairUpdate`."""
         theta, q_err, q_rel = self.relative_attitude()
-        p = self.estimator.shape_rad2.copy()
-        r = self.last_report
-        return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta, p,
-                          self.frames, r.pairs_used,
+        est, r = self.estimator, self.last_report
+        return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta,
+                          est.shape_rad2.copy(), self.frames, r.pairs_used,
                           r.pairs_rejected, r.stars_rejected, r.ellipsoid_consistent,
-                          r.inflations, bool(self.estimator.guaranteed),
-                          self.estimator.feasible_set_vertices_rad.copy())
+                          r.inflations, bool(est.guaranteed),
+                          est.feasible_set_vertices_rad.copy())
 
     def state_dict(self) -> dict[str, Any]:
         """JSON-able state of this pair."""
@@ -278,6 +279,8 @@ class AlignmentEngine:
         #: fused attitudes not yet taken, the newest FUSED_BUFFER (a caller that never takes
         #: them must not grow the engine's memory)
         self._fused: deque[FusedAttitude] = deque(maxlen=FUSED_BUFFER)
+        #: :meth:`_fusion`'s prepared fusions, by tracker list
+        self._fusion_plans: dict[tuple[str, ...], ExposureFusion] = {}
 
     # -- counting ---------------------------------------------------------------------
     def reject(self, tracker: str, reason: DropReason) -> None:
@@ -384,10 +387,15 @@ class AlignmentEngine:
     def _last_stamp_for(self, tracker: str) -> int | None:
         """Stamp below which nothing of ``tracker`` can still be used."""
         if tracker == self.cfg.reference_tracker:
-            lasts = [p.last_stamp_ns for p in self.pairs.values()]
-            if any(x is None for x in lasts):
-                return None
-            return min(lasts)  # type: ignore[type-var]
+            # the oldest pair's last stamp; None while some pair has none (one pass, no lists)
+            floor: int | None = None
+            for p in self.pairs.values():
+                last = p.last_stamp_ns
+                if last is None:
+                    return None
+                if floor is None or last < floor:
+                    floor = last
+            return floor
         return self.pairs[tracker].last_stamp_ns
 
     def _try_complete(self, tracker: str, stamp_ns: int) -> list[PairUpdate]:
@@ -419,22 +427,34 @@ class AlignmentEngine:
         matched, slot.matched = slot.matched, None
         ref = self.cfg.reference_tracker
         names = [n for n in self.cfg.trackers if n in matched and self.pairs[n].q_nom is not None]
-        noise = {ref: self.pairs[self.cfg.trackers[0]].noise_ref}
-        estimates: dict[str, AlignmentEstimate] = {}
+        estimates: list[AlignmentEstimate] = []
         for n in names:
             p = self.pairs[n]
-            # what output() published (the same arrays: fuse_exposure only reads them)
+            # what output() published (the same arrays: fusing only reads them)
             theta, _, q_rel = p._relative_attitude()
-            noise[n] = p.noise_other
-            estimates[n] = AlignmentEstimate(q_rel, theta, estimate_covariance_rad2(p.estimator))
+            estimates.append(AlignmentEstimate(q_rel, theta,
+                                               estimate_covariance_rad2(p.estimator)))
+        exposures = [matched[ref], *(matched[n] for n in names)]
         try:
-            # validate=False: the stars passed _star_problem, q_rel is unit by construction and
-            # the covariance is that of an estimator state that passed the SPD check
-            self._fused.append(fuse_exposure(
-                ref, {ref: matched[ref], **{n: matched[n] for n in names}}, noise, estimates,
-                validate=False))
+            # validate=False (ExposureFusion's): the stars passed _star_problem, q_rel is unit
+            # by construction and the covariance is that of an estimator state that passed the
+            # SPD check
+            self._fused.append(self._fusion(names).fuse(exposures, estimates))
         except (ValueError, np.linalg.LinAlgError):
             self.reject(ref, DropReason.ATTITUDE_NOT_FUSED)
+
+    def _fusion(self, names: list[str]) -> ExposureFusion:
+        """The prepared :func:`fuse_exposure` of the reference and the aligned trackers
+        ``names`` (the noise models of the pairs: fixed by the configuration), made at the
+        first exposure that needs it (usually one for the engine's life)."""
+        key = tuple(names)
+        fusion = self._fusion_plans.get(key)
+        if fusion is None:
+            ref = self.cfg.reference_tracker
+            noise = {ref: self.pairs[self.cfg.trackers[0]].noise_ref,
+                     **{n: self.pairs[n].noise_other for n in names}}
+            fusion = self._fusion_plans[key] = ExposureFusion(ref, [ref, *names], noise)
+        return fusion
 
     def take_fused_attitudes(self) -> list[FusedAttitude]:
         """The fused attitudes completed since the last call (oldest first), then forgotten.
@@ -450,10 +470,10 @@ class AlignmentEngine:
 
     def _find(self, tracker: str, stamp_ns: int) -> int | None:
         pend = self._pending[tracker]
-        if stamp_ns in pend:
-            cands = [stamp_ns]
-        else:
-            cands = [s for s in pend if abs(s - stamp_ns) <= self._tol_ns]
+        slot = pend.get(stamp_ns)
+        if slot is not None:        # the identical stamp: the only candidate (no sort of one)
+            return stamp_ns if slot.attitude is not None and slot.stars is not None else None
+        cands = [s for s in pend if abs(s - stamp_ns) <= self._tol_ns]
         for s in sorted(cands, key=lambda s: abs(s - stamp_ns)):
             slot = pend[s]
             if slot.attitude is not None and slot.stars is not None:
@@ -584,6 +604,36 @@ class AlignmentEngine:
             raise
 
 
+#: Frames of at most this many stars are first screened by :func:`_plainly_unit` (plain
+#: floats beat numpy's per-call overhead up to about this count; measured: 1.5 µs against
+#: 4.3 µs at 5 stars, 4.1 against 4.6 at 16).
+_PLAIN_SCREEN_MAX_STARS = 16
+#: :func:`_plainly_unit`'s acceptance limit on ``|‖v‖² − 1|``: the engine's tolerance less a
+#: margin far above the two evaluations' possible difference (< 1e-15, see there).
+_PLAIN_SCREEN_LIMIT = 2 * UNIT_VECTOR_TOLERANCE - 1e-12
+
+
+def _plainly_unit(measured: FloatArray, catalog: FloatArray) -> bool:
+    """True only when :func:`_star_problem`'s numpy test certainly finds every row of the
+    ``(m, 3)`` ``measured`` and ``catalog`` unit (``|‖v‖² − 1| <= 2 UNIT_VECTOR_TOLERANCE``,
+    all finite); False = not known, the numpy test decides.
+
+    Proof that True implies the numpy verdict: ``p = fl(x² + y² + z²)`` (this order) and
+    numpy's ``e`` (einsum's order, possibly fused) are each within ``γ₃ s`` of the exact
+    ``s = x² + y² + z²`` (three non-negative products in any order; ``γ₃ = 3u / (1 − 3u) <
+    3.4e-16``), so ``|p − e| < 6.8e-16 s``. Accepted rows have ``|p − 1| <=`` the limit, so
+    ``s < 1.01`` and ``|e − 1| < 2 UNIT_VECTOR_TOLERANCE − 1e-12 + 7e-16``: within the
+    tolerance (both ``p − 1`` and ``e − 1`` are exact, Sterbenz, ``p, e ∈ [0.5, 2]``). A NaN or
+    an infinity fails the comparison here, so it goes to the numpy test (which says which).
+    """
+    limit = _PLAIN_SCREEN_LIMIT
+    for rows in (measured.tolist(), catalog.tolist()):
+        for x, y, z in rows:
+            if not abs(x * x + y * y + z * z - 1.0) <= limit:
+                return False
+    return True
+
+
 def _star_problem(stars: StarFrame, max_stars: int,
                   values_checked: bool = False) -> DropReason | None:
     """Drop reason when a star frame is unusable, else ``None``.
@@ -593,20 +643,27 @@ def _star_problem(stars: StarFrame, max_stars: int,
     ``values_checked``: the caller proved the value checks (finite, unit, distinct ids; see
     :meth:`AlignmentEngine.add_stars`); only the count is checked.
     """
-    if stars.count > max_stars:
+    count = stars.count
+    if count > max_stars:
         return DropReason.TOO_MANY_STARS
-    if stars.count == 0 or values_checked:
+    if count == 0 or values_checked:
         return None
-    v = np.concatenate([stars.measured_unit, stars.catalog_unit])
-    # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root
-    deviation = float(np.abs(np.einsum("ij,ij->i", v, v) - 1.0).max())
-    # A deviation within the tolerance (not NaN) proves every component finite (a NaN or an
-    # infinity makes its ‖v‖² NaN or infinite): the finite test is only needed otherwise, and
-    # comes first there (a huge finite vector is not unit, an infinite one is not finite).
-    if not deviation <= 2 * UNIT_VECTOR_TOLERANCE:
-        if not np.isfinite(v).all():
-            return DropReason.NON_FINITE_VALUE
-        return DropReason.NON_UNIT_VECTOR
+    if not (count <= _PLAIN_SCREEN_MAX_STARS
+            and _plainly_unit(stars.measured_unit, stars.catalog_unit)):
+        v = np.concatenate((stars.measured_unit, stars.catalog_unit))
+        # |‖v‖² − 1| ≈ 2 |‖v‖ − 1| to first order: the squared norm needs no square root
+        # (formed in place in the array of the norms: the same values as np.abs(‖v‖² − 1.0))
+        sq = np.einsum("ij,ij->i", v, v)
+        sq -= 1.0
+        deviation = float(np.abs(sq, out=sq).max())
+        # A deviation within the tolerance (not NaN) proves every component finite (a NaN or
+        # an infinity makes its ‖v‖² NaN or infinite): the finite test is only needed
+        # otherwise, and comes first there (a huge finite vector is not unit, an infinite one
+        # is not finite).
+        if not deviation <= 2 * UNIT_VECTOR_TOLERANCE:
+            if not np.isfinite(v).all():
+                return DropReason.NON_FINITE_VALUE
+            return DropReason.NON_UNIT_VECTOR
     # plain ints: a set of the non-zero ids of a few stars is cheaper than numpy masking
     ids = [i for i in stars.star_id.tolist() if i != 0]
     if len(set(ids)) != len(ids):

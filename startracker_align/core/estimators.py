@@ -66,9 +66,9 @@ from . import observers as obs
 from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
 from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements,
                           as_index_array, as_kernel_array, build_pair_measurements,
-                          pair_noise_factor, tangent_covariances, tangent_factors)
+                          pair_indices, pair_noise_factor, tangent_covariances, tangent_factors)
 from .mvee import MveeResult, mvee, mvee_centered
-from .polytope import EmptySetError, FeasiblePolytope
+from .polytope import KERNEL_MAX_ROWS, EmptySetError, FeasiblePolytope
 from .rotations import (matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix,
                         quat_to_rotvec, rotvec_to_quat, skew)
 from .types import FloatArray, TrackerExposure
@@ -195,6 +195,8 @@ def screen_pairs(meas: PairMeasurements, bad: np.ndarray) -> ScreenResult:
     return res
 
 
+_ZERO_WEIGHT: FloatArray = np.zeros(1)
+"""The weight of a new vertex in :meth:`_PolytopeEstimator._warm_weights`."""
 NO_VERTICES: FloatArray = np.zeros((0, 3))
 """``(0, 3)``: the ``feasible_set_vertices_rad`` of an estimator without a polytope."""
 
@@ -477,6 +479,13 @@ def _pair_information(ctx: ExposureContext, meas: PairMeasurements
             c64(meas.h), c64(meas.linear_measurement), info, vec)
         if status == 0:
             return info, vec
+    return _pair_information_reference(ctx, meas)
+
+
+def _pair_information_reference(ctx: ExposureContext, meas: PairMeasurements
+                                ) -> tuple[FloatArray, FloatArray]:
+    """:func:`_pair_information` in numpy (the reference of ``_pairs_c.information``, and
+    what runs when it declines)."""
     rot = quat_to_matrix(quat_multiply(rotvec_to_quat(meas.theta_lin_rad), ctx.q_nom_xyzw))
     l_r = tangent_factors(ctx.ref.stars.measured_unit, ctx.noise_ref.sigma_rad,
                           ctx.noise_ref.model)
@@ -578,26 +587,31 @@ class GlsEstimator(Estimator):
         information goes to the numpy code, which raises)."""
         sub = meas.subset(keep)
         if sub.count:
-            info, vec = _pair_information(ctx, sub)
-            _c = kernels.get("pairs_c")
-            if _c is not None:
-                lam, eta, theta = np.empty((3, 3)), np.empty(3), np.empty(3)
-                cov, shape = np.empty((3, 3)), np.empty((3, 3))
-                if _c.gls_assimilate(as_kernel_array(self.information),
-                                     as_kernel_array(self.info_vector),
-                                     as_kernel_array(info), as_kernel_array(vec),
-                                     COVARIANCE_ELLIPSOID_SCALE, lam, eta, theta, cov,
-                                     shape) == 0:
-                    self.information, self.info_vector, self.theta_rad = lam, eta, theta
-                    self._covariance_of = (lam, cov)
-                    self.shape_rad2 = shape
-                    return sub.count
-            self.information = symmetrize(self.information + info)
-            self.info_vector = self.info_vector + vec
-            self.theta_rad = np.asarray(np.linalg.solve(self.information, self.info_vector),
-                                        dtype=np.float64)
-        self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
+            self._add_information(*_pair_information(ctx, sub))
+        else:
+            self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
         return sub.count
+
+    def _add_information(self, info: FloatArray, vec: FloatArray) -> None:
+        """:meth:`assimilate` of one exposure's information ``(Hᵀ C⁺ H, Hᵀ C⁺ y)`` (3, 3), (3,)."""
+        _c = kernels.get("pairs_c")
+        if _c is not None:
+            lam, eta, theta = np.empty((3, 3)), np.empty(3), np.empty(3)
+            cov, shape = np.empty((3, 3)), np.empty((3, 3))
+            if _c.gls_assimilate(as_kernel_array(self.information),
+                                 as_kernel_array(self.info_vector),
+                                 as_kernel_array(info), as_kernel_array(vec),
+                                 COVARIANCE_ELLIPSOID_SCALE, lam, eta, theta, cov,
+                                 shape) == 0:
+                self.information, self.info_vector, self.theta_rad = lam, eta, theta
+                self._covariance_of = (lam, cov)
+                self.shape_rad2 = shape
+                return
+        self.information = symmetrize(self.information + info)
+        self.info_vector = self.info_vector + vec
+        self.theta_rad = np.asarray(np.linalg.solve(self.information, self.info_vector),
+                                    dtype=np.float64)
+        self.shape_rad2 = COVARIANCE_ELLIPSOID_SCALE * self.covariance_rad2
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         self.predict(ctx.dt_s)
@@ -626,8 +640,9 @@ class GlsEstimator(Estimator):
     _SNAPSHOT = ("theta_rad", "shape_rad2", "information", "info_vector")
 
     def snapshot(self) -> Any:
-        """The state arrays themselves (each update replaces them, none is written in place)."""
-        return tuple(getattr(self, k) for k in self._SNAPSHOT)
+        """The state arrays themselves (each update replaces them, none is written in place),
+        in the order of ``_SNAPSHOT``."""
+        return (self.theta_rad, self.shape_rad2, self.information, self.info_vector)
 
     def restore(self, snap: Any) -> None:
         for k, v in zip(self._SNAPSHOT, snap):
@@ -783,12 +798,29 @@ class FeasibleSetFilter:
         report = ExposureReport(pairs_total=meas.count)
         if meas.count == 0:
             return SetAssimilation(report, np.zeros(0, dtype=bool), False)
-        keep = np.zeros(meas.count, dtype=bool)
         start = self.polytope
-        delta = meas.noise_bound
+        first = self._consistency(meas)
+        delta, bad, all_strips = first
+        n_bad = int(np.count_nonzero(bad))
+        if n_bad == 0 and all_strips is not None:
+            # The usual exposure, the first attempt of the loop below without its machinery:
+            # no strip misses the set, so screen_pairs keeps every pair and rejects no star (its
+            # early return) and the half-spaces are all_strips; when their intersection is not
+            # empty that is the loop's result (else the loop takes over, from the same `first`).
+            try:
+                poly = start.intersect(*all_strips)
+            except EmptySetError:
+                poly = None
+            if poly is not None:
+                self.polytope = poly
+                return SetAssimilation(ExposureReport(pairs_total=meas.count,
+                                                      pairs_used=meas.count),
+                                       ~bad, poly is not start, *all_strips)
+        keep = np.zeros(meas.count, dtype=bool)
         strips: tuple[FloatArray, FloatArray] | None = None
         for attempt in range(MAX_INFLATIONS + 1):
-            delta, bad, all_strips = self._consistency(meas)
+            # (the first attempt's consistency is `first`: the set has not changed since)
+            delta, bad, all_strips = first if attempt == 0 else self._consistency(meas)
             n_bad = int(np.count_nonzero(bad))
             if attempt == 0:
                 report.inconsistent_pairs = n_bad
@@ -886,11 +918,11 @@ class _PolytopeEstimator(Estimator):
         elif v is prev_v:
             w = prev_w
         elif poly.source is not None and poly.source[0] is prev_v:
-            rows = poly.source[1]
-            w = np.where(rows >= 0, prev_w[rows], 0.0)       # rows −1 (new) read a dummy
+            # prev_w[row] for a carried-over vertex, 0 for a new one (row −1: the appended 0)
+            w = np.concatenate((prev_w, _ZERO_WEIGHT))[poly.source[1]]
         else:
             w = _match_weights(v, prev_v, prev_w)
-        if np.sum(w) >= 0.5:
+        if w.sum() >= 0.5:      # (the method: np.sum's reduction without its wrapper)
             return w
         d = v - self.theta_rad
         m = np.einsum("ij,ij->i", d, np.linalg.solve(self.shape_rad2, d.T).T)
@@ -1022,6 +1054,39 @@ class GuaranteedEstimator(_PolytopeEstimator):
         self._load_common(d)
 
 
+_BUFFER_SIZES: int = 16
+"""Exposure geometries (star counts, pairing) whose work arrays a hybrid keeps
+(:meth:`HybridEstimator._buffers`)."""
+
+
+class _PairBuffers:
+    """The pairs of one exposure geometry (:func:`~.measurement.pair_indices`, ``(n,)`` each, as
+    given and as the kernels' int64) and the work arrays of
+    :meth:`HybridEstimator._update_compiled` for them, reused from exposure to exposure: only
+    the kernels write them, and nothing they are handed to keeps them past the exposure (the
+    set, the GLS state and the fit are new arrays made by a kernel or by numpy from them; the
+    intersection copies the half-spaces it keeps, its numpy path normalises them into new
+    arrays). Named as in :class:`PairMeasurements` and ``FeasibleSetFilter._consistency``."""
+
+    __slots__ = ("ref_index", "other_index", "ref_index64", "other_index64", "n", "innovation",
+                 "noise_bound", "cos_catalog", "y", "h", "r_meas", "s_hat", "lo", "hi", "delta",
+                 "bad", "rows", "offsets", "info", "vec")
+
+    def __init__(self, ref_index: NDArray[np.intp], other_index: NDArray[np.intp]) -> None:
+        self.ref_index, self.other_index = ref_index, other_index
+        self.ref_index64, self.other_index64 = as_index_array(ref_index), \
+            as_index_array(other_index)
+        n = self.n = int(ref_index.shape[0])
+        self.innovation, self.noise_bound, self.cos_catalog = np.empty(n), np.empty(n), \
+            np.empty(n)
+        self.y = np.empty(n)                                    # (n,) y = z̃ + h θ_lin
+        self.h, self.r_meas, self.s_hat = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        self.lo, self.hi = np.empty(n), np.empty(n)             # support range of each h
+        self.delta, self.bad = np.empty(n), np.empty(n, dtype=bool)
+        self.rows, self.offsets = np.empty((2 * n, 3)), np.empty(2 * n)   # the strips
+        self.info, self.vec = np.empty((3, 3)), np.empty(3)     # Hᵀ C⁺ H, Hᵀ C⁺ y
+
+
 class HybridEstimator(_PolytopeEstimator):
     """GLS centre, shaped by the exact feasible set: published as one guaranteed ellipsoid.
 
@@ -1044,6 +1109,7 @@ class HybridEstimator(_PolytopeEstimator):
     def reset(self) -> None:
         super().reset()
         self.point = GlsEstimator(self.initial_radius_rad, self.process_rate_rad_s)
+        self._scratch: dict[tuple[int, int, str], _PairBuffers] = {}
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
@@ -1051,11 +1117,14 @@ class HybridEstimator(_PolytopeEstimator):
         try:
             self._predict_set(ctx.dt_s)
             self.point.predict(ctx.dt_s)
-            meas = _measurements(ctx, self.point.theta_rad)
-            step = self.feasible.assimilate(meas)
-            self.point.assimilate(ctx, meas, step.keep)
-            self._combine()
-            return step.report
+            report = self._update_compiled(ctx)
+            if report is None:        # not the usual exposure, or no kernels: the general steps
+                meas = _measurements(ctx, self.point.theta_rad)
+                step = self.feasible.assimilate(meas)
+                self.point.assimilate(ctx, meas, step.keep)
+                self._combine()
+                report = step.report
+            return report
         except (EmptySetError, np.linalg.LinAlgError):
             self.feasible.polytope, self.fit_vertices, self.fit_weights = before[:3]
             self.point.restore(before[3])
@@ -1067,6 +1136,87 @@ class HybridEstimator(_PolytopeEstimator):
             except np.linalg.LinAlgError:      # publish the Fogel–Huang ellipsoid itself
                 self.theta_rad, self.shape_rad2 = fh_theta, fh_shape
             return report
+
+    def _update_compiled(self, ctx: ExposureContext) -> ExposureReport | None:
+        """The steps of :meth:`update` after the prediction for the usual exposure, by the
+        compiled kernels back to back; ``None``, with nothing changed, for any other (the
+        general steps then run): ``pairs_c`` or ``polytope_c`` not built, a set outside their
+        range, no pair, a strip that misses the set, an empty intersection.
+
+        The same kernel calls on the same inputs as the general steps, so the same numbers:
+        ``build_pair_measurements``' ``build``, ``FeasibleSetFilter._consistency``'s
+        ``radius_about``, ``support_range`` and ``strips``, ``FeasiblePolytope.intersect``,
+        ``_pair_information``'s ``information``, then :meth:`GlsEstimator._add_information`
+        and :meth:`_combine` themselves. Left out, each because what is known here settles it:
+        the :class:`PairMeasurements` (its arrays are only read here, by the kernels), the
+        conversions of the work arrays (:class:`_PairBuffers`: C-contiguous float64), and the
+        screening: every strip is consistent, so ``screen_pairs`` keeps every pair and rejects
+        no star (its early return), the half-spaces are all the strips (``strips``' output),
+        and ``meas.subset(keep)`` is every pair. State changes in the general steps' order (the
+        set, the GLS, the fit), so an exception leaves what they would leave.
+        """
+        pc, yc = kernels.get("pairs_c"), kernels.get("polytope_c")
+        if pc is None or yc is None:
+            return None
+        start = self.feasible.polytope
+        verts = as_kernel_array(start.vertices)
+        if not 2 <= verts.shape[0] <= KERNEL_MAX_ROWS:     # support_range takes numpy then
+            return None
+        ref, other, point = ctx.ref.stars, ctx.other.stars, self.point
+        c64 = np.ascontiguousarray         # (as_kernel_array: float64, no copy when it is one)
+        # build_pair_measurements (compiled)
+        theta = c64(point.theta_rad, dtype=np.float64).reshape(3)
+        b = self._buffers(ref.count, other.count, ctx.pairing)
+        i, j, n = b.ref_index, b.other_index, b.n
+        if n == 0:
+            return None
+        d = float(ctx.noise_ref.bound_rad) + float(ctx.noise_other.bound_rad)
+        ref_m = c64(ref.measured_unit, dtype=np.float64)
+        other_m = c64(other.measured_unit, dtype=np.float64)
+        q_nom = c64(ctx.q_nom_xyzw, dtype=np.float64)
+        i64, j64 = b.ref_index64, b.other_index64
+        pc.build(ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
+                 c64(other.catalog_unit, dtype=np.float64), q_nom, theta, d, i64, j64,
+                 b.innovation, b.h, b.noise_bound, b.cos_catalog, b.r_meas, b.s_hat, b.y)
+        # FeasibleSetFilter._consistency (compiled): δ with the remainder over the set, `bad`
+        rad = float(yc.radius_about(verts, theta))
+        lin_term = LINEARIZATION_CONSTANT * rad * rad
+        yc.support_range(b.h, verts, b.lo, b.hi)
+        pc.strips(b.h, b.y, b.noise_bound, b.lo, b.hi, lin_term, obs.CONSISTENCY_RTOL, b.delta,
+                  b.bad, b.rows, b.offsets)
+        if np.count_nonzero(b.bad):
+            return None
+        try:
+            poly = start.intersect(b.rows, b.offsets)
+        except EmptySetError:
+            return None
+        self.feasible.polytope = poly
+        # the GLS takes every pair: _pair_information (compiled; numpy when it declines)
+        info, vec = b.info, b.vec
+        if pc.information(ref_m, other_m, q_nom, theta,
+                          float(ctx.noise_ref.sigma_rad), _noise_model_code(ctx.noise_ref.model),
+                          float(ctx.noise_other.sigma_rad),
+                          _noise_model_code(ctx.noise_other.model),
+                          i64, j64, b.r_meas, b.s_hat, b.h, b.y, info, vec) != 0:
+            meas = PairMeasurements(theta, b.innovation, b.h, b.noise_bound, np.full(n, d),
+                                    b.cos_catalog, i, j, b.r_meas, b.s_hat)
+            vars(meas)["linear_measurement"] = b.y
+            info, vec = _pair_information_reference(ctx, meas)
+        point._add_information(info, vec)
+        self._combine()
+        return ExposureReport(pairs_total=n, pairs_used=n)
+
+    def _buffers(self, m_ref: int, m_other: int, pairing: str) -> "_PairBuffers":
+        """:meth:`_update_compiled`'s pair indices and work arrays for ``m_ref`` and ``m_other``
+        stars, made at the first exposure with these counts (a pair sees few; at most
+        :data:`_BUFFER_SIZES` kept)."""
+        key = (m_ref, m_other, pairing)
+        buffers = self._scratch.get(key)
+        if buffers is None:
+            if len(self._scratch) >= _BUFFER_SIZES:
+                self._scratch.clear()
+            buffers = self._scratch[key] = _PairBuffers(*pair_indices(m_ref, m_other, pairing))
+        return buffers
 
     def _combine(self) -> None:
         fit = mvee_centered(self.feasible.polytope.vertices, self.point.theta_rad,

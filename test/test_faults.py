@@ -539,3 +539,41 @@ def test_a_bug_in_the_message_path_does_not_stop_the_node(ros_domain_id: int) ->
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_undecodable_bytes_on_a_tracker_topic_are_counted_and_skipped(ros_domain_id: int) -> None:
+    """The subscriptions are raw: bytes rclpy cannot deserialize as the topic's type (here a
+    truncated cloud and an attitude with a foreign encapsulation header) reach the callback;
+    each is dropped and counted as ``undecodable_message`` (not an internal error), and the
+    next valid exposure is used. In-process: the node's callbacks called directly."""
+    import yaml
+
+    doc = yaml.safe_load((CONFIG / 'alignment.yaml').read_text(encoding='utf-8'))
+    overrides = [Parameter(k, value=v)
+                 for k, v in doc['alignment_node']['ros__parameters'].items()]
+    context = Context()
+    rclpy.init(context=context, domain_id=ros_domain_id)
+    node = None
+    try:
+        node = AlignmentNode(context=context, parameter_overrides=overrides)
+        scenario = scenario_from_files([CONFIG / f'{t}.yaml' for t in ('st1', 'st2')])
+        exposures = {t: TrackerSimulator(scenario, t).exposure(5) for t in ('st1', 'st2')}
+        stars = serialize_message(stars_to_pointcloud2(exposures['st2'].stamp_ns, 'st2',
+                                                       exposures['st2'].stars))
+        attitude = serialize_message(numpy_to_quaternion_stamped(
+            exposures['st2'].stamp_ns, exposures['st2'].attitude_xyzw, 'icrf'))
+        node._on_stars('st2', stars[:41])                        # cut inside the fields
+        node._on_attitude('st2', b'\x07\x07\x00\x00' + attitude[4:])  # unknown encapsulation
+        assert dict(node.engine.counters['st2']) == {'undecodable_message': 2}
+        values = {kv.key: kv.value for kv in node.pair_status('st2').values}
+        assert values['drops.undecodable_message'] == '2'
+        for t, e in exposures.items():
+            node._on_attitude(t, serialize_message(
+                numpy_to_quaternion_stamped(e.stamp_ns, e.attitude_xyzw, 'icrf')))
+            node._on_stars(t, serialize_message(stars_to_pointcloud2(e.stamp_ns, t, e.stars)))
+        assert node.engine.pairs['st2'].frames == 1
+        assert 'internal_error' not in node.engine.counters['st2']
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)

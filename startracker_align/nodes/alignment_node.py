@@ -24,8 +24,9 @@ the feed reads in one step (``msg_adapters.wire``: the adapter's values when eve
 provably passes) or deserializes with rclpy and hands to the per-message adapter (anything the
 one-step reader does not prove valid): the same outcome as for the rclpy message, without
 building one. Bytes rclpy cannot deserialize as the topic's type (which the middleware would
-have discarded silently before a typed callback) are counted as ``undecodable_message``. Any other exception raised while a message is processed is a bug: the message is
-counted as ``internal_error``, the traceback logged (ERROR, throttled), and the node carries on.
+have discarded silently before a typed callback) are counted as ``undecodable_message``. Any
+other exception raised while a message is processed is a bug: the message is counted as
+``internal_error``, the traceback logged (ERROR, throttled), and the node carries on.
 
 Silent trackers. The node notes the node-clock arrival of every tracker message. A tracker with
 no message for longer than ``tracker_timeout_s`` is reported silent: a WARN line once, and WARN

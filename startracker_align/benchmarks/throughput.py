@@ -21,12 +21,14 @@ the figures are what this run saw):
   (the default) and, for comparison, rclpy's deserialiser; one run each, the shorter of two
   for the configurations whose stages are timed.
 * where the time of ``process`` goes: each stage alone over the same messages, in the same
-  order -- bag read (:meth:`BagReader.messages`), deserialisation, the msg_adapters (the
-  batch adapters ``quaternion_stamped_batch`` / ``pointcloud2_batch`` as ``process`` calls them
-  through :meth:`EngineFeed.many`; the per-message adapters of the live node are timed too and
-  printed under the table), the engine (:class:`AlignmentEngine` fed the adapters' arrays with
-  the log time as receive time) -- and the rest (``EngineFeed`` dispatch, the loop, result
-  bookkeeping) as the end-to-end time minus the four stages. The staged engine pass must end
+  order -- bag read (:meth:`BagReader.messages`), decoding with every check in one step (the
+  wire batch readers ``quaternion_stamped_batch_cdr`` / ``stars_batch_cdr`` of the CDR bytes
+  as ``process`` calls them through :meth:`EngineFeed.many_cdr`; printed under the table for
+  comparison: the two steps of before -- the plain CDR reader, then the batch adapters --, the
+  live node's one-message readers, and rclpy's deserialiser with the per-message adapters),
+  the engine (:class:`AlignmentEngine` fed the readers' arrays with the log time as receive
+  time) -- and the rest (``EngineFeed`` dispatch, the loop, result bookkeeping) as the
+  end-to-end time minus the three stages. The staged engine pass must end
   with exactly the estimate of the end-to-end run (checked: it is the same computation).
 * release 0.1.0 side by side (:func:`baseline`): its ``process`` (commit 5b30178, unpacked from
   the git history with ``git archive``) and this version's, each in its own interpreter of the
@@ -75,6 +77,8 @@ from msg_adapters import (
 from startracker_align.benchmarks.update_cost import scalar_update_cost_us
 from startracker_align.feed import ATTITUDE_FRAME_ID, star_frame
 from msg_adapters.batch import pointcloud2_batch, quaternion_stamped_batch
+from msg_adapters.wire import (quaternion_stamped_batch_cdr, quaternion_stamped_from_cdr,
+                               stars_batch_cdr, stars_from_cdr)
 from startracker_align.offline.process import BATCH_MESSAGES, OfflineResult, process_bag
 from startracker_align.offline.simulate import write_scenario_bag
 
@@ -203,15 +207,15 @@ class Stages:
     """Seconds spent in each stage of ``process`` (each stage timed alone)."""
 
     read_s: float
+    #: decoding with every check, one step (the wire batch readers)
     decode_s: float
-    adapters_s: float
     engine_s: float
     total_s: float
 
     @property
     def rest_s(self) -> float:
-        """End-to-end minus the four stages: EngineFeed dispatch, loop, bookkeeping."""
-        return self.total_s - self.read_s - self.decode_s - self.adapters_s - self.engine_s
+        """End-to-end minus the three stages: EngineFeed dispatch, loop, bookkeeping."""
+        return self.total_s - self.read_s - self.decode_s - self.engine_s
 
 
 def _tracker(topic: str) -> str:
@@ -292,6 +296,54 @@ def time_adapters(msgs: list[BagMessage], decoded: list[Any], cfg: AlignmentConf
         return out
 
     return _best(adapt_batches if batch else adapt_all, CHEAP_STAGE_REPEATS)
+
+
+def time_wire(msgs: list[BagMessage], cfg: AlignmentConfig, batch: bool = True
+              ) -> tuple[float, list[tuple[Any, ...]]]:
+    """Decoding with every check in one step (best of :data:`CHEAP_STAGE_REPEATS`): with
+    ``batch``, the wire batch readers as ``process`` calls them (:meth:`EngineFeed.many_cdr`,
+    :data:`BATCH_MESSAGES` at a time), else the one-message readers of the live node
+    (:meth:`EngineFeed.attitude_cdr` / :meth:`EngineFeed.stars_cdr`).
+
+    Returns the time and the engine's inputs in bag order, as :func:`time_adapters`.
+    """
+    max_points = cfg.max_stars_per_frame
+
+    def one(m: BagMessage) -> Any:
+        if m.topic.endswith('/attitude'):
+            return quaternion_stamped_from_cdr(m.cdr_bytes, ATTITUDE_FRAME_ID)
+        return stars_from_cdr(m.cdr_bytes, _tracker(m.topic), max_points)
+
+    def read_chunk(chunk: range) -> dict[int, Any]:
+        groups: dict[str, list[int]] = {}
+        for i in chunk:
+            groups.setdefault(msgs[i].topic, []).append(i)
+        values: dict[int, Any] = {}
+        for topic, idx in groups.items():
+            raws = [msgs[i].cdr_bytes for i in idx]
+            read: list[Any]
+            if topic.endswith('/attitude'):
+                read = quaternion_stamped_batch_cdr(raws, ATTITUDE_FRAME_ID)
+            else:
+                read = stars_batch_cdr(raws, _tracker(topic), max_points)
+            values.update(zip(idx, read))
+        return values
+
+    def read_all() -> list[tuple[Any, ...]]:
+        out: list[tuple[Any, ...]] = []
+        for start in range(0, len(msgs), BATCH_MESSAGES):
+            chunk = range(start, min(start + BATCH_MESSAGES, len(msgs)))
+            values = read_chunk(chunk) if batch else {i: one(msgs[i]) for i in chunk}
+            for i in chunk:
+                m, v = msgs[i], values[i]
+                if v is None:
+                    raise RuntimeError(f'message {i} of the benchmark bag is not wire-valid')
+                kind = 'attitude' if m.topic.endswith('/attitude') else 'stars'
+                value = v[1] if kind == 'attitude' else star_frame(v[1])
+                out.append((kind, _tracker(m.topic), v[0], value, m.log_time_ns))
+        return out
+
+    return _best(read_all, CHEAP_STAGE_REPEATS)
 
 
 def time_engine(cfg: AlignmentConfig, adapted: list[tuple[Any, ...]]
@@ -588,13 +640,16 @@ def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], No
         results['read_by_storage'][storage] = read_s / exposures * 1e6
 
     # first, so that every module the end-to-end runs need is imported and warm
-    log('stages: bag read, deserialise (builtin, rclpy), adapters')
+    log('stages: bag read, decoding (one step; two steps, per message, rclpy for comparison)')
     read_s, msgs = time_read(bag, paper_config())
-    decode_s, decoded = time_decode(msgs, 'builtin')
-    results['decode_rclpy_us'] = time_decode(msgs, 'rclpy')[0] / exposures * 1e6
-    adapters_s, adapted = time_adapters(msgs, decoded, paper_config())
-    results['adapters_live_us'] = time_adapters(msgs, decoded, paper_config(),
-                                                batch=False)[0] / exposures * 1e6
+    decode_s, adapted = time_wire(msgs, paper_config())
+    results['wire_live_us'] = time_wire(msgs, paper_config(), batch=False)[0] / exposures * 1e6
+    plain_s, decoded = time_decode(msgs, 'builtin')
+    results['two_step_us'] = (plain_s + time_adapters(msgs, decoded, paper_config())[0]) \
+        / exposures * 1e6
+    rclpy_s, decoded = time_decode(msgs, 'rclpy')
+    results['rclpy_per_message_us'] = (
+        rclpy_s + time_adapters(msgs, decoded, paper_config(), batch=False)[0]) / exposures * 1e6
     del msgs, decoded
 
     finals: dict[tuple[str, str, str], PairUpdate] = {}
@@ -628,12 +683,11 @@ def run(exposures: int, workdir: Path, profile_top: int, log: Callable[[str], No
                 total = min(total, time_process(bag, cfg, 'builtin')[0])
         row.update(seconds=total, exposures_per_s=exposures / total,
                    day_s=DAY_EXPOSURES * total / exposures)
-        st = Stages(read_s, decode_s, adapters_s, engine_s, total)
+        st = Stages(read_s, decode_s, engine_s, total)
         results['stages'].append({
             'pairing': pairing, 'estimator': estimator,
             **{k: v / exposures * 1e6 for k, v in (
-                ('read_us', st.read_s), ('decode_us', st.decode_s),
-                ('adapters_us', st.adapters_s), ('engine_us', st.engine_s),
+                ('read_us', st.read_s), ('decode_us', st.decode_s), ('engine_us', st.engine_s),
                 ('rest_us', st.rest_s), ('total_us', st.total_s))},
             'engine_matches_process': _same_estimate(last, finals[(pairing, estimator,
                                                                    'builtin')]),
@@ -695,28 +749,28 @@ def report(results: dict[str, Any], pinning: str) -> str:
                      f"{verdict if r['pairing'] == 'all' else '–'} |")
     lines += [''] + baseline_report(results.get('baseline'))
     lines += ['', '### Where the time of `process` goes (µs per exposure, each stage alone)', '',
-              '| pairing | estimator | bag read | deserialise | adapters | engine | '
-              'EngineFeed + loop | total |', '|---|---|---|---|---|---|---|---|']
+              '| pairing | estimator | bag read | decode + checks (one step) | engine | '
+              'EngineFeed + loop | total |', '|---|---|---|---|---|---|---|']
     for s in results['stages']:
         total = s['total_us']
 
         def cell(key: str, s: dict = s, total: float = total) -> str:
             return f'{s[key]:.0f} ({100 * s[key] / total:.0f} %)'
         lines.append(f"| {s['pairing']} | {s['estimator']} | {cell('read_us')} | "
-                     f"{cell('decode_us')} | {cell('adapters_us')} | {cell('engine_us')} | "
+                     f"{cell('decode_us')} | {cell('engine_us')} | "
                      f"{cell('rest_us')} | {total:.0f} |")
     lines.append('')
-    lines.append('(EngineFeed + loop = end-to-end minus the four stages, each the shortest of '
+    lines.append('(EngineFeed + loop = end-to-end minus the three stages, each the shortest of '
                  'several runs: dispatch, bookkeeping and timing noise; near zero or negative '
                  'means too small to measure.)')
     lines.append('')
     reads = ', '.join(f'{k} {v:.0f} µs/exposure' for k, v in results['read_by_storage'].items())
-    if 'adapters_live_us' in results:
-        lines.append(f"adapters one message at a time (the live node's path) instead of "
-                     f"process's batches: {results['adapters_live_us']:.0f} µs/exposure")
-    lines.append(f"deserialise with rclpy instead of the built-in reader: "
-                 f"{results['decode_rclpy_us']:.0f} µs/exposure; bag read alone (open "
-                 f'included): {reads}.')
+    lines.append('decode + checks instead: one message at a time (the live node\'s wire '
+                 f"readers) {results['wire_live_us']:.0f} µs/exposure; in two steps (the plain "
+                 f"CDR reader, then the batch adapters: before) {results['two_step_us']:.0f}; "
+                 'rclpy\'s deserialiser and the per-message adapters '
+                 f"{results['rclpy_per_message_us']:.0f}. Bag read alone (open included): "
+                 f'{reads}.')
     for what, ok in checks(results):
         lines.append(f"{'PASS' if ok else 'FAIL'}  {what}")
     cost = results['scalar_update_us']

@@ -597,7 +597,7 @@ class AlignmentNode(Node):
         """The messages of one set of outputs, or ``None`` when one of ``arrays`` is not finite
         (``non_finite_output``) or the adapters refuse them (``invalid_output``): counted under
         ``tracker``, logged (ERROR, throttled), nothing of the set published."""
-        if not all(np.all(np.isfinite(a)) for a in arrays):
+        if not all(np.isfinite(a).all() for a in arrays):
             self.engine.reject(tracker, DropReason.NON_FINITE_OUTPUT)
             self.get_logger().error(f'{what} at stamp {stamp_ns} not published: not finite',
                                     throttle_duration_sec=LOG_THROTTLE_S)

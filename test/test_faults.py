@@ -15,6 +15,7 @@ Waits are bounded (a failure guard, never a timing assertion).
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
+import contextlib
 import copy
 from functools import partial
 import json
@@ -502,10 +503,10 @@ def test_ten_percent_of_star_messages_lost(make_rig: Callable[[AlignmentConfig],
 
 # -- a bug in the message path ---------------------------------------------------------------
 
-def test_a_bug_in_the_message_path_does_not_stop_the_node(ros_domain_id: int) -> None:
-    """An exception that is not an adapter refusal (a bug in decoding or estimation) drops
-    that one message, counted as ``internal_error`` (WARN in the diagnostics); the next
-    messages are processed as before. In-process: the node's callbacks called directly."""
+@contextlib.contextmanager
+def _in_process_node(ros_domain_id: int) -> Iterator[AlignmentNode]:
+    """An ``AlignmentNode`` of ``config/alignment.yaml`` in this process, on its own context
+    (destroyed and shut down after)."""
     import yaml
 
     doc = yaml.safe_load((CONFIG / 'alignment.yaml').read_text(encoding='utf-8'))
@@ -516,6 +517,18 @@ def test_a_bug_in_the_message_path_does_not_stop_the_node(ros_domain_id: int) ->
     node = None
     try:
         node = AlignmentNode(context=context, parameter_overrides=overrides)
+        yield node
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_a_bug_in_the_message_path_does_not_stop_the_node(ros_domain_id: int) -> None:
+    """An exception that is not an adapter refusal (a bug in decoding or estimation) drops
+    that one message, counted as ``internal_error`` (WARN in the diagnostics); the next
+    messages are processed as before. In-process: the node's callbacks called directly."""
+    with _in_process_node(ros_domain_id) as node:
 
         def broken(tracker: str, raw: bytes, receive_ns: int | None, deserialize: Any) -> list:
             raise RuntimeError('a decoder bug')
@@ -535,10 +548,6 @@ def test_a_bug_in_the_message_path_does_not_stop_the_node(ros_domain_id: int) ->
                 numpy_to_quaternion_stamped(e.stamp_ns, e.attitude_xyzw, 'icrf')))
             node._on_stars(t, serialize_message(stars_to_pointcloud2(e.stamp_ns, t, e.stars)))
         assert node.engine.pairs['st2'].frames == 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
 
 
 def test_undecodable_bytes_on_a_tracker_topic_are_counted_and_skipped(ros_domain_id: int) -> None:
@@ -546,16 +555,7 @@ def test_undecodable_bytes_on_a_tracker_topic_are_counted_and_skipped(ros_domain
     truncated cloud and an attitude with a foreign encapsulation header) reach the callback;
     each is dropped and counted as ``undecodable_message`` (not an internal error), and the
     next valid exposure is used. In-process: the node's callbacks called directly."""
-    import yaml
-
-    doc = yaml.safe_load((CONFIG / 'alignment.yaml').read_text(encoding='utf-8'))
-    overrides = [Parameter(k, value=v)
-                 for k, v in doc['alignment_node']['ros__parameters'].items()]
-    context = Context()
-    rclpy.init(context=context, domain_id=ros_domain_id)
-    node = None
-    try:
-        node = AlignmentNode(context=context, parameter_overrides=overrides)
+    with _in_process_node(ros_domain_id) as node:
         scenario = scenario_from_files([CONFIG / f'{t}.yaml' for t in ('st1', 'st2')])
         exposures = {t: TrackerSimulator(scenario, t).exposure(5) for t in ('st1', 'st2')}
         stars = serialize_message(stars_to_pointcloud2(exposures['st2'].stamp_ns, 'st2',
@@ -573,7 +573,3 @@ def test_undecodable_bytes_on_a_tracker_topic_are_counted_and_skipped(ros_domain
             node._on_stars(t, serialize_message(stars_to_pointcloud2(e.stamp_ns, t, e.stars)))
         assert node.engine.pairs['st2'].frames == 1
         assert 'internal_error' not in node.engine.counters['st2']
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)

@@ -246,6 +246,22 @@ def time_decode(msgs: list[BagMessage], decoder: str) -> tuple[float, list[Any]]
     return _best(decode_all, CHEAP_STAGE_REPEATS)
 
 
+def _engine_inputs(msgs: list[BagMessage], chunk: range, values: dict[int, Any], what: str
+                   ) -> list[tuple[Any, ...]]:
+    """``(kind, tracker, stamp_ns, q_xyzw | StarFrame, log_time_ns)`` of the messages
+    ``chunk`` from the readers' ``values`` (``(stamp_ns, q | StarArrays)`` by index); every
+    message of the benchmark bag must be read (``what``: the readers' word for it)."""
+    out: list[tuple[Any, ...]] = []
+    for i in chunk:
+        m, v = msgs[i], values[i]
+        if v is None:
+            raise RuntimeError(f'message {i} of the benchmark bag is not {what}')
+        kind = 'attitude' if m.topic.endswith('/attitude') else 'stars'
+        value = v[1] if kind == 'attitude' else star_frame(v[1])
+        out.append((kind, _tracker(m.topic), v[0], value, m.log_time_ns))
+    return out
+
+
 def time_adapters(msgs: list[BagMessage], decoded: list[Any], cfg: AlignmentConfig,
                   batch: bool = True) -> tuple[float, list[tuple[Any, ...]]]:
     """The msg_adapters alone (best of :data:`CHEAP_STAGE_REPEATS`): with ``batch``, the batch
@@ -273,13 +289,7 @@ def time_adapters(msgs: list[BagMessage], decoded: list[Any], cfg: AlignmentConf
                 else:
                     read = list(pointcloud2_batch(batch_msgs, _tracker(topic), max_points))
                 values.update(zip(idx, read))
-            for i in chunk:
-                m, v = msgs[i], values[i]
-                if v is None:
-                    raise RuntimeError(f'message {i} of the benchmark bag is not batch-valid')
-                kind = 'attitude' if m.topic.endswith('/attitude') else 'stars'
-                value = v[1] if kind == 'attitude' else star_frame(v[1])
-                out.append((kind, _tracker(m.topic), v[0], value, m.log_time_ns))
+            out += _engine_inputs(msgs, chunk, values, 'batch-valid')
         return out
 
     def adapt_all() -> list[tuple[Any, ...]]:
@@ -334,13 +344,7 @@ def time_wire(msgs: list[BagMessage], cfg: AlignmentConfig, batch: bool = True
         for start in range(0, len(msgs), BATCH_MESSAGES):
             chunk = range(start, min(start + BATCH_MESSAGES, len(msgs)))
             values = read_chunk(chunk) if batch else {i: one(msgs[i]) for i in chunk}
-            for i in chunk:
-                m, v = msgs[i], values[i]
-                if v is None:
-                    raise RuntimeError(f'message {i} of the benchmark bag is not wire-valid')
-                kind = 'attitude' if m.topic.endswith('/attitude') else 'stars'
-                value = v[1] if kind == 'attitude' else star_frame(v[1])
-                out.append((kind, _tracker(m.topic), v[0], value, m.log_time_ns))
+            out += _engine_inputs(msgs, chunk, values, 'wire-valid')
         return out
 
     return _best(read_all, CHEAP_STAGE_REPEATS)

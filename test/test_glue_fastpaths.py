@@ -15,6 +15,7 @@ from startracker_align.core.attitude import ExposureFusion, fuse_exposure
 from startracker_align.core.engine import (_PLAIN_SCREEN_LIMIT, _PLAIN_SCREEN_MAX_STARS,
                                            AlignmentEngine, _plainly_unit, _star_problem)
 from startracker_align.core.reasons import DropReason
+from startracker_align.core.rotations import UNIT_QUAT_TOLERANCE, validate_unit_quat
 from startracker_align.core.types import UNIT_VECTOR_TOLERANCE, StarFrame
 from startracker_align.core.simulator import load_scenario
 
@@ -149,3 +150,39 @@ def test_the_plain_star_screen_gives_the_numpy_verdict(m, seed, changes):
     assert _star_problem(stars, 100) == _unit_verdict_numpy(stars)
     if _plainly_unit(stars.measured_unit, stars.catalog_unit):
         assert _unit_verdict_numpy(stars) is None
+
+
+def _unit_quat_verdict_numpy(q, tol):
+    """:func:`validate_unit_quat`'s test as it was before its plain-float screen: finite, then
+    ``|‖q‖ − 1| <= tol`` with ``‖q‖`` numpy's norm."""
+    a = np.asarray(q, dtype=np.float64)
+    return bool(np.all(np.isfinite(a)) and abs(float(np.linalg.norm(a)) - 1.0) <= tol)
+
+
+#: ‖q‖ − 1: zero, inside, at the tolerance and at half of it (the screen's ‖q‖² − 1 = tol
+#: boundary: ‖q‖ − 1 ≈ tol / 2), beyond, non-finite
+_QUAT_DEVIATIONS = [0.0, 1e-9, 0.5 * UNIT_QUAT_TOLERANCE, UNIT_QUAT_TOLERANCE, 1e-3, np.nan,
+                    np.inf]
+
+
+@settings(max_examples=400, derandomize=True, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from(_QUAT_DEVIATIONS), st.integers(-4, 4),
+       st.sampled_from([1.0, -1.0]), st.sampled_from([UNIT_QUAT_TOLERANCE, 1e-12, 1e-15, 0.6]))
+def test_the_plain_quaternion_screen_gives_the_numpy_verdict(seed, dev, ulps, sign, tol):
+    """:func:`validate_unit_quat` with its plain-float screen accepts exactly the quaternions
+    the numpy test accepts (a few ulps either side of the tolerance and of the screen's own
+    limit, non-finite ones, tolerances outside the screen's range), and returns the array."""
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    target = sign * dev
+    target = target + ulps * np.spacing(target) if np.isfinite(target) else target
+    q *= (1.0 + target) if np.isfinite(target) else target
+    expected = _unit_quat_verdict_numpy(q, tol)
+    try:
+        out = validate_unit_quat(q, "q", tol)
+    except ValueError:
+        assert not expected
+    else:
+        assert expected
+        assert out.tobytes() == q.tobytes()

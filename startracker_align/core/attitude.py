@@ -499,6 +499,10 @@ class ExposureFusion:
         self._q_rel, self._theta = np.zeros((n_tr, 4)), np.zeros((n_tr, 3))    # (T, 4), (T, 3)
         self._cov = np.zeros((n_tr, 3, 3))                                      # (T, 3, 3)
         self._q_rel[0] = _IDENTITY_XYZW
+        #: per star counts (one per tracker): the kernel's work arrays and the two ``(n, 3)``
+        #: arrays the star vectors are stacked into, made at the first exposure with these
+        #: counts (at most :data:`_FUSION_WORK_SIZES` kept)
+        self._work: dict[tuple[int, ...], tuple[_FusionWork, FloatArray, FloatArray]] = {}
 
     def fuse(self, exposures: Sequence[TrackerExposure],
              estimates: Sequence[AlignmentEstimate]) -> FusedAttitude:
@@ -520,13 +524,21 @@ class ExposureFusion:
             cov[k] = est.covariance_rad2
         stars = [e.stars for e in exposures]
         counts = [len(s.measured_unit) for s in stars]
-        n = sum(counts)
-        out = _fuse_call(kc, self.names, counts,
-                         np.concatenate([s.measured_unit for s in stars],
-                                        dtype=np.float64).reshape(n, 3),
-                         np.concatenate([s.catalog_unit for s in stars],
-                                        dtype=np.float64).reshape(n, 3),
-                         q_rel, theta, cov, self._noise_arrays, True, True)
+        key = tuple(counts)
+        prepared = self._work.get(key)
+        if prepared is None:
+            if len(self._work) >= _FUSION_WORK_SIZES:
+                self._work.clear()
+            n = sum(counts)
+            prepared = self._work[key] = (_FusionWork(counts), np.empty((n, 3)),
+                                          np.empty((n, 3)))
+        work, measured, catalog = prepared
+        # the stacking of fuse_exposure's call, into the arrays kept for it (the star arrays
+        # are float64: StarFrame's; the same values as np.concatenate(..., dtype=np.float64))
+        np.concatenate([s.measured_unit for s in stars], out=measured)
+        np.concatenate([s.catalog_unit for s in stars], out=catalog)
+        out = _fuse_call(kc, self.names, counts, measured, catalog, q_rel, theta, cov,
+                         self._noise_arrays, True, True, work)
         q, c, used = out[1], out[2], out[5]
         rejected = {name: m - used[name] for name, m in zip(self.names, counts)}
         return FusedAttitude(int(exposures[0].stamp_ns), self.reference, q, c, used, rejected)
@@ -663,21 +675,45 @@ def _run_kernel(kc: Any, names: list[str], measured: Sequence[FloatArray],
     return (AttitudeSolution(q, c, c_stars, c_align, stars_used, iterations), keep.astype(bool))
 
 
+#: :class:`ExposureFusion`: most star-count combinations whose work arrays are kept.
+_FUSION_WORK_SIZES: int = 64
+
+
+class _FusionWork:
+    """The per-call arrays of ``attitude_c.fuse`` for fixed star counts (one per tracker):
+    ``start`` ``(T + 1,)`` (the stacked rows of each tracker; only read by the kernel), and the
+    ``keep`` ``(n,)``, ``used`` ``(T,)``, ``C_stars`` and ``C_align`` ``(3, 3)`` outputs. The
+    outputs are reusable only by a caller that hands none of them out (as
+    :meth:`ExposureFusion.fuse`: it reads ``used`` into a dict, the others not at all);
+    :func:`_fuse_call` makes new ones for every other caller."""
+
+    __slots__ = ("start", "keep", "used", "c_stars", "c_align")
+
+    def __init__(self, counts: Sequence[int]) -> None:
+        self.start = np.array([0, *itertools.accumulate(counts)], dtype=np.int64)
+        self.keep = np.empty(int(self.start[-1]), dtype=np.int64)
+        self.used = np.empty(len(counts), dtype=np.int64)
+        self.c_stars, self.c_align = np.empty((3, 3)), np.empty((3, 3))
+
+
 def _fuse_call(kc: Any, names: list[str], counts: list[int], measured: FloatArray,
                catalog: FloatArray, q_rel: FloatArray, theta: FloatArray, cov: FloatArray,
-               noise: NoiseArrays, weight_alignment: bool, reject_outliers: bool
+               noise: NoiseArrays, weight_alignment: bool, reject_outliers: bool,
+               work: _FusionWork | None = None
                ) -> tuple[NDArray[np.int64], FloatArray, FloatArray, FloatArray, FloatArray,
                           dict[str, int], int]:
     """The kernel call of :func:`_run_kernel` on its stacked inputs (C-contiguous float64:
     ``(n, 3)`` stars of the ``T`` trackers in order, ``counts`` per tracker, ``(T, 4)``,
     ``(T, 3)``, ``(T, 3, 3)``): ``(keep (n,) 0/1, q, C, C_stars, C_align, stars_used,
-    iterations)``; ``ValueError`` / ``LinAlgError`` as the reference raises them."""
+    iterations)``; ``ValueError`` / ``LinAlgError`` as the reference raises them. ``work``:
+    the :class:`_FusionWork` of ``counts`` to reuse (its arrays are then the ones returned,
+    overwritten by the next call), else new ones. ``q`` and ``C`` are always new arrays."""
     sigma, model, bound = noise
-    start = np.array([0, *itertools.accumulate(counts)], dtype=np.int64)  # (T + 1,)
-    keep = np.empty(measured.shape[0], dtype=np.int64)
+    if work is None:
+        work = _FusionWork(counts)
+    start, keep, used = work.start, work.keep, work.used     # (T + 1,), (n,), (T,)
     keep.fill(1)                                        # every star kept to begin with
-    used = np.empty(len(names), dtype=np.int64)
-    q, c, c_stars, c_align = np.empty(4), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    q, c, c_stars, c_align = np.empty(4), np.empty((3, 3)), work.c_stars, work.c_align
     status, iterations, _ = kc.fuse(
         measured, catalog, start, q_rel, theta, cov, sigma, model, bound, weight_alignment,
         reject_outliers, _KERNEL_CONSTANTS, keep, used, q, c, c_stars, c_align)

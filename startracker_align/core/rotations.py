@@ -298,13 +298,31 @@ def unit_vectors_from_polar(azimuth_rad: ArrayLike, off_axis_rad: ArrayLike) -> 
     return np.stack([np.cos(a) * np.sin(b), np.sin(a) * np.sin(b), np.cos(b)], axis=-1)
 
 
+#: The tolerances for which :func:`validate_unit_quat` first screens ``q`` in plain floats
+#: (one check per attitude message: the screen is a third of the numpy test's cost).
+#: Proof that a quaternion it accepts passes the test below: the screen's
+#: ``s = fl(x² + y² + z² + w²)`` (this order) and the test's ``e`` (``r.dot(r)``, BLAS's order,
+#: possibly fused) are each within ``γ₄ S`` of the exact ``S`` (four non-negative products,
+#: any order; ``γ₄ < 4.5e-16``), so ``|e − s| < 9e-16 S``; accepted, ``|s − 1| <= tol <= 0.5``,
+#: so ``S < 1.6`` and ``|e − 1| < tol + 1.5e-15``, ``e > 0.49``. Then ``|√e − 1| = |e − 1| /
+#: (1 + √e) < (tol + 1.5e-15) / 1.7``, and the test's ``n = fl(√e)`` adds at most
+#: ``2.3e-16``: ``|n − 1| < 0.59 tol + 1.2e-15 <= tol`` for ``tol >= 3e-15`` (``n − 1`` is
+#: exact, Sterbenz). An accepted ``s`` is finite, so every component is (a NaN or an
+#: infinity makes ``s`` NaN or infinite, and the comparison false: the test decides).
+_QUAT_SCREEN_TOL: tuple[float, float] = (1e-14, 0.5)
+
+
 def validate_unit_quat(q: ArrayLike, name: str = "quaternion",
                        tol: float = UNIT_QUAT_TOLERANCE) -> FloatArray:
     """Return ``q`` as a float array ``(4,)`` or raise ``ValueError`` saying what is wrong."""
     a = np.asarray(q, dtype=np.float64)
     if a.shape != (4,):
         raise ValueError(f"Expected `{name}` to have shape (4,), got {a.shape}.")
-    if not all(map(math.isfinite, a.tolist())):
+    x, y, z, w = a.tolist()
+    if _QUAT_SCREEN_TOL[0] <= tol <= _QUAT_SCREEN_TOL[1] and \
+            abs(x * x + y * y + z * z + w * w - 1.0) <= tol:
+        return a            # certainly passes the checks below (see _QUAT_SCREEN_TOL)
+    if not all(map(math.isfinite, (x, y, z, w))):
         raise ValueError(f"`{name}` has a non-finite component: {a.tolist()}.")
     # np.linalg.norm of a 1-D array, without its per-call overhead (one check per message): the
     # square root of the same dot product of the same contiguous vector, correctly rounded both

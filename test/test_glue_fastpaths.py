@@ -186,3 +186,16 @@ def test_the_plain_quaternion_screen_gives_the_numpy_verdict(seed, dev, ulps, si
     else:
         assert expected
         assert out.tobytes() == q.tobytes()
+
+
+@settings(max_examples=200, derandomize=True, deadline=None)
+@given(st.integers(0, 600), st.integers(0, 2**32 - 1),
+       st.sampled_from([1e-300, 1e-3, 1.0, 1e300]))
+def test_the_warm_start_weight_sum_is_the_sum_method(n, seed, scale):
+    """``HybridEstimator._warm_weights``' ``np.add.reduce(w, axis=None)`` is ``w.sum()`` bit
+    for bit (the method's own reduction, without its wrapper), on weights of any length,
+    with zeros, from tiny to huge."""
+    rng = np.random.default_rng(seed)
+    w = rng.random(n) * scale
+    w[rng.random(n) < 0.3] = 0.0
+    assert np.add.reduce(w, axis=None).tobytes() == w.sum().tobytes()

@@ -922,7 +922,9 @@ class _PolytopeEstimator(Estimator):
             w = np.concatenate((prev_w, _ZERO_WEIGHT))[poly.source[1]]
         else:
             w = _match_weights(v, prev_v, prev_w)
-        if w.sum() >= 0.5:      # (the method: np.sum's reduction without its wrapper)
+        # w.sum() without the method's Python wrapper (numpy's _methods._sum): the same
+        # reduction, np.add.reduce over the whole 1-D array, so the same bits
+        if np.add.reduce(w, axis=None) >= 0.5:
             return w
         d = v - self.theta_rad
         m = np.einsum("ij,ij->i", d, np.linalg.solve(self.shape_rad2, d.T).T)

@@ -71,7 +71,9 @@ class StarFrame:
     @property
     def count(self) -> int:
         """Number of stars ``m``."""
-        return int(self.measured_unit.shape[0])
+        # (an ndarray's shape holds Python ints: no conversion; read several times an exposure)
+        m: int = self.measured_unit.shape[0]
+        return m
 
 
 @dataclass(frozen=True)

@@ -80,6 +80,8 @@ DOMAIN_IDS = range(101, 233)
 PARAMS = {2: CONFIG / 'alignment.yaml', 3: CONFIG / 'alignment_3trackers.yaml'}
 #: ``--subscribe`` choices; the untimed outputs of 'all', per aligned tracker and fused.
 SUBSCRIBE_SETS = ('timed', 'all')
+#: ``--node`` choices: the alignment node, or its middleware floor (bench/floor_node.py).
+NODES = ('alignment', 'floor')
 UNTIMED_OUTPUTS = ('feasible_set', 'markers')
 
 
@@ -164,6 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "misalignment, ellipsoid: the three timed), 'all' (also feasible_set, "
                         'markers, the fused attitude and its covariance, as RViz or a recorder '
                         'would; received, not timed); default timed')
+    p.add_argument('--node', choices=NODES, default='alignment',
+                   help="the process measured: 'alignment' (alignment_node) or 'floor' "
+                        '(bench/floor_node.py: the same subscriptions, publishers, executor and '
+                        'publishes per exposure with no decoding or estimation -- what the '
+                        'middleware alone costs here); default alignment')
     p.add_argument('--node-tree', type=Path, default=None, metavar='DIR',
                    help='run the alignment node of another source tree (e.g. release 0.1.0 '
                         'unpacked by `git archive 5b30178`): `python -m '
@@ -185,7 +192,8 @@ def proc_cpu_s(pid: int) -> float:
 
 def start_alignment_node(case: Case, env: dict[str, str], log_path: Path,
                          profile_path: Path | None, nice: int | None = None,
-                         node_tree: Path | None = None) -> subprocess.Popen:
+                         node_tree: Path | None = None, floor: bool = False
+                         ) -> subprocess.Popen:
     params = PARAMS[case.trackers]
     if node_tree is not None:
         params = node_tree / 'config' / params.name
@@ -193,7 +201,11 @@ def start_alignment_node(case: Case, env: dict[str, str], log_path: Path,
             [str(node_tree), *(p for p in env.get('PYTHONPATH', '').split(os.pathsep)
                                if p and Path(p).resolve() != REPO)]))
     ros_args = ['--ros-args', '--params-file', str(params), '-p', 'diagnostics_period_s:=1.0']
-    if node_tree is not None and profile_path is None:
+    if floor:
+        profiled = [] if profile_path is None else ['-m', 'cProfile', '-o', str(profile_path)]
+        command = [sys.executable, *profiled, str(REPO / 'bench' / 'floor_node.py'),
+                   '--params', str(params), *ros_args]
+    elif node_tree is not None and profile_path is None:
         command = [sys.executable, '-m', 'startracker_align.nodes.alignment_node', *ros_args]
     elif profile_path is None:
         from startracker_align.demo import node_command
@@ -260,7 +272,7 @@ def open_free_domain(domain_id: int | None = None) -> tuple[int, Any]:
 def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
              profile_dir: Path | None, nice: int | None = None,
              domain: int | None = None, subscribe: str = 'timed',
-             node_tree: Path | None = None) -> CaseResult:
+             node_tree: Path | None = None, floor: bool = False) -> CaseResult:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import QuaternionStamped
     from visualization_msgs.msg import MarkerArray
@@ -332,7 +344,7 @@ def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
         profile_path.parent.mkdir(parents=True, exist_ok=True)
     env = child_environment(domain_id)
     process = start_alignment_node(case, env, log_dir / f'alignment_node_{tag}.log',
-                                   profile_path, nice, node_tree)
+                                   profile_path, nice, node_tree, floor)
     try:
         deadline = time.monotonic() + 60.0
         topics = [f'/alignment/{n}/{k}' for n in cfg.trackers
@@ -525,7 +537,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for case in ns.cases:
         print(f'{case.label}: {ns.warmup:g} s warm-up + {ns.duration:g} s ...', flush=True)
         r = run_case(case, ns.duration, ns.warmup, ns.out, ns.profile, ns.node_nice,
-                     ns.domain_id, ns.subscribe, ns.node_tree)
+                     ns.domain_id, ns.subscribe, ns.node_tree, ns.node == 'floor')
         results.append(r)
         print(f'  node drop counters: {r.node_drops or "(no diagnostics received)"}')
         if r.untimed_received:

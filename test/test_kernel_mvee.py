@@ -272,7 +272,7 @@ def test_the_kernel_checks_its_buffers():
     _c = kernels.get("mvee_c")
     assert _c is not None
     pts, center = _cloud(3, 8)
-    args = (8.1, 100, 32, 1e-8, 1e-12, 1e-9, 1.0 + 1e-12)
+    args = (8.1, 100, 32, 1e-8, 1e-12, 1e-9, 1.0 + 1e-12, 1e-3)
     u, c, p = np.empty(8), np.empty(3), np.empty((3, 3))
     assert _c.fit(pts, None, None, *args, u, c, p)[0] == 0
     with pytest.raises(ValueError, match="out_weights"):

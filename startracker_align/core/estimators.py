@@ -67,7 +67,7 @@ from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
 from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements,
                           as_index_array, as_kernel_array, build_pair_measurements,
                           pair_indices, pair_noise_factor, tangent_covariances, tangent_factors)
-from .mvee import MveeResult, mvee, mvee_centered
+from .mvee import MveeResult, max_mahalanobis2, mvee, mvee_centered
 from .polytope import KERNEL_MAX_ROWS, EmptySetError, FeasiblePolytope
 from .rotations import (matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix,
                         quat_to_rotvec, rotvec_to_quat, skew)
@@ -945,9 +945,12 @@ class _PolytopeEstimator(Estimator):
         keep its weights for the next warm start.
 
         Compiled (``_mvee_c.max_mahalanobis2``: ``|L⁻¹ (v − c)|²`` by the Cholesky factor of
-        ``P``, one call); when it declines (``P`` not numerically SPD, a non-finite value) the
-        numpy code below decides. The fit leaves a margin of 1e-12 (``mvee.CONTAINMENT_MARGIN``)
-        under 1, so the two roundings cannot decide differently on a fit that holds."""
+        ``P``, one call); when it declines (``P`` not numerically SPD, a non-finite value) its
+        reference ``mvee.max_mahalanobis2`` (the same operations) decides, raising then. The fit
+        holds every vertex in exact arithmetic; this check's own rounding is below the fit's
+        margin ``fit.containment_margin`` (``mvee._containment_factor``: the check's bound
+        ``1.01 u (4 κ_B + 8 √κ_B + 3)`` is below the fit's), so it accepts up to
+        ``1 + margin``: it cannot reject a fit that holds, at any conditioning."""
         v = self.feasible.polytope.vertices
         _c = kernels.get("mvee_c")
         m_max = None
@@ -955,11 +958,8 @@ class _PolytopeEstimator(Estimator):
             m_max = _c.max_mahalanobis2(as_kernel_array(v), as_kernel_array(fit.center),
                                         as_kernel_array(fit.shape))
         if m_max is None:
-            d = v - fit.center
-            np.linalg.cholesky(fit.shape)                # raises LinAlgError when not SPD
-            m = np.einsum("ij,ij->i", d, np.linalg.solve(fit.shape, d.T).T)
-            m_max = float(np.max(m)) if np.all(np.isfinite(m)) else np.inf
-        if not m_max <= 1.0:
+            m_max = max_mahalanobis2(v, fit.center, fit.shape)   # LinAlgError when not SPD
+        if not m_max <= 1.0 + fit.containment_margin:
             raise np.linalg.LinAlgError("the ellipsoid fit misses a vertex of the set")
         self.fit_vertices = v
         self.fit_weights = fit.weights

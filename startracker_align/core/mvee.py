@@ -18,6 +18,22 @@ certificate holds: the returned shape is ``P = S · max_i (v_i − c)ᵀ S⁻¹ 
 inside, exactly: scaled by the largest Mahalanobis distance, not approximately), and
 ``vol(P) / vol(P*) <= (max_i (v_i − c)ᵀ S⁻¹ (v_i − c) / 3)^{3/2} <= 1 + volume_rtol``.
 
+Containment, rigorously, for the published floats: the returned ``(c, P)`` satisfy
+``(v_i − c)ᵀ P⁻¹ (v_i − c) <= 1`` in exact arithmetic for every input row ``v_i`` (the floats
+as given), for any conditioning of ``S``: ``P = S · m_max · f`` with the factor
+``f = 1 + max(1e-12, β)`` of :func:`_containment_factor`, an a-posteriori bound on every
+rounding between the inputs and the published numbers (derivation there). ``β`` grows with
+``κ_B = ‖ |L⁻¹| |L| ‖_F²`` (``S = L Lᵀ``, Cholesky), a condition number of ``S`` that is
+invariant under diagonal scaling and at most ``tr(S) tr(S⁻¹)`` (so ``<= 9 cond(S)``): the factor
+stays exactly ``1 + 1e-12`` (:data:`CONTAINMENT_MARGIN`, the results do not move) while
+``β <= 1e-12``, i.e. up to ``κ_B ≈ 1400`` (paper-like sets have ``κ_B ~ 4–20`` at
+``cond(S) ~ 10²–10³``); above it ``P`` grows by the bound itself, and where ``β`` exceeds
+:data:`CONTAINMENT_MARGIN_MAX` (``κ_B ≳ 1.5e12``: a near-singular fit) no ellipsoid is
+published: ``LinAlgError``, which the estimators meet with their Fogel–Huang fallback.
+Both backends compute ``m_i`` and ``f`` with the same operations in the same order (the
+Cholesky factor, the forward substitutions and sums of squares, :func:`_cholesky3`,
+:func:`_mahalanobis2`), so for the same ``S`` and points they agree bit for bit.
+
 Deterministic: fixed iteration order, ``argmax`` ties to the lowest index.
 
 Compiled kernel: :func:`mvee` and :func:`mvee_centered` run one fit in C
@@ -29,6 +45,7 @@ reference it is tested against (``test/test_kernel_mvee.py``) and what runs with
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from types import ModuleType
 
 import numpy as np
@@ -41,7 +58,18 @@ VOLUME_RTOL: float = 0.01
 """Default bound on ``vol(P) / vol(P_opt) − 1`` (certified)."""
 MAX_ITERATIONS: int = 20000
 CONTAINMENT_MARGIN: float = 1.0 + 1e-12
-"""Factor on the exact scale, so that the rounding of P⁻¹ cannot put a point at 1 + 1e-16."""
+"""Smallest factor on the computed scale ``m_max`` (the factor of every well-conditioned fit:
+:func:`_containment_factor`)."""
+CONTAINMENT_MARGIN_MAX: float = 1e-3
+"""Largest ``f − 1`` published (``P`` 0.1 % larger, semi-axes 0.05 %); above it the fit is near
+singular and :func:`mvee` / :func:`mvee_centered` raise ``LinAlgError``."""
+UNIT_ROUNDOFF: float = 2.0**-53
+"""``u``: IEEE double, round to nearest."""
+MARGIN_SAFETY: float = 1.01
+"""Factor on the first-order bound of :func:`_containment_factor` (its higher-order terms)."""
+SINGULAR_RTOL: float = 64.0 * 2.220446049250313e-16
+"""A Cholesky pivot not above this × the largest diagonal element: numerically singular
+(:func:`_cholesky3`, the kernel's ``MV_SINGULAR_RTOL``)."""
 DIM: int = 3
 
 
@@ -53,8 +81,11 @@ class MveeResult:
         center: ``(3,)`` centre c (rad).
         shape: ``(3, 3)`` shape matrix P (rad²); every input point is inside.
         weights: ``(N,)`` dual weights ``u`` (a warm start for the next call).
-        volume_ratio_bound: certified upper bound on ``vol(P) / vol(optimum)``.
+        volume_ratio_bound: certified upper bound on ``vol(P) / vol(optimum)`` (it includes
+            the containment factor beyond :data:`CONTAINMENT_MARGIN`).
         iterations: iterations used.
+        containment_margin: ``f − 1``, the factor on ``m_max`` (:func:`_containment_factor`)
+            minus 1: ``CONTAINMENT_MARGIN − 1`` unless the fit is ill conditioned.
     """
 
     center: FloatArray
@@ -62,6 +93,7 @@ class MveeResult:
     weights: FloatArray
     volume_ratio_bound: float
     iterations: int
+    containment_margin: float
 
 
 def _initial_weights(q: FloatArray, weights: FloatArray | None) -> tuple[FloatArray, bool]:
@@ -204,10 +236,15 @@ def _mvee_reference(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
     c = u @ x
     d = x - c
     s = symmetrize((d * u[:, None]).T @ d)                         # S = Σ u (x − c)(x − c)ᵀ
-    m = np.einsum("ij,ij->i", d, np.linalg.solve(s, d.T).T)
-    m_max = float(np.max(m))
-    shape = symmetrize(s * (m_max * CONTAINMENT_MARGIN)) * scale**2
-    return MveeResult(origin + c * scale, shape, u, (m_max / DIM) ** (DIM / 2.0), it)
+    l_s = _cholesky3(s)
+    m_max = float(np.max(_mahalanobis2(d, l_s)))
+    center_out = origin + c * scale
+    f_bar = math.sqrt(3.0) * (3.0 + 2.0 * float(np.max(np.abs(c)))
+                              + float(np.max(np.abs(center_out))) / scale)
+    factor = _containment_factor(l_s, m_max, f_bar)
+    shape = symmetrize(s * (m_max * factor)) * scale**2
+    ratio = (m_max * (factor / CONTAINMENT_MARGIN) / DIM) ** (DIM / 2.0)
+    return MveeResult(center_out, shape, u, ratio, it, factor - 1.0)
 
 
 def mvee_centered(points: FloatArray, center: FloatArray, volume_rtol: float = VOLUME_RTOL,
@@ -244,17 +281,20 @@ def _mvee_centered_reference(points: FloatArray, center: FloatArray,
             not _certified(x, u, m_target):          # (it == 1 and conditioned: see mvee)
         return _mvee_centered_reference(points, center, volume_rtol, None)  # distrust it
     mm = symmetrize((x * u[:, None]).T @ x)                         # M = Σ u x xᵀ
-    m = np.einsum("ij,ij->i", x, np.linalg.solve(mm, x.T).T)
-    m_max = float(np.max(m))
-    shape = symmetrize(mm * (m_max * CONTAINMENT_MARGIN)) * scale**2
-    return MveeResult(c.copy(), shape, u, (m_max / DIM) ** (DIM / 2.0), it)
+    l_m = _cholesky3(mm)
+    m_max = float(np.max(_mahalanobis2(x, l_m)))
+    factor = _containment_factor(l_m, m_max, 2.0 * math.sqrt(3.0))  # f̄: see the factor
+    shape = symmetrize(mm * (m_max * factor)) * scale**2
+    ratio = (m_max * (factor / CONTAINMENT_MARGIN) / DIM) ** (DIM / 2.0)
+    return MveeResult(c.copy(), shape, u, ratio, it, factor - 1.0)
 
 
 def _fit_compiled(_c: ModuleType, v: FloatArray, center: FloatArray | None,
                   volume_rtol: float, weights: FloatArray | None) -> MveeResult | None:
     """One fit by the compiled kernel (``_mvee_c.fit``): :func:`mvee` when ``center`` is None,
     else :func:`mvee_centered`; ``None`` when the kernel hands the call back to the reference
-    (a non-finite input, a matrix that is not numerically positive definite).
+    (a non-finite input, a matrix that is not numerically positive definite, a containment
+    margin above :data:`CONTAINMENT_MARGIN_MAX`: the reference raises or decides).
 
     ``v`` ``(N, 3)``, ``center`` ``(3,)``; ``weights`` as :func:`_initial_weights` takes them (a
     wrong length is a cold start there, so it is one here).
@@ -271,16 +311,139 @@ def _fit_compiled(_c: ModuleType, v: FloatArray, center: FloatArray | None,
     u = np.empty(n)
     c_out = np.empty(DIM)
     shape = np.empty((DIM, DIM))
-    status, iterations, ratio = _c.fit(
+    status, iterations, ratio, margin = _c.fit(
         np.ascontiguousarray(v), None if center is None else np.ascontiguousarray(center), w,
         kappa_target, MAX_ITERATIONS, RESYNC_PERIOD, WARM_START_MIN_CONDITION,
-        CERTIFIED_MIN_CONDITION, CERTIFIED_RTOL, CONTAINMENT_MARGIN, u, c_out, shape)
+        CERTIFIED_MIN_CONDITION, CERTIFIED_RTOL, CONTAINMENT_MARGIN, CONTAINMENT_MARGIN_MAX, u,
+        c_out, shape)
     if status != 0:
         return None
-    return MveeResult(c_out, shape, u, float(ratio), int(iterations))
+    return MveeResult(c_out, shape, u, float(ratio), int(iterations), float(margin))
 
 
 def max_mahalanobis2(points: FloatArray, center: FloatArray, shape: FloatArray) -> float:
-    """``max_i (v_i − c)ᵀ P⁻¹ (v_i − c)``: ``<= 1`` when every point is inside."""
-    d = np.asarray(points, dtype=np.float64) - np.asarray(center, dtype=np.float64)
-    return float(np.max(np.einsum("ij,ij->i", d, np.linalg.solve(shape, d.T).T)))
+    """``max_i (v_i − c)ᵀ P⁻¹ (v_i − c)`` over ``points`` ``(N >= 1, 3)``: ``|L⁻¹ (v_i − c)|²``
+    with ``P = L Lᵀ`` (:func:`_cholesky3`, :func:`_mahalanobis2`: the operations of the
+    kernel's ``max_mahalanobis2``, so the same bits). ``<= 1 + fit.containment_margin`` for
+    every fit's own points: the check errs by less than that margin (:func:`_containment_factor`).
+
+    Raises:
+        numpy.linalg.LinAlgError: ``P`` not numerically positive definite, or a value not
+            finite.
+    """
+    d = np.asarray(points, dtype=np.float64).reshape(-1, DIM) - \
+        np.asarray(center, dtype=np.float64).reshape(DIM)
+    return float(np.max(_mahalanobis2(d, _cholesky3(np.asarray(shape, dtype=np.float64)))))
+
+
+def _cholesky3(a: FloatArray) -> list[list[float]]:
+    """``L`` ``(3, 3)`` lower, ``a = L Lᵀ`` (Cholesky–Banachiewicz, the kernel's ``mv_cholesky``
+    operation for operation, in Python floats: the same bits).
+
+    Raises:
+        numpy.linalg.LinAlgError: a pivot not above :data:`SINGULAR_RTOL` × the largest
+            diagonal element (``cond(a) > 7e13``), or not finite.
+    """
+    aa = [[float(a[i, j]) for j in range(DIM)] for i in range(DIM)]
+    diag_max = 0.0
+    for j in range(DIM):
+        diag_max = aa[j][j] if aa[j][j] > diag_max else diag_max
+    low = [[0.0] * DIM for _ in range(DIM)]
+    for j in range(DIM):
+        d = aa[j][j]
+        for k in range(j):
+            d -= low[j][k] * low[j][k]
+        if not d > SINGULAR_RTOL * diag_max or not math.isfinite(d):
+            raise np.linalg.LinAlgError("the ellipsoid's matrix is not numerically positive "
+                                        "definite")
+        l_jj = math.sqrt(d)
+        low[j][j] = l_jj
+        for i in range(j + 1, DIM):
+            s = aa[i][j]
+            for k in range(j):
+                s -= low[i][k] * low[j][k]
+            low[i][j] = s / l_jj
+    return low
+
+
+def _mahalanobis2(d: FloatArray, low: list[list[float]]) -> FloatArray:
+    """``(N,)`` ``m_i = |L⁻¹ d_i|²`` for the rows of ``d`` ``(N, 3)``: forward substitution,
+    then the sum of squares (never negative; the kernel's loop, the same bits).
+
+    Raises:
+        numpy.linalg.LinAlgError: an ``m_i`` not finite.
+    """
+    y0 = d[:, 0] / low[0][0]
+    m = y0 * y0
+    y1 = (d[:, 1] - low[1][0] * y0) / low[1][1]
+    m = m + y1 * y1
+    y2 = ((d[:, 2] - low[2][0] * y0) - low[2][1] * y1) / low[2][2]
+    m = m + y2 * y2
+    if not np.all(np.isfinite(m)):
+        raise np.linalg.LinAlgError("a Mahalanobis distance is not finite")
+    return np.asarray(m, dtype=np.float64)
+
+
+def _containment_factor(low: list[list[float]], m_max: float, f_bar: float) -> float:
+    """The factor ``f`` on ``m_max`` with which ``P = σ² S m_max f`` holds every input point in
+    exact arithmetic (``σ`` the scale, ``S = L Lᵀ`` the computed moment matrix, ``L`` = ``low``
+    its computed Cholesky factor, ``m_max = max_i m̂_i`` of :func:`_mahalanobis2`).
+
+    ``f_bar`` bounds, in units of ``u``, the rounding of the form's inputs ``‖w_i − d̂_i‖₂``
+    (``w_i = (v_i − c)/σ`` exactly for the published centre ``c``; ``d̂_i`` the computed rows),
+    from ``x̂ = fl(fl(v − o)/σ)`` (``|x̂| <= 1``), ``d̂ = fl(x̂ − ĉ)`` and ``c = fl(o + fl(ĉ σ))``:
+    ``|w_i − d̂_i| <= γ₂|x̂| + u|d̂|/(1 − u) + u(|c|/σ/(1 − u) + |ĉ|)`` per component, so
+    ``f̄ = √3 (3 + 2‖ĉ‖∞ + ‖c‖∞/σ)`` (free centre), ``f̄ = 2√3`` (given centre: ``d̂ = x̂``).
+
+    Derivation (Higham, *Accuracy and Stability of Numerical Algorithms*, 2nd ed.;
+    ``γ_k = k u / (1 − k u)``; every bound holds for any order of the sums):
+
+    * Cholesky (Thm 10.3): ``L Lᵀ = S + ΔA``, ``|ΔA| <= γ₄ |L||Lᵀ|``.
+    * published shape (two roundings a component; ``σ̃² = fl(σ²)`` one more, a scalar):
+      ``P = σ̃² g (S + E)``, ``|E| <= γ₂ |S| <= γ₂ (1 + γ₄) |L||Lᵀ|``, ``g = fl(m_max f)``.
+    * so ``S + E = L (I − G) Lᵀ``, ``G = L⁻¹ (ΔA − E) L⁻ᵀ``,
+      ``‖G‖₂ <= (γ₄ + γ₂ (1 + γ₄)) ‖B Bᵀ‖₂ <= 6u κ_B`` (to first order),
+      ``B = |L⁻¹||L|``, ``κ_B = ‖B‖_F² >= ‖B‖₂²``,
+      hence ``wᵀ (S + E)⁻¹ w <= |L⁻¹ w|² / (1 − 6u κ_B)``.
+    * forward substitution (Thm 8.5): ``(L + ΔL) ŷ_i = d̂_i``, ``|ΔL| <= γ₃ |L|``,
+      so ``L⁻¹ d̂_i = (I + L⁻¹ ΔL) ŷ_i``, ``|L⁻¹ d̂_i| <= (1 + γ₃ √κ_B) |ŷ_i|``.
+    * sum of three squares: ``|ŷ_i|² <= m̂_i / (1 − γ₃) <= m_max / (1 − γ₃)``.
+    * the inputs: ``|L⁻¹ w_i| <= |L⁻¹ d̂_i| + ‖L⁻¹‖₂ u f̄``, ``‖L⁻¹‖₂² <= τ = ‖L⁻¹‖_F²``.
+    * together, with ``a = 3u √κ_B + u f̄ √(τ / m_max)`` and ``b = 6u κ_B``:
+      ``(v_i − c)ᵀ P⁻¹ (v_i − c) <= (1 + a)² / ((1 − b)(1 − γ₃)(1 − u)²) / f``,
+      ``<= 1`` when ``f − 1 >= (2a + b + 5u)(1 + 3e-3)`` for ``a, b <= 1e-3``.
+    * ``β = 1.01 u (6 κ_B + 6 √κ_B + 2 f̄ √(τ / m_max) + 5)``; the 1.01 also covers the
+      rounding of ``κ_B``, ``τ`` (from the computed ``L⁻¹``: relative ``~ 3u √κ_B``) and of
+      ``1 + β`` (relative ``u / β <= 1.2e-4``).
+
+    Returns ``f = 1 + max(1e-12, β)``: exactly :data:`CONTAINMENT_MARGIN` while
+    ``β <= CONTAINMENT_MARGIN − 1`` (well-conditioned fits keep their bits). The same
+    operations in the same order as the kernel's ``mv_containment_factor``.
+
+    Raises:
+        numpy.linalg.LinAlgError: ``β > CONTAINMENT_MARGIN_MAX`` (or NaN): a near-singular
+            fit whose bound would blow the ellipsoid up; the estimators fall back.
+    """
+    li = [[0.0] * DIM for _ in range(DIM)]             # L⁻¹, column by column (the kernel's)
+    for c in range(DIM):
+        li[c][c] = 1.0 / low[c][c]
+        for i in range(c + 1, DIM):
+            s = 0.0
+            for k in range(c, i):
+                s += low[i][k] * li[k][c]
+            li[i][c] = -s / low[i][i]
+    kappa_b = 0.0                                      # ‖ |L⁻¹||L| ‖_F²
+    tau = 0.0                                          # ‖L⁻¹‖_F²
+    for i in range(DIM):
+        for j in range(i + 1):
+            b = 0.0
+            for k in range(j, i + 1):
+                b += abs(li[i][k]) * abs(low[k][j])
+            kappa_b += b * b
+            tau += li[i][j] * li[i][j]
+    a = 6.0 * kappa_b + 6.0 * math.sqrt(kappa_b) + 2.0 * f_bar * math.sqrt(tau / m_max) + 5.0
+    beta = MARGIN_SAFETY * UNIT_ROUNDOFF * a
+    if not beta <= CONTAINMENT_MARGIN_MAX:
+        raise np.linalg.LinAlgError(f"the fit is too ill conditioned to certify containment "
+                                    f"(margin bound {beta:.3g} > {CONTAINMENT_MARGIN_MAX})")
+    return CONTAINMENT_MARGIN if beta <= CONTAINMENT_MARGIN - 1.0 else 1.0 + beta

@@ -44,7 +44,8 @@ typedef struct {
     double warm_min_condition;       /* WARM_START_MIN_CONDITION */
     double certified_min_condition;  /* CERTIFIED_MIN_CONDITION */
     double certified_rtol;           /* CERTIFIED_RTOL */
-    double containment_margin;       /* CONTAINMENT_MARGIN */
+    double containment_margin;       /* CONTAINMENT_MARGIN (the floor of the factor) */
+    double containment_margin_max;   /* CONTAINMENT_MARGIN_MAX (beyond: the reference decides) */
 } mv_params;
 
 /* ---- small dense linear algebra (row-major n x n, n <= MV_NMAX) ---------------------------- */
@@ -512,11 +513,10 @@ static int mv_weights(const double *q, Py_ssize_t npts, int n, const double *w,
 }
 
 /* max_i d_i^T A^-1 d_i for the rows d_i of d (N x 3) and SPD A (3 x 3), by Cholesky:
- * |L^-1 d_i|^2. Returns 0 or -1. */
+ * |L^-1 d_i|^2; the factor L (3 x 3) is written to l. Returns 0 or -1. */
 static int mv_max_mahalanobis2(const double *d, Py_ssize_t npts, const double *a,
-                               double *m_max)
+                               double *m_max, double *l)
 {
-    double l[MV_DIM * MV_DIM];
     if (mv_cholesky(a, MV_DIM, l) != 0) {
         return -1;
     }
@@ -543,27 +543,76 @@ static int mv_max_mahalanobis2(const double *d, Py_ssize_t npts, const double *a
     return 0;
 }
 
+/* Unit roundoff u = 2^-53 and the safety factor of mvee._containment_factor. */
+#define MV_UNIT_ROUNDOFF 1.1102230246251565e-16
+#define MV_MARGIN_SAFETY 1.01
+
+/* mvee._containment_factor, operation for operation (its docstring has the derivation): the
+ * factor on m_max for the Cholesky factor l (3 x 3 lower, of S), the largest computed
+ * Mahalanobis^2 m_max and the input-rounding bound fbar (in units of u). kappa_b =
+ * ||(|L^-1| |L|)||_F^2, tau = ||L^-1||_F^2 (L^-1 as mv_spd_inverse forms it). Returns the factor,
+ * or -1.0 when the margin exceeds prm->containment_margin_max (or is NaN). */
+static double mv_containment_factor(const double *l, double m_max, double fbar,
+                                    const mv_params *prm)
+{
+    const int n = MV_DIM;
+    double li[MV_DIM * MV_DIM];
+    for (int i = 0; i < n * n; i++) {
+        li[i] = 0.0;
+    }
+    for (int c = 0; c < n; c++) {
+        li[c * n + c] = 1.0 / l[c * n + c];
+        for (int i = c + 1; i < n; i++) {
+            double s = 0.0;
+            for (int k = c; k < i; k++) {
+                s += l[i * n + k] * li[k * n + c];
+            }
+            li[i * n + c] = -s / l[i * n + i];
+        }
+    }
+    double kappa_b = 0.0;
+    double tau = 0.0;
+    for (int i = 0; i < n; i++) {
+        for (int j = 0; j <= i; j++) {
+            double b = 0.0;                        /* (|L^-1| |L|)_ij, k from j to i */
+            for (int k = j; k <= i; k++) {
+                b += fabs(li[i * n + k]) * fabs(l[k * n + j]);
+            }
+            kappa_b += b * b;
+            tau += li[i * n + j] * li[i * n + j];
+        }
+    }
+    double a = 6.0 * kappa_b + 6.0 * sqrt(kappa_b) + 2.0 * fbar * sqrt(tau / m_max) + 5.0;
+    double beta = MV_MARGIN_SAFETY * MV_UNIT_ROUNDOFF * a;
+    if (!(beta <= prm->containment_margin_max)) {
+        return -1.0;
+    }
+    return beta <= prm->containment_margin - 1.0 ? prm->containment_margin : 1.0 + beta;
+}
+
 /* ---- the Python entry ----------------------------------------------------------------------- */
 
 static const char fit_doc[] =
     "fit(points, center, weights, kappa_target, max_iterations, resync_period,\n"
     "    warm_min_condition, certified_min_condition, certified_rtol, containment_margin,\n"
-    "    out_weights, out_center, out_shape) -> (status, iterations, volume_ratio_bound)\n\n"
+    "    containment_margin_max, out_weights, out_center, out_shape)\n"
+    "    -> (status, iterations, volume_ratio_bound, margin)\n\n"
     "One fit of core/mvee.py: center None -> mvee (free centre, lifted to R^4), else\n"
     "mvee_centered about center (3,). points (N, 3), weights (N,) or None (cold start),\n"
     "outputs (N,), (3,), (3, 3) float64 written in place. status 0: done; 1: run the numpy\n"
-    "reference for this call (a non-finite input or a matrix that is not numerically SPD).";
+    "reference for this call (a non-finite input, a matrix that is not numerically SPD, or a\n"
+    "containment margin above containment_margin_max). margin: the factor on m_max minus 1.";
 
 static PyObject *mv_fit(PyObject *self, PyObject *args)
 {
     (void)self;
     PyObject *o_points, *o_center, *o_weights, *o_uw, *o_uc, *o_us;
     mv_params prm;
-    if (!PyArg_ParseTuple(args, "OOOdnnddddOOO", &o_points, &o_center, &o_weights,
+    if (!PyArg_ParseTuple(args, "OOOdnndddddOOO", &o_points, &o_center, &o_weights,
                           &prm.kappa_target, &prm.max_iterations, &prm.resync_period,
                           &prm.warm_min_condition, &prm.certified_min_condition,
-                          &prm.certified_rtol, &prm.containment_margin, &o_uw, &o_uc,
-                          &o_us)) {
+                          &prm.certified_rtol, &prm.containment_margin,
+                          &prm.containment_margin_max, &o_uw, &o_uc, &o_us)) {
         return NULL;
     }
     if (prm.max_iterations < 1 || prm.resync_period < 1) {
@@ -577,6 +626,7 @@ static PyObject *mv_fit(PyObject *self, PyObject *args)
     int status = MV_USE_REFERENCE;
     Py_ssize_t iterations = 0;
     double ratio = 0.0;
+    double margin = 0.0;
     const int centered = o_center != Py_None;
     const int n = centered ? MV_DIM : MV_NMAX;
 
@@ -700,22 +750,46 @@ static PyObject *mv_fit(PyObject *self, PyObject *args)
         }
     }
     double m_max;
-    if (mv_max_mahalanobis2(d, npts, s, &m_max) != 0) {
+    double l[MV_DIM * MV_DIM];
+    if (mv_max_mahalanobis2(d, npts, s, &m_max, l) != 0) {
         goto finished;
     }
-    const double grow = m_max * prm.containment_margin;
+    double c_out[MV_DIM];
+    for (int k = 0; k < MV_DIM; k++) {
+        c_out[k] = centered ? origin[k] : origin[k] + c[k] * scale;
+    }
+    /* the rounding of the inputs of the published form, in units of u (mvee._input_rounding) */
+    double fbar;
+    if (centered) {
+        fbar = 2.0 * sqrt(3.0);
+    } else {
+        double c_inf = 0.0;
+        double c_out_inf = 0.0;
+        for (int k = 0; k < MV_DIM; k++) {
+            c_inf = fabs(c[k]) > c_inf ? fabs(c[k]) : c_inf;
+            c_out_inf = fabs(c_out[k]) > c_out_inf ? fabs(c_out[k]) : c_out_inf;
+        }
+        fbar = sqrt(3.0) * (3.0 + 2.0 * c_inf + c_out_inf / scale);
+    }
+    const double factor = mv_containment_factor(l, m_max, fbar, &prm);
+    if (!(factor > 0.0)) {
+        goto finished;                        /* not certifiable: the reference decides */
+    }
+    const double grow = m_max * factor;
     const double scale2 = scale * scale;
     for (int k = 0; k < MV_DIM * MV_DIM; k++) {
         shape_out[k] = (s[k] * grow) * scale2;
     }
     for (int k = 0; k < MV_DIM; k++) {
-        center_out[k] = centered ? origin[k] : origin[k] + c[k] * scale;
+        center_out[k] = c_out[k];
     }
-    ratio = pow(m_max / (double)MV_DIM, (double)MV_DIM / 2.0);
+    margin = factor - 1.0;
+    ratio = pow(m_max * (factor / prm.containment_margin) / (double)MV_DIM,
+                (double)MV_DIM / 2.0);
     status = MV_OK;
 
 finished:
-    result = Py_BuildValue("(ind)", status, iterations, ratio);
+    result = Py_BuildValue("(indd)", status, iterations, ratio, margin);
 done:
     free(scratch);
     sta_release(&b_points);
@@ -769,7 +843,8 @@ static PyObject *mv_max_mahalanobis2_py(PyObject *self, PyObject *args)
         }
     }
     double m_max = 0.0;
-    if (mv_max_mahalanobis2(d, n, a, &m_max) != 0) {
+    double l[MV_DIM * MV_DIM];
+    if (mv_max_mahalanobis2(d, n, a, &m_max, l) != 0) {
         result = Py_None;
         Py_INCREF(result);
     } else {

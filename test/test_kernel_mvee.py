@@ -18,12 +18,14 @@ Both run in one process: ``kernels.reference_only()`` forces the reference. Equi
   margin of 4.5. Paper-like sets have ``κ ~ 10²``, so about 4e-12; recorded hybrid calls of
   the paper scenario agree to 7e-13 (P) and 4e-13 (weights).
 
-Containment: every point's Mahalanobis² in the compiled ``P`` is ``<= 1`` as
-``max_mahalanobis2`` computes it, on sets with ``cond(P) <= CONTAINMENT_COND_MAX``. Beyond
-that the check itself (one LU solve with ``P``) errs by ``~ 0.1–0.4 · cond(P) · eps``
-(measured, both backends alike), more than ``CONTAINMENT_MARGIN − 1 = 1e-12``: flat sets are
-tested for containment within that rounding (a property of the reference's margin, not of the
-kernel; the paper's sets have ``cond(P) ~ 10²–10³``).
+Containment: every point's Mahalanobis² in the compiled ``P`` is ``<= 1 + containment_margin``
+as ``max_mahalanobis2`` computes it, at any conditioning: the fit's factor bounds every rounding
+(``mvee._containment_factor``), and the check's own rounding is below that margin; the exact
+check (rational arithmetic) is ``test_mvee_containment.py``'s, and the flat clouds here run it
+too. The factor itself: ``containment_margin`` of the two backends within the shape's
+tolerance (it is a function of ``S``; measured ``<= 3.7 cond(P) eps`` relative on 800 flat and
+round clouds), exactly equal where it is the floor ``1e-12``; for the same ``S`` bit for bit
+(``test_mvee_containment.py``).
 """
 
 import contextlib
@@ -38,11 +40,11 @@ from startracker_align.core.estimators import make_estimator
 from startracker_align.core.mvee import max_mahalanobis2, mvee, mvee_centered
 
 from test_feasible_set import _run
+from test_mvee_containment import exact_max_mahalanobis2
 
 EPS = float(np.finfo(np.float64).eps)
 RTOL = 1e-12
 COND_FACTOR = 200.0
-CONTAINMENT_COND_MAX = 1e3
 ITERATION_COND_MAX = 1e8
 R0 = math.radians(0.5)
 # the paper scenario's scale: misalignments ~1e-4 rad, feasible sets ~1e-5 rad across
@@ -119,14 +121,20 @@ def _tolerance(p, start_cond=1.0):
     return max(RTOL, COND_FACTOR * max(_cond(p), start_cond) * EPS)
 
 
-def _assert_contained(pts, fit):
-    """Every point inside ``fit`` exactly (or, for cond(P) > CONTAINMENT_COND_MAX, within the
-    rounding of the check itself: module doc)."""
-    excess = max_mahalanobis2(pts, fit.center, fit.shape) - 1.0
-    if _cond(fit.shape) <= CONTAINMENT_COND_MAX:
-        assert excess <= 0.0
-    else:
-        assert excess <= _cond(fit.shape) * EPS
+def _assert_contained(pts, fit, exact=False):
+    """Every point inside ``fit`` as the estimators' check computes it (within the fit's
+    margin, module doc); with ``exact``, in rational arithmetic too."""
+    assert max_mahalanobis2(pts, fit.center, fit.shape) <= 1.0 + fit.containment_margin
+    if exact:
+        assert exact_max_mahalanobis2(pts, fit.center, fit.shape) <= 1
+
+
+def _assert_same_margin(ref, cmp, rtol):
+    """The containment factors: equal at the floor, else within ``rtol`` relative."""
+    floor = mv.CONTAINMENT_MARGIN - 1.0
+    if ref.containment_margin == floor and cmp.containment_margin == floor:
+        return
+    assert cmp.containment_margin == pytest.approx(ref.containment_margin, rel=rtol)
 
 
 def _assert_equivalent(ref, cmp, rtol):
@@ -162,7 +170,9 @@ def test_compiled_equals_reference_on_random_clouds_cold_and_warm(seed, n, kind,
         cold = _fit(kind, pts, center, None)
     weights = _warm(warm, cold.weights, seed + 1)
     ref, cmp = _both(kind, pts, center, weights)
-    _assert_equivalent(ref, cmp, _tolerance(ref.shape, _start_cond(kind, pts, center, weights)))
+    tol = _tolerance(ref.shape, _start_cond(kind, pts, center, weights))
+    _assert_equivalent(ref, cmp, tol)
+    _assert_same_margin(ref, cmp, tol)
     np.testing.assert_array_equal(cmp.weights == 0.0, ref.weights == 0.0)
     if kind == "centered":
         np.testing.assert_array_equal(cmp.center, center)
@@ -176,7 +186,8 @@ def test_compiled_equals_reference_on_random_clouds_cold_and_warm(seed, n, kind,
        st.floats(-5.0, 0.0), st.sampled_from(["none", "exact", "perturbed"]))
 def test_compiled_equals_reference_on_flat_clouds_within_conditioning(seed, n, kind,
                                                                       log_flat, warm):
-    """Flatness 1 ... 1e-5: tolerance scaled by cond(P) (module doc). Beyond
+    """Flatness 1 ... 1e-5 (cond(P) up to ~1e10): tolerance scaled by cond(P) (module doc),
+    the containment factors too; every point inside both fits exactly. Beyond
     ``cond(P) = ITERATION_COND_MAX`` the rounding of ``X⁻¹`` (~1e-8 relative) can move an
     argmax or the stopping test by one step: there both fits must be certified and contain the
     points, and need not take the same path. A numerically singular ``X(u)`` is handed to the
@@ -201,10 +212,13 @@ def test_compiled_equals_reference_on_flat_clouds_within_conditioning(seed, n, k
     start_cond = _start_cond(kind, pts, center, weights)
     if max(_cond(ref.shape), start_cond) <= ITERATION_COND_MAX:
         _assert_equivalent(ref, cmp, _tolerance(ref.shape, start_cond))
+        _assert_same_margin(ref, cmp, _tolerance(ref.shape, start_cond))
     else:                   # the certificate's own m_max carries a rounding of ~κ eps
         slack = 1.0 + COND_FACTOR * start_cond * EPS + COND_FACTOR * _cond(ref.shape) * EPS
+        slack *= (1.0 + cmp.containment_margin) ** 1.5      # the factor beyond the floor
         assert cmp.volume_ratio_bound <= (1.0 + mv.VOLUME_RTOL) * slack
-    _assert_contained(pts, cmp)
+    _assert_contained(pts, cmp, exact=True)
+    _assert_contained(pts, ref, exact=True)
 
 
 @pytest.mark.parametrize("kind", ["free", "centered"])
@@ -345,9 +359,10 @@ def test_guaranteed_on_simulated_exposures_agrees_between_backends():
 @settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1), st.integers(1, 120), st.floats(-4.0, 0.0))
 def test_compiled_containment_check_equals_the_reference(seed, n, log_flat):
-    """``max_i (v_i − c)ᵀ P⁻¹ (v_i − c)`` by the kernel (Cholesky) and by numpy (LU solve, the
-    reference of ``_PolytopeEstimator._keep_weights``) within ``COND_FACTOR · cond(P) · eps``
-    relative: the two factorisations round differently, each within ``~ cond(P) eps``."""
+    """``max_i (v_i − c)ᵀ P⁻¹ (v_i − c)`` by the kernel and by its reference
+    ``mvee.max_mahalanobis2`` (the check of ``_PolytopeEstimator._keep_weights`` when the kernel
+    declines): the same Cholesky and forward substitutions, so bit for bit; and both within
+    ``COND_FACTOR · cond(P) · eps`` of an LU solve (numpy's)."""
     c_mod = kernels.get("mvee_c")
     pts, center = _cloud(seed, n, 10.0 ** log_flat)
     rng = np.random.default_rng(seed)
@@ -358,6 +373,7 @@ def test_compiled_containment_check_equals_the_reference(seed, n, log_flat):
     d = pts - center
     ref = float(np.max(np.einsum("ij,ij->i", d, np.linalg.solve(shape, d.T).T)))
     assert got is not None
+    assert got == max_mahalanobis2(pts, center, shape)
     assert got == pytest.approx(ref, rel=max(RTOL, COND_FACTOR * np.linalg.cond(shape) * EPS))
 
 

@@ -239,9 +239,11 @@ def _mvee_reference(points: FloatArray, volume_rtol: float = VOLUME_RTOL,
     l_s = _cholesky3(s)
     m_max = float(np.max(_mahalanobis2(d, l_s)))
     center_out = origin + c * scale
-    f_bar = math.sqrt(3.0) * (3.0 + 2.0 * float(np.max(np.abs(c)))
-                              + float(np.max(np.abs(center_out))) / scale)
-    factor = _containment_factor(l_s, m_max, f_bar)
+    c0, c1, c2 = (float(t) for t in c)
+    o0, o1, o2 = (float(t) for t in center_out)
+    centre_bound = 3.0 * math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + \
+        math.sqrt(o0 * o0 + o1 * o1 + o2 * o2) / scale            # h (_containment_factor)
+    factor = _containment_factor(l_s, m_max, 3.0, centre_bound)
     shape = symmetrize(s * (m_max * factor)) * scale**2
     ratio = (m_max * (factor / CONTAINMENT_MARGIN) / DIM) ** (DIM / 2.0)
     return MveeResult(center_out, shape, u, ratio, it, factor - 1.0)
@@ -283,7 +285,7 @@ def _mvee_centered_reference(points: FloatArray, center: FloatArray,
     mm = symmetrize((x * u[:, None]).T @ x)                         # M = Σ u x xᵀ
     l_m = _cholesky3(mm)
     m_max = float(np.max(_mahalanobis2(x, l_m)))
-    factor = _containment_factor(l_m, m_max, 2.0 * math.sqrt(3.0))  # f̄: see the factor
+    factor = _containment_factor(l_m, m_max, 2.0, 0.0)   # k, h: see _containment_factor
     shape = symmetrize(mm * (m_max * factor)) * scale**2
     ratio = (m_max * (factor / CONTAINMENT_MARGIN) / DIM) ** (DIM / 2.0)
     return MveeResult(c.copy(), shape, u, ratio, it, factor - 1.0)
@@ -384,19 +386,23 @@ def _mahalanobis2(d: FloatArray, low: list[list[float]]) -> FloatArray:
     return np.asarray(m, dtype=np.float64)
 
 
-def _containment_factor(low: list[list[float]], m_max: float, f_bar: float) -> float:
+def _containment_factor(low: list[list[float]], m_max: float, rows_rounding: float,
+                        centre_bound: float) -> float:
     """The factor ``f`` on ``m_max`` with which ``P = σ² S m_max f`` holds every input point in
     exact arithmetic (``σ`` the scale, ``S = L Lᵀ`` the computed moment matrix, ``L`` = ``low``
     its computed Cholesky factor, ``m_max = max_i m̂_i`` of :func:`_mahalanobis2`).
 
-    ``f_bar`` bounds, in units of ``u``, the rounding of the form's inputs ``‖w_i − d̂_i‖₂``
-    (``w_i = (v_i − c)/σ`` exactly for the published centre ``c``; ``d̂_i`` the computed rows),
-    from ``x̂ = fl(fl(v − o)/σ)`` (``|x̂| <= 1``), ``d̂ = fl(x̂ − ĉ)`` and ``c = fl(o + fl(ĉ σ))``:
-    ``|w_i − d̂_i| <= γ₂|x̂| + u|d̂|/(1 − u) + u(|c|/σ/(1 − u) + |ĉ|)`` per component, so
-    ``f̄ = √3 (3 + 2‖ĉ‖∞ + ‖c‖∞/σ)`` (free centre), ``f̄ = 2√3`` (given centre: ``d̂ = x̂``).
+    The form's inputs: ``w_i = (v_i − c)/σ`` exactly (``c`` the published centre) vs the
+    computed rows ``d̂_i``, from ``x̂ = fl(fl(v − o)/σ)`` (``|x̂| <= 1``), ``d̂ = fl(x̂ − ĉ)``,
+    ``c = fl(o + fl(ĉ σ))``; per component
+    ``|w_i − d̂_i| <= γ₂ |x̂| + u |d̂|/(1 − u) + u (|c|/σ/(1 − u) + |ĉ|)``,
+    ``|x̂| <= |d̂|/(1 − u) + |ĉ|``: ``k = rows_rounding`` units of ``u`` relative to ``|d̂|``
+    (``k = 3``; ``k = 2`` for a given centre, where ``d̂ = x̂``) and an absolute part
+    ``u h``, ``h = centre_bound = 3 ‖ĉ‖₂ + ‖c‖₂/σ`` (``0`` for a given centre).
 
     Derivation (Higham, *Accuracy and Stability of Numerical Algorithms*, 2nd ed.;
-    ``γ_k = k u / (1 − k u)``; every bound holds for any order of the sums):
+    ``γ_j = j u / (1 − j u)``; every bound holds for any order of the sums, with or without
+    fused multiply-adds):
 
     * Cholesky (Thm 10.3): ``L Lᵀ = S + ΔA``, ``|ΔA| <= γ₄ |L||Lᵀ|``.
     * published shape (two roundings a component; ``σ̃² = fl(σ²)`` one more, a scalar):
@@ -408,13 +414,14 @@ def _containment_factor(low: list[list[float]], m_max: float, f_bar: float) -> f
     * forward substitution (Thm 8.5): ``(L + ΔL) ŷ_i = d̂_i``, ``|ΔL| <= γ₃ |L|``,
       so ``L⁻¹ d̂_i = (I + L⁻¹ ΔL) ŷ_i``, ``|L⁻¹ d̂_i| <= (1 + γ₃ √κ_B) |ŷ_i|``.
     * sum of three squares: ``|ŷ_i|² <= m̂_i / (1 − γ₃) <= m_max / (1 − γ₃)``.
-    * the inputs: ``|L⁻¹ w_i| <= |L⁻¹ d̂_i| + ‖L⁻¹‖₂ u f̄``, ``‖L⁻¹‖₂² <= τ = ‖L⁻¹‖_F²``.
-    * together, with ``a = 3u √κ_B + u f̄ √(τ / m_max)`` and ``b = 6u κ_B``:
+    * the inputs: ``|e| <= ε |d̂|`` gives ``|L⁻¹ e| <= ε ‖B‖₂ |L⁻¹ d̂|`` (``|d̂| <= |L||L⁻¹ d̂|``),
+      so ``|L⁻¹ w_i| <= (1 + k u √κ_B) |L⁻¹ d̂_i| + ‖L⁻¹‖₂ u h``, ``‖L⁻¹‖₂² <= τ = ‖L⁻¹‖_F²``.
+    * together, with ``a = (3 + k) u √κ_B + u h √(τ / m_max)`` and ``b = 6u κ_B``:
       ``(v_i − c)ᵀ P⁻¹ (v_i − c) <= (1 + a)² / ((1 − b)(1 − γ₃)(1 − u)²) / f``,
       ``<= 1`` when ``f − 1 >= (2a + b + 5u)(1 + 3e-3)`` for ``a, b <= 1e-3``.
-    * ``β = 1.01 u (6 κ_B + 6 √κ_B + 2 f̄ √(τ / m_max) + 5)``; the 1.01 also covers the
-      rounding of ``κ_B``, ``τ`` (from the computed ``L⁻¹``: relative ``~ 3u √κ_B``) and of
-      ``1 + β`` (relative ``u / β <= 1.2e-4``).
+    * ``β = 1.01 u (6 κ_B + 2 (3 + k) √κ_B + 2 h √(τ / m_max) + 5)``; the 1.01 also covers
+      the rounding of ``κ_B``, ``τ`` (from the computed ``L⁻¹``: relative ``~ 3u √κ_B``) and
+      of ``1 + β`` (relative ``u / β <= 1.2e-4``).
 
     Returns ``f = 1 + max(1e-12, β)``: exactly :data:`CONTAINMENT_MARGIN` while
     ``β <= CONTAINMENT_MARGIN − 1`` (well-conditioned fits keep their bits). The same
@@ -441,7 +448,8 @@ def _containment_factor(low: list[list[float]], m_max: float, f_bar: float) -> f
                 b += abs(li[i][k]) * abs(low[k][j])
             kappa_b += b * b
             tau += li[i][j] * li[i][j]
-    a = 6.0 * kappa_b + 6.0 * math.sqrt(kappa_b) + 2.0 * f_bar * math.sqrt(tau / m_max) + 5.0
+    a = (6.0 * kappa_b + 2.0 * (3.0 + rows_rounding) * math.sqrt(kappa_b)
+         + 2.0 * centre_bound * math.sqrt(tau / m_max) + 5.0)
     beta = MARGIN_SAFETY * UNIT_ROUNDOFF * a
     if not beta <= CONTAINMENT_MARGIN_MAX:
         raise np.linalg.LinAlgError(f"the fit is too ill conditioned to certify containment "

@@ -549,11 +549,12 @@ static int mv_max_mahalanobis2(const double *d, Py_ssize_t npts, const double *a
 
 /* mvee._containment_factor, operation for operation (its docstring has the derivation): the
  * factor on m_max for the Cholesky factor l (3 x 3 lower, of S), the largest computed
- * Mahalanobis^2 m_max and the input-rounding bound fbar (in units of u). kappa_b =
+ * Mahalanobis^2 m_max, the rows' relative rounding k and the centre's bound h (units of u,
+ * rows_rounding and centre_bound there). kappa_b =
  * ||(|L^-1| |L|)||_F^2, tau = ||L^-1||_F^2 (L^-1 as mv_spd_inverse forms it). Returns the factor,
  * or -1.0 when the margin exceeds prm->containment_margin_max (or is NaN). */
-static double mv_containment_factor(const double *l, double m_max, double fbar,
-                                    const mv_params *prm)
+static double mv_containment_factor(const double *l, double m_max, double rows_rounding,
+                                    double centre_bound, const mv_params *prm)
 {
     const int n = MV_DIM;
     double li[MV_DIM * MV_DIM];
@@ -582,7 +583,8 @@ static double mv_containment_factor(const double *l, double m_max, double fbar,
             tau += li[i * n + j] * li[i * n + j];
         }
     }
-    double a = 6.0 * kappa_b + 6.0 * sqrt(kappa_b) + 2.0 * fbar * sqrt(tau / m_max) + 5.0;
+    double a = 6.0 * kappa_b + 2.0 * (3.0 + rows_rounding) * sqrt(kappa_b)
+               + 2.0 * centre_bound * sqrt(tau / m_max) + 5.0;
     double beta = MV_MARGIN_SAFETY * MV_UNIT_ROUNDOFF * a;
     if (!(beta <= prm->containment_margin_max)) {
         return -1.0;
@@ -758,20 +760,16 @@ static PyObject *mv_fit(PyObject *self, PyObject *args)
     for (int k = 0; k < MV_DIM; k++) {
         c_out[k] = centered ? origin[k] : origin[k] + c[k] * scale;
     }
-    /* the rounding of the inputs of the published form, in units of u (mvee._input_rounding) */
-    double fbar;
-    if (centered) {
-        fbar = 2.0 * sqrt(3.0);
-    } else {
-        double c_inf = 0.0;
-        double c_out_inf = 0.0;
-        for (int k = 0; k < MV_DIM; k++) {
-            c_inf = fabs(c[k]) > c_inf ? fabs(c[k]) : c_inf;
-            c_out_inf = fabs(c_out[k]) > c_out_inf ? fabs(c_out[k]) : c_out_inf;
-        }
-        fbar = sqrt(3.0) * (3.0 + 2.0 * c_inf + c_out_inf / scale);
+    /* the rounding of the form's inputs (mvee: rows_rounding k, centre_bound h) */
+    double rows_rounding = 2.0;
+    double centre_bound = 0.0;
+    if (!centered) {
+        rows_rounding = 3.0;
+        centre_bound = 3.0 * sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+                       + sqrt(c_out[0] * c_out[0] + c_out[1] * c_out[1] + c_out[2] * c_out[2])
+                       / scale;
     }
-    const double factor = mv_containment_factor(l, m_max, fbar, &prm);
+    const double factor = mv_containment_factor(l, m_max, rows_rounding, centre_bound, &prm);
     if (!(factor > 0.0)) {
         goto finished;                        /* not certifiable: the reference decides */
     }
@@ -858,9 +856,46 @@ done:
     return result;
 }
 
+static const char containment_factor_doc[] =
+    "containment_factor(s, m_max, rows_rounding, centre_bound, containment_margin,\n"
+    "                   containment_margin_max)\n"
+    "    -> float | None\n\n"
+    "The containment factor fit() applies to m_max for the moment matrix s (3, 3): its Cholesky\n"
+    "factor, then mvee._containment_factor's operations (the test of the two backends' factor,\n"
+    "bit for bit). None when s is not numerically positive definite or the margin exceeds\n"
+    "containment_margin_max (the reference raises LinAlgError there).";
+
+static PyObject *mv_containment_factor_py(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *o_s;
+    double m_max, rows_rounding, centre_bound;
+    mv_params prm = {0};
+    if (!PyArg_ParseTuple(args, "Oddddd", &o_s, &m_max, &rows_rounding, &centre_bound,
+                          &prm.containment_margin, &prm.containment_margin_max)) {
+        return NULL;
+    }
+    sta_buffer b_s = {0};
+    Py_ssize_t ss[2] = {MV_DIM, MV_DIM};
+    if (sta_get_f64(o_s, &b_s, "s", 2, ss, 0) != 0) {
+        return NULL;
+    }
+    double l[MV_DIM * MV_DIM];
+    double factor = -1.0;
+    if (mv_cholesky(STA_F64(b_s), MV_DIM, l) == 0) {
+        factor = mv_containment_factor(l, m_max, rows_rounding, centre_bound, &prm);
+    }
+    sta_release(&b_s);
+    if (!(factor > 0.0)) {
+        Py_RETURN_NONE;
+    }
+    return PyFloat_FromDouble(factor);
+}
+
 static PyMethodDef mv_methods[] = {
     {"fit", mv_fit, METH_VARARGS, fit_doc},
     {"max_mahalanobis2", mv_max_mahalanobis2_py, METH_VARARGS, max_mahalanobis2_doc},
+    {"containment_factor", mv_containment_factor_py, METH_VARARGS, containment_factor_doc},
     {NULL, NULL, 0, NULL},
 };
 

@@ -232,3 +232,26 @@ def test_the_two_backends_compute_the_same_factor_bit_for_bit(seed, log_kappa, m
     except np.linalg.LinAlgError:
         ref = None
     assert got == ref
+
+
+@pytest.mark.parametrize("name", ["guaranteed", "hybrid"])
+def test_the_estimators_fall_back_when_a_fit_cannot_be_certified(monkeypatch, name):
+    """What an uncertifiable fit does downstream: with ``CONTAINMENT_MARGIN_MAX = 0`` every fit
+    is one (both backends read the constant at the call), so every exposure's fit raises
+    ``LinAlgError``; the estimator publishes the Fogel–Huang update instead
+    (``report.fallback``), a finite SPD ellipsoid that holds the truth (bounded noise)."""
+    from startracker_align.core.ellipsoid import is_spd, mahalanobis
+    from startracker_align.core.estimators import make_estimator
+    from test_feasible_set import _run
+
+    ctxs, truth = _run("paper", 3, 8, "all")
+    est = make_estimator(name, math.radians(0.5))
+    monkeypatch.setattr(mv, "CONTAINMENT_MARGIN_MAX", 0.0)
+    fallbacks = 0
+    for ctx, theta in zip(ctxs, truth):
+        report = est.update(ctx)
+        fallbacks += bool(report.fallback)
+        assert is_spd(est.shape_rad2)
+        assert np.all(np.isfinite(est.theta_rad))
+        assert mahalanobis(est.shape_rad2, est.theta_rad, theta) <= 1.0 + 1e-9
+    assert fallbacks == len(ctxs)

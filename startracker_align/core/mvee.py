@@ -24,15 +24,19 @@ as given), for any conditioning of ``S``: ``P = S · m_max · f`` with the facto
 ``f = 1 + max(1e-12, β)`` of :func:`_containment_factor`, an a-posteriori bound on every
 rounding between the inputs and the published numbers (derivation there). ``β`` grows with
 ``κ_B = ‖ |L⁻¹| |L| ‖_F²`` (``S = L Lᵀ``, Cholesky), a condition number of ``S`` that is
-invariant under diagonal scaling and at most ``tr(S) tr(S⁻¹)`` (so ``<= 9 cond(S)``): the factor
-stays exactly ``1 + 1e-12`` (:data:`CONTAINMENT_MARGIN`, the results do not move) while
-``β <= 1e-12``, i.e. up to ``κ_B ≈ 1400`` (paper-like sets have ``κ_B ~ 4–20`` at
-``cond(S) ~ 10²–10³``); above it ``P`` grows by the bound itself, and where ``β`` exceeds
-:data:`CONTAINMENT_MARGIN_MAX` (``κ_B ≳ 1.5e12``: a near-singular fit) no ellipsoid is
-published: ``LinAlgError``, which the estimators meet with their Fogel–Huang fallback.
-Both backends compute ``m_i`` and ``f`` with the same operations in the same order (the
-Cholesky factor, the forward substitutions and sums of squares, :func:`_cholesky3`,
-:func:`_mahalanobis2`), so for the same ``S`` and points they agree bit for bit.
+invariant under diagonal scaling and at most ``tr(S) tr(S⁻¹) <= 2 cond(S) + 7``; with a free
+centre also with the rounding of the published centre against the thinnest semi-axis
+(``u ‖c‖ / √λ_min(P)``). The factor stays exactly ``1 + 1e-12`` (:data:`CONTAINMENT_MARGIN`:
+the results do not move) while ``β <= 1e-12``: up to ``κ_B ≈ 1400``, i.e. ``cond(S) ≈ 700`` in
+the worst orientation and much further for sets near the coordinate axes (the paper scenario's
+hybrid fits: ``κ_B`` 4–21 at ``cond(S)`` 150–860, all at the floor). Above it ``P`` grows by the
+bound itself (measured on random orientations: the floor still at ``cond(S) = 1e3``, median
+``4e-12`` at ``1e4``, ``4e-6`` at ``1e10``); where
+``β`` exceeds :data:`CONTAINMENT_MARGIN_MAX` (``κ_B ≳ 1.5e12``: a near-singular fit) no
+ellipsoid is published: ``LinAlgError``, which the estimators meet with their Fogel–Huang
+fallback (as they meet a singular ``S``). Both backends compute ``m_i`` and ``f`` with the same
+operations in the same order (:func:`_cholesky3`, :func:`_mahalanobis2`,
+:func:`_containment_factor`), so for the same ``S`` and rows they agree bit for bit.
 
 Deterministic: fixed iteration order, ``argmax`` ties to the lowest index.
 

@@ -18,6 +18,10 @@
  *     negative, one triangular solve each.
  *   - the warm-start and certificate conditions lambda_min > c lambda_max: cyclic Jacobi on the
  *     symmetric matrix (accurate eigenvalues for a small SPD matrix, fixed sweep order).
+ *   - the containment factor f = 1 + max(1e-12, beta) on m_max (mvee._containment_factor, the
+ *     derivation there): L^-1 of the same Cholesky factor, kappa_B = || |L^-1||L| ||_F^2 and
+ *     tau = ||L^-1||_F^2, in the reference's order, so for the same S the same bits; beta above
+ *     containment_margin_max hands the call to the reference, which raises LinAlgError.
  * Anything the reference would meet with an exception or a NaN (a non-finite input, a
  * Cholesky that fails, a non-positive scale) returns status 1: the Python wrapper then runs the
  * reference for the call, so such inputs get exactly the reference's behaviour.

@@ -19,12 +19,17 @@ share = os.path.join('share', package_name)
 # core/csrc/_<name>.c -> startracker_align.core._<name>; they need only Python.h (the buffer
 # protocol, no numpy headers), so pip and colcon build them with the system compiler. No
 # -ffast-math: IEEE arithmetic, the results do not depend on the flags.
+# msg_adapters/csrc/_<name>.c -> msg_adapters._<name> likewise (the compiled reader of the
+# serialized tracker messages), with the same flags and the core's kernel_common.h.
 _CSRC = os.path.join(package_name, 'core', 'csrc')
+_MSG_CSRC = os.path.join('msg_adapters', 'csrc')
+_FLAGS = ['-O2', '-std=c99', '-fno-fast-math', '-Wall']
+_HEADERS = _files(os.path.join(_CSRC, '*.h')) + _files(os.path.join(_MSG_CSRC, '*.h'))
 kernels = [
-    Extension(f'{package_name}.core.{os.path.splitext(os.path.basename(src))[0]}', [src],
-              include_dirs=[_CSRC], depends=_files(os.path.join(_CSRC, '*.h')),
-              extra_compile_args=['-O2', '-std=c99', '-fno-fast-math', '-Wall'])
-    for src in _files(os.path.join(_CSRC, '_*.c'))
+    Extension(f'{package}.{os.path.splitext(os.path.basename(src))[0]}', [src],
+              include_dirs=[_CSRC, _MSG_CSRC], depends=_HEADERS, extra_compile_args=_FLAGS)
+    for package, csrc in ((f'{package_name}.core', _CSRC), ('msg_adapters', _MSG_CSRC))
+    for src in _files(os.path.join(csrc, '_*.c'))
 ]
 
 setup(

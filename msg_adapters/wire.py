@@ -21,6 +21,23 @@ Two layers, no rclpy:
   never read past its end (every ``struct`` read is bounded by a length test or by
   ``unpack_from``'s own).
 
+The compiled reader (``msg_adapters._wire_c``, ``msg_adapters/csrc/_wire_c.c``, the kernel
+``wire_c`` of ``startracker_align.core.kernels``) accelerates the common case of the four
+one-step readers: plain CDR_LE, the expected frame given, and for clouds exactly the contract's
+field list (``stars_to_pointcloud2``'s: names, offsets, datatypes, counts, ``point_step`` 56)
+with packed rows. It applies the same checks with the same floating-point operations in the
+same order (the single attitude reader's sum of four squares; numpy ``einsum``'s order for the
+batch attitude reader and the star vectors, see the C file), copies the values out of the bytes
+and returns them, or declines; a decline runs the Python reader (the reference, unchanged),
+which decides. The outcome of every call is therefore the Python reader's, bit for bit (same
+dtypes and shapes, fresh C-contiguous arrays); only the batch readers' array sharing differs:
+compiled, every attitude is a row of one ``(N, 4)`` array and every cloud has arrays of its own
+(not row slices of arrays shared by the batch). This package never imports
+``startracker_align``: the shell installs the switch with :func:`set_kernel_lookup`
+(``startracker_align.feed`` does, at import, with ``kernels.get('wire_c')``); until then, and
+whenever the lookup returns ``None`` (``STARTRACKER_ALIGN_KERNELS=reference``,
+``kernels.reference_only('wire_c')``, the extension not built), only the Python readers run.
+
 Layout of the two messages (CDR, offsets of the body, which follows the 4-byte encapsulation
 header ``00 01 xx xx``; each primitive aligned to its size within the body):
 ``QuaternionStamped``: ``int32 sec, uint32 nanosec, uint32 len, frame_id[len] (NUL included),
@@ -32,13 +49,14 @@ len(data)``, ``data``, ``bool is_dense``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 import math
 import struct
-from types import SimpleNamespace
+from types import ModuleType, SimpleNamespace
 from typing import Any, NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
 from msg_adapters._common import CONTRACT_UNIT_TOLERANCE, NS_PER_S, FloatArray
 from msg_adapters.batch import NORM_MARGIN, _decode_group, _stars_proven
@@ -251,6 +269,50 @@ def read_pointcloud2(raw: bytes | memoryview) -> CdrPointCloud2:
 
 
 # -- one step: bytes -> the adapters' values ------------------------------------------------
+def _no_kernel() -> ModuleType | None:
+    return None
+
+
+#: ``() -> the compiled reader module or None``: see :func:`set_kernel_lookup`.
+_KERNEL_LOOKUP: list[Callable[[], ModuleType | None]] = [_no_kernel]
+
+
+def set_kernel_lookup(lookup: Callable[[], ModuleType | None] | None) -> None:
+    """Install the switch of the compiled reader: ``lookup()`` is asked at every call of the
+    one-step readers and returns the module ``msg_adapters._wire_c`` to use, or ``None`` for the
+    Python readers only (``lookup`` None: the Python readers only, the default)."""
+    _KERNEL_LOOKUP[0] = _no_kernel if lookup is None else lookup
+
+
+def _kernel_args(expected_frame_id: str | None, max_points: Any, unit_tolerance: Any
+                 ) -> tuple[bytes, int, float] | None:
+    """``(frame bytes, max_points (-1: none), unit_tolerance - NORM_MARGIN)`` for the compiled
+    reader: only for the common argument types (a ``str`` frame with a plain CDR form, ``None``
+    or a non-negative ``int`` bound, a ``float`` tolerance); ``None``: the Python reader."""
+    if type(expected_frame_id) is not str or type(unit_tolerance) is not float:
+        return None
+    want = _frame_bytes(expected_frame_id)
+    if want is None:
+        return None
+    if max_points is None:
+        bound = -1
+    elif type(max_points) is int and max_points >= 0:
+        bound = min(max_points, 2**62)  # a cloud of more points cannot fit in any buffer
+    else:
+        return None
+    return want, bound, unit_tolerance - NORM_MARGIN
+
+
+def _new_stars(n: int) -> tuple[StarArrays, FloatArray, FloatArray, NDArray[np.uint32],
+                                NDArray[np.float32]]:
+    """The arrays the compiled reader fills for a cloud of ``n`` stars, and their record."""
+    measured = np.empty((n, 3), dtype=np.float64)
+    catalog = np.empty((n, 3), dtype=np.float64)
+    star_id = np.empty(n, dtype=np.uint32)
+    magnitude = np.empty(n, dtype=np.float32)
+    return StarArrays(measured, catalog, star_id, magnitude), measured, catalog, star_id, magnitude
+
+
 #: Little-endian plain CDR encapsulation (``CDR_LE``), the only one the one-step readers take.
 _CDR_LE_ID = (0x00, 0x01)
 #: After the encapsulation header: stamp.sec (int32), stamp.nanosec (uint32), len(frame_id).
@@ -317,7 +379,8 @@ def quaternion_stamped_from_cdr(
     expected_frame_id: str | None = None,
     unit_tolerance: float = CONTRACT_UNIT_TOLERANCE,
 ) -> tuple[int, FloatArray] | None:
-    """A serialized ``QuaternionStamped`` read in one step.
+    """A serialized ``QuaternionStamped`` read in one step (the compiled reader first, when
+    active and the arguments are the common ones; the Python reader where it declines).
 
     Args:
         raw: the CDR bytes (as ``rclpy.serialization.serialize_message`` or a bag gives them).
@@ -331,6 +394,21 @@ def quaternion_stamped_from_cdr(
         four squares, rounded otherwise than the adapter's dot product by ~1e-16); ``None``
         otherwise (never raises).
     """
+    kernel = _KERNEL_LOOKUP[0]()
+    if kernel is not None:
+        args = _kernel_args(expected_frame_id, None, unit_tolerance)
+        if args is not None:
+            q = np.empty(4, dtype=np.float64)
+            stamp_ns = kernel.quaternion(raw, args[0], args[2], q)
+            if stamp_ns is not None:
+                return stamp_ns, q
+    return _quaternion_stamped_from_cdr_py(raw, expected_frame_id, unit_tolerance)
+
+
+def _quaternion_stamped_from_cdr_py(
+    raw: bytes | memoryview, expected_frame_id: str | None, unit_tolerance: float
+) -> tuple[int, FloatArray] | None:
+    """:func:`quaternion_stamped_from_cdr` in Python (the reference)."""
     buf = _plain_buffer(raw)
     if buf is None:
         return None
@@ -375,14 +453,44 @@ def quaternion_stamped_batch_cdr(
     When every message has the same length and an ``expected_frame_id`` is given (a tracker's
     attitude topic: the frame and hence the layout are fixed), the bytes are read with one
     ``np.frombuffer`` of a record dtype and checked column-wise; otherwise message by message.
+    The compiled reader makes the same choice (and the same norm with it) for every message;
+    the messages it declines are read by the Python reader as the batch would read them.
     """
+    kernel = _KERNEL_LOOKUP[0]()
+    args = None if kernel is None else _kernel_args(expected_frame_id, None, unit_tolerance)
+    if kernel is None or args is None or not raws:
+        return _quaternion_stamped_batch_cdr_py(raws, expected_frame_id, unit_tolerance)
+    q_all = np.empty((len(raws), 4), dtype=np.float64)
+    homogeneous, stamps = kernel.quaternion_batch(raws, args[0], args[2], q_all)
+    out: list[tuple[int, FloatArray] | None] = [
+        None if s is None else (s, q_all[i]) for i, s in enumerate(stamps)]
+    declined = [i for i, s in enumerate(stamps) if s is None]
+    if declined:
+        rest = [raws[i] for i in declined]
+        # a part of a record-decoded batch is one too (same type and length); otherwise the
+        # Python batch reads message by message: read these so
+        values = (_quaternion_stamped_batch_cdr_py(rest, expected_frame_id, unit_tolerance)
+                  if homogeneous else
+                  [_quaternion_stamped_from_cdr_py(r, expected_frame_id, unit_tolerance)
+                   for r in rest])
+        for i, value in zip(declined, values):
+            out[i] = value
+    return out
+
+
+def _quaternion_stamped_batch_cdr_py(
+    raws: Sequence[bytes | memoryview], expected_frame_id: str | None, unit_tolerance: float
+) -> list[tuple[int, FloatArray] | None]:
+    """:func:`quaternion_stamped_batch_cdr` in Python (the reference)."""
     want = None if expected_frame_id is None else _frame_bytes(expected_frame_id)
     if want is None or not raws or any(type(r) is not bytes for r in raws):
-        return [quaternion_stamped_from_cdr(r, expected_frame_id, unit_tolerance) for r in raws]
+        return [_quaternion_stamped_from_cdr_py(r, expected_frame_id, unit_tolerance)
+                for r in raws]
     length = len(raws[0])
     record = _quaternion_record(length, len(want))
     if record is None or any(len(r) != length for r in raws):
-        return [quaternion_stamped_from_cdr(r, expected_frame_id, unit_tolerance) for r in raws]
+        return [_quaternion_stamped_from_cdr_py(r, expected_frame_id, unit_tolerance)
+                for r in raws]
     rec = np.frombuffer(b''.join(raws), dtype=record)
     q_all = np.array(rec['q'], dtype=np.float64, order='C')
     sec = rec['sec'].astype(np.int64)
@@ -470,8 +578,22 @@ def stars_from_cdr(
         C-contiguous arrays, decoded with the adapter's layout and :func:`star_columns`), when
         plain CDR_LE bytes pass every check of them as in ``msg_adapters.batch`` (packed rows,
         at least one point, unit tests with ``NORM_MARGIN`` to spare); ``None`` otherwise
-        (never raises).
+        (never raises). The compiled reader first, when active, for the contract's layout.
     """
+    kernel = _KERNEL_LOOKUP[0]()
+    if kernel is not None:
+        args = _kernel_args(expected_frame_id, max_points, unit_tolerance)
+        if args is not None:
+            read: tuple[int, StarArrays] | None = kernel.stars(raw, *args, _new_stars)
+            if read is not None:
+                return read
+    return _stars_from_cdr_py(raw, expected_frame_id, max_points, unit_tolerance)
+
+
+def _stars_from_cdr_py(raw: bytes | memoryview, expected_frame_id: str | None,
+                       max_points: int | None, unit_tolerance: float
+                       ) -> tuple[int, StarArrays] | None:
+    """:func:`stars_from_cdr` in Python (the reference)."""
     buf = _plain_buffer(raw)
     if buf is None:
         return None
@@ -495,7 +617,28 @@ def stars_batch_cdr(
     """Many serialized stars clouds of one topic: per message, as :func:`stars_from_cdr`, the
     per-message adapter's values or ``None``; the clouds of one layout are decoded and checked
     together (``msg_adapters.batch``'s group decoder: ``stars`` arrays are row slices of arrays
-    shared by the batch)."""
+    shared by the batch). The compiled reader first, when active: the clouds it reads have
+    arrays of their own; those it declines are read by the Python reader (a cloud's outcome does
+    not depend on the other clouds of the batch)."""
+    kernel = _KERNEL_LOOKUP[0]()
+    args = None if kernel is None else _kernel_args(expected_frame_id, max_points,
+                                                    unit_tolerance)
+    if kernel is None or args is None:
+        return _stars_batch_cdr_py(raws, expected_frame_id, max_points, unit_tolerance)
+    out: list[tuple[int, StarArrays] | None] = kernel.stars_batch(raws, *args, _new_stars)
+    declined = [i for i, value in enumerate(out) if value is None]
+    if declined:
+        values = _stars_batch_cdr_py([raws[i] for i in declined], expected_frame_id, max_points,
+                                     unit_tolerance)
+        for i, value in zip(declined, values):
+            out[i] = value
+    return out
+
+
+def _stars_batch_cdr_py(raws: Sequence[bytes | memoryview], expected_frame_id: str | None,
+                        max_points: int | None, unit_tolerance: float
+                        ) -> list[tuple[int, StarArrays] | None]:
+    """:func:`stars_batch_cdr` in Python (the reference)."""
     out: list[tuple[int, StarArrays] | None] = [None] * len(raws)
     groups: dict[int, tuple[_Layout, list[tuple[int, int, int, Any]]]] = {}
     for i, raw in enumerate(raws):

@@ -22,13 +22,16 @@ Serialized messages (their CDR bytes: a raw subscription, a bag) go through
 ``msg_adapters.wire`` reads the values straight from the bytes when it proves them valid, and
 anything else is deserialized by the caller's function and fed as a message: the outcome of
 every message is that of :meth:`EngineFeed.attitude` / :meth:`EngineFeed.stars` on the
-deserialized message.
+deserialized message. Importing this module installs the core's kernel switch as that of the
+compiled wire reader (``msg_adapters.wire.set_kernel_lookup`` with ``kernels.get('wire_c')``:
+``STARTRACKER_ALIGN_KERNELS=reference`` and ``kernels.reference_only`` control it too).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+import functools
 from typing import Any
 
 from msg_adapters import (
@@ -45,9 +48,11 @@ from msg_adapters.star_cloud import STAR_UNIT_TOLERANCE
 from msg_adapters.wire import (
     quaternion_stamped_batch_cdr,
     quaternion_stamped_from_cdr,
+    set_kernel_lookup,
     stars_batch_cdr,
     stars_from_cdr,
 )
+from startracker_align.core import kernels
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.engine import AlignmentEngine, PairUpdate
 from startracker_align.core.reasons import DropReason
@@ -56,6 +61,9 @@ from startracker_align.core.types import UNIT_VECTOR_TOLERANCE, FloatArray, Star
 
 #: ``header.frame_id`` of ``/<name>/attitude`` (contract).
 ATTITUDE_FRAME_ID = 'icrf'
+
+# the compiled wire reader (msg_adapters._wire_c) follows the core's switch
+set_kernel_lookup(functools.partial(kernels.get, 'wire_c'))
 
 # What the adapters prove, so that the engine need not check it again (``prevalidated``):
 #: A quaternion the adapters accept (per message: ``| sqrt(q.q) - 1 | <= tolerance``, the very

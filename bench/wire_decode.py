@@ -12,13 +12,16 @@ by the CPU time of the process (:data:`CLOCK`):
   (``quaternion_stamped_batch`` / ``pointcloud2_batch``) per topic over chunks of
   ``BATCH_MESSAGES``, as ``process_bag`` did (``EngineFeed.many``);
 * offline, new: the wire batch readers (``quaternion_stamped_batch_cdr`` / ``stars_batch_cdr``)
-  on the CDR bytes, the same chunks, as ``EngineFeed.many_cdr``;
+  on the CDR bytes, the same chunks, as ``EngineFeed.many_cdr``: with the compiled reader
+  (kernel ``wire_c``, ``msg_adapters._wire_c``) and without it (``kernels.reference_only``: the
+  Python readers);
 * per message (the live node's shape): rclpy ``deserialize_message`` + the per-message adapters
   (the node today is this plus rclpy's take), ``decode_tracker_message`` + the per-message
-  adapters, and the single wire readers (``quaternion_stamped_from_cdr`` / ``stars_from_cdr``);
+  adapters, and the single wire readers (``quaternion_stamped_from_cdr`` / ``stars_from_cdr``),
+  compiled and Python;
 * ``process_bag`` end to end (exposures/s), old path (``many_cdr`` replaced for the run by the
-  old decode-then-``many``) and new, alternated, ``--process-repeats`` runs each (best and
-  median: the machine may be shared).
+  old decode-then-``many``), new, and new with the Python wire readers, alternated,
+  ``--process-repeats`` runs each (best and median: the machine may be shared).
 
 Every path is checked to give values for every message (the bag is valid), and the two
 ``process_bag`` runs the same final estimate.
@@ -49,6 +52,7 @@ from msg_adapters.wire import (
 )
 from startracker_align.bags import decode_tracker_message, open_bag
 from startracker_align.benchmarks.throughput import one_core, paper_config
+from startracker_align.core import kernels
 from startracker_align.core.simulator import load_scenario
 from startracker_align.feed import ATTITUDE_FRAME_ID, EngineFeed
 from startracker_align.offline.process import BATCH_MESSAGES, process_bag
@@ -133,6 +137,14 @@ def _builtin(m: Any) -> Any:
     return decode_tracker_message(m.msgtype, m.cdr_bytes)
 
 
+def python_wire(fn: Callable[[], Any]) -> Callable[[], Any]:
+    """``fn`` with the Python wire readers only (the compiled reader switched off)."""
+    def run() -> Any:
+        with kernels.reference_only('wire_c'):
+            return fn()
+    return run
+
+
 @contextlib.contextmanager
 def old_process_path() -> Iterator[None]:
     """``process_bag`` as before the wire readers: every message decoded, then ``many``."""
@@ -174,12 +186,18 @@ def main(argv: list[str] | None = None) -> int:
         cases: list[tuple[str, Callable[[], list[Any]]]] = [
             ('offline old: decode_tracker_message + batch adapters',
              lambda: old_offline(msgs, max_points)),
-            ('offline new: wire batch readers', lambda: new_offline(msgs, max_points)),
+            ('offline new: wire batch readers, compiled (wire_c)',
+             lambda: new_offline(msgs, max_points)),
+            ('offline new: wire batch readers, Python',
+             python_wire(lambda: new_offline(msgs, max_points))),
             ('per message: rclpy deserialize_message + adapters',
              lambda: per_message(_rclpy, msgs, max_points)),
             ('per message: decode_tracker_message + adapters',
              lambda: per_message(_builtin, msgs, max_points)),
-            ('per message: wire single readers', lambda: per_message(None, msgs, max_points)),
+            ('per message: wire single readers, compiled (wire_c)',
+             lambda: per_message(None, msgs, max_points)),
+            ('per message: wire single readers, Python',
+             python_wire(lambda: per_message(None, msgs, max_points))),
         ]
         for name, fn in cases:
             dt, out = _best(fn, args.repeats)
@@ -188,20 +206,24 @@ def main(argv: list[str] | None = None) -> int:
                 print(f'{name}: {missing} messages not read', file=sys.stderr)
                 return 1
             rows.append((name, dt / exposures * 1e6))
-        runs: dict[str, list[float]] = {'old': [], 'new': []}
+        labels = ('old', 'new', 'new, Python wire readers')
+        runs: dict[str, list[float]] = {label: [] for label in labels}
         finals: dict[str, Any] = {}
         for k in range(args.process_repeats):
-            for label in ('old', 'new') if k % 2 == 0 else ('new', 'old'):
-                with old_process_path() if label == 'old' else contextlib.nullcontext():
+            for label in labels[k % 3:] + labels[:k % 3]:
+                with (old_process_path() if label == 'old' else
+                      kernels.reference_only('wire_c') if label != 'new' else
+                      contextlib.nullcontext()):
                     t0 = CLOCK()
                     result = process_bag(bag, cfg)
                     runs[label].append(CLOCK() - t0)
                 u = result.final['st2']
                 finals[label] = (u.frames, u.misalignment_xyzw.tobytes(),
                                  u.ellipsoid_rad2.tobytes())
-        same = finals['old'] == finals['new']
+        same = finals['old'] == finals['new'] == finals['new, Python wire readers']
     print(f'{len(msgs)} messages, {exposures} exposures (2 trackers: 4 messages each); '
-          f'{pinning}; CPU time of this process, min of {args.repeats}')
+          f'{pinning}; CPU time of this process, min of {args.repeats}; '
+          f"wire_c {kernels.status()['wire_c']}")
     print()
     print('| decode + adapt | µs / exposure |')
     print('| --- | ---: |')
@@ -211,12 +233,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f'| process_bag end to end (hybrid, pairing all), {args.process_repeats} runs each '
           '| exposures/s (best) | exposures/s (median) | µs / exposure (best) |')
     print('| --- | ---: | ---: | ---: |')
-    for label in ('old', 'new'):
+    for label in labels:
         best, median = min(runs[label]), sorted(runs[label])[len(runs[label]) // 2]
         print(f'| {label} | {exposures / best:.0f} | {exposures / median:.0f} '
               f'| {best / exposures * 1e6:.1f} |')
     print()
-    print(f'same final estimate old/new: {same}')
+    print(f'same final estimate old/new/new with the Python wire readers: {same}')
     return 0 if same else 1
 
 

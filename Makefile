@@ -23,6 +23,7 @@ export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)$(if $(AMENT_PREFIX_PATH),:$(AMENT_
 VENV_INPUTS := constraints.txt requirements.txt requirements-dev.txt setup.py setup.cfg \
 	package.xml resource/startracker_align \
 	$(wildcard startracker_align/core/csrc/*.c startracker_align/core/csrc/*.h) \
+	$(wildcard msg_adapters/csrc/*.c msg_adapters/csrc/*.h) \
 	$(wildcard config/*.yaml startracker_align/core/data/scenarios/*.yaml launch/*.launch.py)
 
 .PHONY: help venv test demo clean-venv

@@ -66,3 +66,29 @@ def test_reference_only_of_an_unknown_kernel_is_an_error() -> None:
     with pytest.raises(ValueError, match=r"unknown kernels \['fast_c'\]"):
         with kernels.reference_only('fast_c'):
             pass
+
+
+def test_the_wire_kernel_is_imported_at_its_first_use_only() -> None:
+    # the core knows msg_adapters._wire_c by name: importing the core, or a reference_only block
+    # over every kernel, imports neither it nor msg_adapters (nor ROS); the first get() does
+    code = ('import sys; from startracker_align.core import kernels; '
+            "a = 'msg_adapters' in sys.modules; "
+            'ctx = kernels.reference_only(); ctx.__enter__(); '
+            "b = kernels.get('wire_c') is None; ctx.__exit__(None, None, None); "
+            "c = 'msg_adapters' in sys.modules; "
+            "m = kernels.get('wire_c'); "
+            "print(a, b, c, m.__name__, 'msg_adapters._wire_c' in sys.modules, "
+            "kernels.status()['wire_c'])")
+    env = dict(os.environ)
+    env.pop(kernels.ENV_VAR, None)
+    done = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ['False', 'True', 'False', 'msg_adapters._wire_c', 'True',
+                                   'compiled']
+
+
+def test_the_wire_kernel_is_named_by_module_and_known_to_the_switch() -> None:
+    assert kernels.KERNEL_MODULES['wire_c'] == 'msg_adapters._wire_c'
+    assert set(kernels.KERNEL_NAMES) == set(kernels.KERNEL_MODULES)
+    assert {'pairs_c', 'polytope_c', 'mvee_c', 'attitude_c', 'wire_c'} == set(kernels.KERNEL_NAMES)

@@ -107,8 +107,8 @@ static int read_header(const unsigned char *b, size_t n, const char *want, size_
     return 1;
 }
 
-/* Position `pos` rounded up to a multiple of `a` (the body starts at 4, a multiple of 4: for
- * a = 4 alignment in the body is alignment in the message). */
+/* Position `pos` rounded up to a multiple of 4 (the body starts at 4: 4-alignment in the body
+ * is 4-alignment in the message). */
 static size_t align4(size_t pos)
 {
     return pos + ((4 - (pos & 3)) & 3);
@@ -354,9 +354,9 @@ static int stars_proven(const unsigned char *data, size_t n_points, double limit
         float magnitude;
         memcpy(&magnitude, p + 52, 4);
         uint32_t id = rd_u32(p + 48);
-        ok = unit_ok((x * x + z * z) + y * y, limit) && unit_ok((cx * cx + cz * cz) + cy * cy,
-                                                                limit)
-             && !isinf(magnitude);
+        /* einsum's order on a row (see the header), both vectors, then the magnitude */
+        ok = unit_ok((x * x + z * z) + y * y, limit) &&
+             unit_ok((cx * cx + cz * cz) + cy * cy, limit) && !isinf(magnitude);
         if (id != 0) {
             ids[known++] = id;
         }

@@ -16,7 +16,9 @@ pair's four outputs the node publishes when nobody subscribes to the markers (re
 attitude, misalignment, ellipsoid, feasible set; prepared CDR bytes of the usual sizes --
 a 106-vertex feasible set, the median of the paper scenario -- with the stamp written in);
 when every tracker's exposure has arrived, the fused attitude and its covariance. No
-decoding, no validation, no estimate.
+decoding, no validation, no estimate. ``--no-publish``: the same without any publish (the
+takes, wake-ups and timer alone; ``bench/latency.py --node floor-takes``: CPU only, there are no
+outputs to time).
 
 Why: the CPU and the latency this process costs per exposure are what any rclpy node with the
 contract's inputs and outputs pays on this machine before doing any work (the executor's
@@ -69,8 +71,10 @@ def _stamped(template: bytes, stamp_ns: int) -> bytes:
 class FloorNode(Node):
     """The alignment node's subscriptions, publishers and timer; publishes prepared bytes."""
 
-    def __init__(self, params_file: Path) -> None:
+    def __init__(self, params_file: Path, publish: bool = True) -> None:
         super().__init__('alignment_node')
+        #: False: take every message and track the stamps, publish nothing (the takes' share)
+        self.publish = publish
         cfg = AlignmentConfig.from_yaml(params_file)
         self.reference = cfg.reference_tracker
         self.trackers = list(cfg.trackers)
@@ -125,7 +129,9 @@ class FloorNode(Node):
         before = {t for t in self.all_trackers if self.complete(got, t)}
         got.add((name, kind))
         now = {t for t in self.all_trackers if self.complete(got, t)}
-        if now == before or self.reference not in now:
+        if now == before or self.reference not in now or not self.publish:
+            if len(now) == len(self.all_trackers):
+                self.arrived.pop(stamp_ns, None)
             return
         for tracker in self.trackers:
             if tracker in now and (tracker not in before or self.reference not in before):
@@ -154,8 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--params', type=Path, required=True,
                    help='the alignment node parameter file (trackers and reference)')
+    p.add_argument('--no-publish', action='store_true',
+                   help='take and track every message but publish nothing: the share of the '
+                        'takes, wake-ups and timer in the floor')
     ns = p.parse_args(args[:split])
-    return run_node(lambda: FloorNode(ns.params), 'alignment_node',
+    return run_node(lambda: FloorNode(ns.params, not ns.no_publish), 'alignment_node',
                     [sys.argv[0], *args[split:]], events_executor=True)
 
 

@@ -81,7 +81,7 @@ PARAMS = {2: CONFIG / 'alignment.yaml', 3: CONFIG / 'alignment_3trackers.yaml'}
 #: ``--subscribe`` choices; the untimed outputs of 'all', per aligned tracker and fused.
 SUBSCRIBE_SETS = ('timed', 'all')
 #: ``--node`` choices: the alignment node, or its middleware floor (bench/floor_node.py).
-NODES = ('alignment', 'floor')
+NODES = ('alignment', 'floor', 'floor-takes')
 UNTIMED_OUTPUTS = ('feasible_set', 'markers')
 
 
@@ -170,7 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the process measured: 'alignment' (alignment_node) or 'floor' "
                         '(bench/floor_node.py: the same subscriptions, publishers, executor and '
                         'publishes per exposure with no decoding or estimation -- what the '
-                        'middleware alone costs here); default alignment')
+                        "middleware alone costs here), 'floor-takes' (the floor node publishing "
+                        'nothing: its takes, wake-ups and timer; CPU only); default alignment')
     p.add_argument('--node-tree', type=Path, default=None, metavar='DIR',
                    help='run the alignment node of another source tree (e.g. release 0.1.0 '
                         'unpacked by `git archive 5b30178`): `python -m '
@@ -192,7 +193,7 @@ def proc_cpu_s(pid: int) -> float:
 
 def start_alignment_node(case: Case, env: dict[str, str], log_path: Path,
                          profile_path: Path | None, nice: int | None = None,
-                         node_tree: Path | None = None, floor: bool = False
+                         node_tree: Path | None = None, floor: str | None = None
                          ) -> subprocess.Popen:
     params = PARAMS[case.trackers]
     if node_tree is not None:
@@ -201,10 +202,11 @@ def start_alignment_node(case: Case, env: dict[str, str], log_path: Path,
             [str(node_tree), *(p for p in env.get('PYTHONPATH', '').split(os.pathsep)
                                if p and Path(p).resolve() != REPO)]))
     ros_args = ['--ros-args', '--params-file', str(params), '-p', 'diagnostics_period_s:=1.0']
-    if floor:
+    if floor is not None:
         profiled = [] if profile_path is None else ['-m', 'cProfile', '-o', str(profile_path)]
+        silent = ['--no-publish'] if floor == 'floor-takes' else []
         command = [sys.executable, *profiled, str(REPO / 'bench' / 'floor_node.py'),
-                   '--params', str(params), *ros_args]
+                   '--params', str(params), *silent, *ros_args]
     elif node_tree is not None and profile_path is None:
         command = [sys.executable, '-m', 'startracker_align.nodes.alignment_node', *ros_args]
     elif profile_path is None:
@@ -272,7 +274,7 @@ def open_free_domain(domain_id: int | None = None) -> tuple[int, Any]:
 def run_case(case: Case, duration_s: float, warmup_s: float, out: Path | None,
              profile_dir: Path | None, nice: int | None = None,
              domain: int | None = None, subscribe: str = 'timed',
-             node_tree: Path | None = None, floor: bool = False) -> CaseResult:
+             node_tree: Path | None = None, floor: str | None = None) -> CaseResult:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import QuaternionStamped
     from visualization_msgs.msg import MarkerArray
@@ -537,7 +539,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for case in ns.cases:
         print(f'{case.label}: {ns.warmup:g} s warm-up + {ns.duration:g} s ...', flush=True)
         r = run_case(case, ns.duration, ns.warmup, ns.out, ns.profile, ns.node_nice,
-                     ns.domain_id, ns.subscribe, ns.node_tree, ns.node == 'floor')
+                     ns.domain_id, ns.subscribe, ns.node_tree,
+                     None if ns.node == 'alignment' else ns.node)
         results.append(r)
         print(f'  node drop counters: {r.node_drops or "(no diagnostics received)"}')
         if r.untimed_received:

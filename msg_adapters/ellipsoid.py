@@ -35,6 +35,63 @@ SYMMETRY_RTOL: float = 1e-9
 _DIMS = (('rows', 3, 9), ('cols', 3, 3))
 
 
+#: :func:`plainly_spd`'s range of the entries' magnitudes (zeros aside): products of up to
+#: three stay normal floats (no underflow, no overflow).
+_PLAIN_SPD_RANGE = (1e-100, 1e100)
+#: :func:`plainly_spd`'s acceptance limits on the leading minors: ``m2 >= 1e-14 M²`` and
+#: ``det >= 1e-7 M³`` (``M`` the largest entry), far above their rounding (< 4.5e-16 M² and
+#: < 3.4e-15 M³, see there).
+_PLAIN_SPD_M2 = 1e-14
+_PLAIN_SPD_DET = 1e-7
+#: What an accepted matrix is proved to have: ``λ_min(S) >= PLAIN_SPD_LAMBDA_FRACTION tr(S)``
+#: (:func:`plainly_spd`).
+PLAIN_SPD_LAMBDA_FRACTION = 3.7e-9
+
+
+def plainly_spd(f: list[float]) -> bool:
+    """True only when the symmetric matrix ``S`` of the lower triangle of the row-major ``(3,
+    3)`` matrix ``f`` (nine Python floats; ``S`` is what LAPACK's Cholesky and ``eigh`` read:
+    numpy's default ``'L'``) is certainly positive definite, with ``λ_min(S) >=
+    PLAIN_SPD_LAMBDA_FRACTION tr(S)`` (>= 3.7e-9 ``λ_max``); False = not known (the caller runs
+    the rule: numpy's Cholesky). Plain floats, about 1 µs (numpy's Cholesky: about 5).
+
+    Proof. Let ``a, d, g`` be the diagonal, ``b = s21, c = s31, e = s32`` and ``M`` the largest
+    ``|s_ij|``. Accepted entries are 0 or of magnitude in [1e-100, 1e100], so every product
+    of up to three is 0 exactly or a normal float in [1e-300, 1e300] (and ``1e-7 M³ >=
+    1e-307``): each operation is exact or rounded with relative error <= u = 2⁻⁵³ (sums and
+    differences never underflow). ``m2 = ad − b²`` is computed with error <= γ₂ (|ad| + b²)
+    < 4.5e-16 M²; ``det S = a(dg − e²) − b(bg − ce) + c(be − cd)`` as written, with six
+    triple products each carrying at most five roundings: error <= 6 γ₅ M³ < 3.4e-15 M³; the
+    limits' own rounding is < 5u relative. So acceptance (``a > 0``, computed ``m2 >= 1e-14 M²``
+    and ``det >= 1e-7 M³``) gives the exact ``m2 > 0.9e-14 M² > 0`` and ``det S > 0.9999e-7 M³
+    > 0``: ``S`` is positive definite (Sylvester's criterion). Then ``M`` is on the diagonal
+    (``|s_ij| <= sqrt(s_ii s_jj)``), ``tr S <= 3M`` and ``λ_min = det S / (λ_mid λ_max) >=
+    det S / (tr S)² >= 0.9999e-7 (tr S)³ / (27 (tr S)²) > 3.7e-9 tr S``.
+
+    Consequence used by :func:`_validate_matrix`: numpy's Cholesky of ``S`` (LAPACK ``potrf``,
+    lower) succeeds. Demmel's theorem (Higham, *Accuracy and Stability of Numerical
+    Algorithms*, 2nd ed., Thm 10.7): Cholesky of a symmetric ``A`` of order n runs to
+    completion in floating point when ``λ_min(H) > n γ_{n+1} / (1 − n γ_{n+1})``, ``H =
+    D^{-1/2} A D^{-1/2}``, ``D = diag(A)`` (any order of the inner products; a variant that
+    multiplies by the pivot's reciprocal adds one rounding, γ_{n+2}): about 1.7e-15 for n = 3.
+    Here ``λ_min(H) >= λ_min(S) / max s_ii >= λ_min(S) / tr S > 3.7e-9``, six orders of magnitude
+    above it, with every entry and pivot (>= λ_min(S) > 1e-109) far from underflow and
+    overflow. A NaN or an infinity fails a comparison here: not accepted.
+    """
+    a, b, c = f[0], f[3], f[6]
+    d, e, g = f[4], f[7], f[8]
+    lo, hi = _PLAIN_SPD_RANGE
+    for x in (a, b, c, d, e, g):
+        if x != 0.0 and not lo <= abs(x) <= hi:
+            return False
+    if not (a > 0.0 and d > 0.0 and g > 0.0):
+        return False
+    m = max(a, abs(b), abs(c), d, abs(e), g)
+    m2 = a * d - b * b
+    det = a * (d * g - e * e) - b * (b * g - c * e) + c * (b * e - c * d)
+    return m2 >= _PLAIN_SPD_M2 * (m * m) and det >= _PLAIN_SPD_DET * (m * m * m)
+
+
 def _validate_matrix(p: np.ndarray, path: str, symmetry_rtol: float) -> None:
     """Raise unless ``p`` ``(3, 3)`` float64 is finite, symmetric to ``symmetry_rtol`` and
     positive definite (Cholesky)."""
@@ -52,6 +109,8 @@ def _validate_matrix(p: np.ndarray, path: str, symmetry_rtol: float) -> None:
             path, f'not symmetric: max|P - P^T| = {asym:.3g} > {symmetry_rtol:g} * max|P| '
             f'= {symmetry_rtol * scale:.3g}'
         )
+    if plainly_spd(f):  # Cholesky certainly succeeds (proof there): no need to run it
+        return
     try:
         np.linalg.cholesky(p)
     except np.linalg.LinAlgError:

@@ -110,6 +110,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
+import math
 import os
 import sys
 import traceback
@@ -130,7 +131,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from startracker_align.core import kernels
+from startracker_align.core import kernels, markers as core_markers
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import (GLOBAL_PARAMETERS, NODE_ONLY_PARAMETERS,
                                            TRACKER_PARAMETERS, AlignmentConfig)
@@ -145,6 +146,8 @@ from startracker_align.core.rotations import ARCSEC_PER_RAD
 from msg_adapters import (AdapterError, attitude_covariance_cdr, ellipsoid_cdr,
                           feasible_set_cdr, make_diagnostic_array, numpy_to_diagnostic_status,
                           quaternion_stamped_cdr)
+from msg_adapters._common import as_str, check_header
+from msg_adapters.ellipsoid import plainly_spd
 from msg_adapters.markers import check_marker_inputs, marker_array_cdr
 from msg_adapters.diagnostics import OK, WARN
 from startracker_align.nodes._main import run_node
@@ -183,6 +186,78 @@ LOG_THROTTLE_S = 5.0
 
 #: The hull stand-in of a markers check without building them (``_markers``).
 _NO_TRIANGLES = np.zeros((0, 3, 3))
+#: :func:`_all_finite` tests arrays of at most this many values value by value, in plain
+#: floats (measured: 0.4 µs against 1.2 for ``np.isfinite(a).all()`` at 4 values).
+_PLAIN_FINITE_MAX_SIZE = 16
+_F64 = np.dtype(np.float64)
+
+
+def _all_finite(arrays: tuple[Any, ...]) -> bool:
+    """``all(np.isfinite(a).all() for a in arrays)``, the same verdict, cheaper (about 2 µs
+    against 5 for an update's five arrays).
+
+    A float64 array of up to :data:`_PLAIN_FINITE_MAX_SIZE` values: ``math.isfinite`` of each
+    of its ``tolist()`` values (Python floats are the same IEEE doubles): the same test. A
+    larger one: ``x · x`` (numpy's dot: any order of summation, fused or not) is a sum of
+    non-negative squares, so a NaN value makes it NaN and an infinite one infinite or NaN,
+    never finite: a finite ``x · x`` proves every value finite; otherwise (also a finite but
+    overflowing array) numpy's test decides. Anything but a float64 ndarray: numpy's test.
+    """
+    isfinite = math.isfinite
+    for a in arrays:
+        if type(a) is np.ndarray and a.dtype == _F64:
+            if a.size <= _PLAIN_FINITE_MAX_SIZE:
+                if not all(map(isfinite, a.ravel().tolist())):
+                    return False
+                continue
+            x = a.ravel()
+            if isfinite(x.dot(x)):
+                continue
+        if not np.isfinite(a).all():
+            return False
+    return True
+
+
+#: :func:`_marker_geometry_plainly_valid`'s bound on ``|θ_i|``, rad: ``θ_i ARCSEC_PER_RAD`` is
+#: finite below it.
+_PLAIN_THETA_MAX_RAD = 1e300
+
+
+def _marker_geometry_plainly_valid(theta_rad: np.ndarray, p_rad2: np.ndarray) -> bool:
+    """True only when the outputs of :func:`core.markers.ellipsoid_marker_geometry` for the
+    ``(3,)`` ``theta_rad`` and the ``(3, 3)`` ``p_rad2`` certainly pass what
+    :func:`check_marker_inputs` checks of them (centre finite, orientation unit within the
+    contract's 1e-6, axis lengths finite and > 0); False = not known (compute and check them).
+
+    Proof. ``|θ_i| <= 1e300`` (a NaN fails it): the centre ``θ ARCSEC_PER_RAD`` (< 2.1e305) is
+    finite. :func:`plainly_spd` accepted the lower triangle ``S`` of ``P``, which is what
+    ``np.linalg.eigh`` reads (``UPLO='L'``): ``S`` is positive definite with ``λ_min(S) >=
+    3.7e-9 tr S`` and entries within [1e-100, 1e100]. LAPACK's symmetric eigensolver
+    (``syevd``) is backward stable, its eigenvalues within ``p(n) u ‖S‖₂ <= p(n) u tr S`` of
+    the exact ones and its eigenvectors orthonormal to ``p(n) u`` (LAPACK Users' Guide,
+    §4.7; ``p(n)`` a modest function of n: a few units for n = 3), and its iteration on a
+    3 x 3 (QL/QR with Wilkinson's shift) converges. So the computed ``λ_min >= (3.7e-9 − p(3)
+    u) tr S > 0`` unless ``p(3) > 3e7``: the lengths ``2 √λ ARCSEC_PER_RAD`` are finite and
+    > 0. ``V`` orthonormal to ``ε = p(3) u`` and its last column flipped when ``det V < 0``
+    (``|det V| = 1 ± O(ε)``: never near 0, the sign certain) is a rotation to ``O(ε)``;
+    Shepperd's choice in ``matrix_to_quat`` takes the largest of ``4x², 4y², 4z², 4w²`` (sum
+    4 for a rotation), so the square root it takes is of a number >= 1 − O(ε): the
+    quaternion is finite and of norm about 1 before ``matrix_to_quat`` divides it by its
+    norm, after which the norm is 1 within a few u, far inside 1e-6.
+
+    The proof is about core's function: with another one in its place (a test's), False.
+    """
+    if ellipsoid_marker_geometry is not core_markers.ellipsoid_marker_geometry:
+        return False
+    if not (type(theta_rad) is np.ndarray and theta_rad.dtype == np.float64
+            and theta_rad.shape == (3,) and type(p_rad2) is np.ndarray
+            and p_rad2.dtype == np.float64 and p_rad2.shape == (3, 3)):
+        return False
+    x, y, z = theta_rad.tolist()
+    bound = _PLAIN_THETA_MAX_RAD
+    if not (abs(x) <= bound and abs(y) <= bound and abs(z) <= bound):
+        return False
+    return plainly_spd(p_rad2.ravel().tolist())
 
 
 class UndecodableMessage(Exception):
@@ -430,7 +505,23 @@ class AlignmentNode(Node):
 
     # -- inputs ----------------------------------------------------------------------------
     def _now_ns(self) -> int:
-        return self.get_clock().now().nanoseconds
+        """The node clock's time, ns: ``self.get_clock().now().nanoseconds``, without the
+        ``Time`` object (about 1.3 µs of 2.2; five calls an exposure).
+
+        rclpy's ``Clock.now()`` (rclpy/clock.py) is ``with self.handle: t =
+        self.handle.get_now()``, then ``Time(nanoseconds=t.nanoseconds, clock_type=...)``,
+        whose ``nanoseconds`` is ``t.nanoseconds`` again (an int64 stored as given) unless it
+        is negative, which ``Time`` refuses (``ValueError``): that case goes through
+        ``now()`` itself. The handle is the node's one clock, the one ``use_sim_time``'s time
+        source overrides, so the value is the same under ROS time too.
+        """
+        clock = self.get_clock()
+        handle = clock.handle
+        with handle:
+            ns: int = handle.get_now().nanoseconds
+        if ns < 0:
+            return clock.now().nanoseconds
+        return ns
 
     def _on_refused(self, tracker: str, kind: str, reason: DropReason,
                     error: AdapterError) -> None:
@@ -575,6 +666,15 @@ class AlignmentNode(Node):
             AdapterError: the adapters refuse the markers' inputs.
         """
         name = update.tracker
+        if not wanted:
+            # check_marker_inputs's checks that do not depend on the geometry, in its order
+            # (make_header: check_header, then a Header that cannot fail), then the geometry
+            # only when its check could fail (the proof: _marker_geometry_plainly_valid)
+            check_header(update.stamp_ns, update.reference)
+            as_str(name, 'ns')
+            if _marker_geometry_plainly_valid(update.misalignment_rotvec_rad,
+                                              update.ellipsoid_rad2):
+                return None
         centre, q, axes = ellipsoid_marker_geometry(update.misalignment_rotvec_rad,
                                                     update.ellipsoid_rad2)
         if not wanted:
@@ -597,7 +697,7 @@ class AlignmentNode(Node):
         """The messages of one set of outputs, or ``None`` when one of ``arrays`` is not finite
         (``non_finite_output``) or the adapters refuse them (``invalid_output``): counted under
         ``tracker``, logged (ERROR, throttled), nothing of the set published."""
-        if not all(np.isfinite(a).all() for a in arrays):
+        if not _all_finite(arrays):
             self.engine.reject(tracker, DropReason.NON_FINITE_OUTPUT)
             self.get_logger().error(f'{what} at stamp {stamp_ns} not published: not finite',
                                     throttle_duration_sec=LOG_THROTTLE_S)

@@ -11,6 +11,7 @@ little-endian, ``is_dense = true``. The writer has a serialized twin, :func:`fea
 from __future__ import annotations
 
 import array
+import functools
 from typing import Any
 
 from builtin_interfaces.msg import Time
@@ -21,7 +22,7 @@ from std_msgs.msg import Header
 
 from msg_adapters._common import (UINT32_MAX, FloatArray, as_int, check_header, get_field,
                                   read_header)
-from msg_adapters.cdr import U32, U32_U32, CdrWriter
+from msg_adapters.cdr import CDR_LE, I32_U32, U32, U32_U32, CdrWriter
 from msg_adapters.errors import AdapterError, AdapterReason
 
 VERTEX_FIELDS = ('x', 'y', 'z')
@@ -99,7 +100,33 @@ def feasible_set_cdr(stamp_ns: int, frame_id: str, vertices_rad: ArrayLike) -> b
     Raises:
         AdapterError: as :func:`numpy_to_feasible_set`.
     """
-    return bytes(_feasible_set_writer(stamp_ns, frame_id, vertices_rad).buf)
+    sec, nanosec, v = check_feasible_set_inputs(stamp_ns, frame_id, vertices_rad)
+    n = int(v.shape[0])
+    # the writer's bytes (_feasible_set_writer) with its constant runs cached (about 3 µs
+    # against 7.5): every field's offset there depends on frame_id alone up to the data
+    to_height, to_point_step = _frame_runs(frame_id)
+    return b''.join((CDR_LE, I32_U32.pack(sec, nanosec), to_height, U32_U32.pack(1, n),
+                     to_point_step, U32_U32.pack(VERTEX_POINT_STEP, VERTEX_POINT_STEP * n),
+                     U32.pack(VERTEX_POINT_STEP * n), v.astype('<f8', copy=False).tobytes(),
+                     b'\x01'))
+
+
+@functools.lru_cache(maxsize=64)
+def _frame_runs(frame_id: str) -> tuple[bytes, bytes]:
+    """What :func:`_feasible_set_writer` writes for ``frame_id`` between the stamp and
+    ``height`` (the string, zeros to 4-alignment) and between ``width`` and ``point_step``
+    (``fields``, ``is_bigendian``, zeros to 4-alignment)."""
+    w = CdrWriter()
+    w.header(0, 0, frame_id)
+    stamp_end = len(CDR_LE) + I32_U32.size
+    w.align(4)
+    to_height = bytes(w.buf[stamp_end:])
+    w.pack(U32_U32, 4, 1, 0)  # height, width
+    width_end = len(w.buf)
+    w.extend(_FIELDS, 4)
+    w.boolean(False)
+    w.align(4)
+    return to_height, bytes(w.buf[width_end:])
 
 
 def _feasible_set_writer(stamp_ns: int, frame_id: str, vertices_rad: ArrayLike) -> CdrWriter:

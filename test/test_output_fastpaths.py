@@ -27,9 +27,12 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 from rclpy.time import Time
 
-from msg_adapters import AdapterError, numpy_to_quaternion_stamped, stars_to_pointcloud2
+from msg_adapters import (AdapterError, feasible_set_cdr, numpy_to_quaternion_stamped,
+                          quaternion_stamped_cdr, stars_to_pointcloud2)
 from msg_adapters import ellipsoid
 from msg_adapters.ellipsoid import PLAIN_SPD_LAMBDA_FRACTION, check_spd_matrix, plainly_spd
+from msg_adapters.feasible_set import _feasible_set_writer
+from msg_adapters.quaternion_stamped import _quaternion_stamped_writer
 from msg_adapters.markers import check_marker_inputs
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.markers import ESTIMATE_DIAMETER_ARCSEC, ellipsoid_marker_geometry
@@ -428,3 +431,23 @@ def test_now_ns_is_the_clock_now(node: AlignmentNode) -> None:
     clock.set_ros_time_override(Time(nanoseconds=123_456_789_012, clock_type=clock.clock_type))
     assert clock.ros_time_is_active
     assert node._now_ns() == clock.now().nanoseconds == 123_456_789_012
+
+
+# -- the CDR twins' cached runs ---------------------------------------------------------------
+
+@settings(max_examples=200, derandomize=True)
+@given(st.integers(0, 2**31 * 10**9 - 1), st.text(min_size=1, max_size=12),
+       st.integers(0, 2**32 - 1), st.integers(0, 40))
+def test_cached_runs_give_the_writers_bytes(stamp_ns: int, frame_id: str, seed: int,
+                                            n: int) -> None:
+    """quaternion_stamped_cdr and feasible_set_cdr (constant runs cached per frame) are the
+    bytes their CdrWriter forms write, padding zeros included, for any frame length (every
+    alignment), unicode and NUL included."""
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    v = rng.normal(size=(n, 3)) * 1e-4
+    assert quaternion_stamped_cdr(stamp_ns, q, frame_id) == \
+        bytes(_quaternion_stamped_writer(stamp_ns, q, frame_id, 1e-6).buf)
+    assert feasible_set_cdr(stamp_ns, frame_id, v) == \
+        bytes(_feasible_set_writer(stamp_ns, frame_id, v).buf)

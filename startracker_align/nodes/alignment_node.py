@@ -627,8 +627,10 @@ class AlignmentNode(Node):
         published to no matched reader reaches no one (volatile durability: a reader that
         matches later does not get it either). Their inputs are checked in any case
         (``check_marker_inputs``, the same checks), so whether an update is published or
-        refused does not depend on who listens. Cost: the hull alone (qhull) was ~0.2 ms an
-        update, the markers as rclpy messages ~1.3 ms.
+        refused does not depend on who listens; unsubscribed, the ellipsoid's geometry is
+        computed for that only when its check could fail (:func:`_marker_geometry_plainly_valid`
+        proves the others pass: about 45 µs an update saved). Cost: the hull alone (qhull) was
+        ~0.2 ms an update, the markers as rclpy messages ~1.3 ms.
         """
         name, ref = update.tracker, update.reference
         status = self._pairs[name]

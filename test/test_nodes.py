@@ -9,6 +9,7 @@ assertion).
 from __future__ import annotations
 
 import array
+import dataclasses
 from collections.abc import Callable, Iterator
 from functools import partial
 import json
@@ -37,8 +38,9 @@ from startracker_align.core.engine import AlignmentEngine, load_state_file
 from startracker_align.core.simulator import (SIMULATOR_NODE_PARAMETERS, TrackerSimulator,
                                               TrackerSpec, load_scenario,
                                               tracker_params_from_ros_yaml)
-from startracker_align.core.rotations import ARCSEC_PER_RAD
+from startracker_align.core.rotations import ARCSEC_PER_RAD, rotvec_to_matrix
 from startracker_align.core.types import StarFrame
+from msg_adapters.ellipsoid import check_spd_matrix
 from msg_adapters import (AdapterError, attitude_covariance_to_numpy, feasible_set_to_numpy,
                           marker_array_to_numpy, numpy_to_quaternion_stamped,
                           pointcloud2_to_stars, quaternion_stamped_to_numpy,
@@ -486,13 +488,12 @@ def test_feasible_set_and_markers_published_with_each_update(
 
 
 def test_markers_built_only_while_subscribed_and_checked_always(
-        make_harness: Callable[..., Harness], monkeypatch: pytest.MonkeyPatch) -> None:
+        make_harness: Callable[..., Harness]) -> None:
     """No subscriber on ``/alignment/st2/markers``: no hull is computed (nothing is built) and
     the other four outputs are published; with one, the markers come with every update. Their
-    inputs are checked in both cases: geometry the adapters refuse (a zero axis) refuses the
-    whole update, counted ``invalid_output``, whoever listens."""
-    import startracker_align.nodes.alignment_node as alignment_node
-
+    inputs are checked in both cases: geometry the adapters refuse (a zero axis, from a P the
+    ellipsoid's SPD check accepts) refuses the whole update, counted ``invalid_output``,
+    whoever listens."""
     h = make_harness(AlignmentNode, paper_overrides())
     node = h.node
     misalignments: dict[int, QuaternionStamped] = {}
@@ -514,15 +515,15 @@ def test_markers_built_only_while_subscribed_and_checked_always(
     h.spin_until(lambda: len(markers) == 2 and len(misalignments) == 4, 'two marker arrays')
     assert set(node._hulls) == {'st2'}
 
-    real = alignment_node.ellipsoid_marker_geometry
-
-    def zero_axis(theta: object, p: object) -> tuple[np.ndarray, ...]:
-        centre, q, axes = real(theta, p)
-        return centre, q, np.array([0.0, axes[1], axes[2]])
-
-    monkeypatch.setattr(alignment_node, 'ellipsoid_marker_geometry', zero_axis)
-    update = node._pairs['st2'].last_update
-    assert update is not None
+    # a near-singular P (condition 1e17): the SPD check (Cholesky) accepts it, eigh finds a
+    # negative eigenvalue, hence a zero axis the markers' check refuses
+    last = node._pairs['st2'].last_update
+    assert last is not None
+    rng = np.random.default_rng(1)  # test_output_fastpaths._spd(1, -8.0, 17.0)
+    rot = rotvec_to_matrix(rng.normal(size=3))
+    lam = np.array([1e-8, 1e-8 * 10.0 ** (-17.0 * rng.uniform()), 1e-25])
+    update = dataclasses.replace(last, ellipsoid_rad2=(rot * lam) @ rot.T)
+    check_spd_matrix(update.ellipsoid_rad2)          # passes the ellipsoid's own check
     assert not node._publish_update(update)  # subscribed
     h.helper.destroy_subscription(next(s for s in h.helper.subscriptions
                                        if s.topic_name == '/alignment/st2/markers'))

@@ -219,17 +219,13 @@ def test_a_p_the_spd_check_accepts_can_fail_the_geometry_check() -> None:
     assert not _marker_geometry_plainly_valid(np.zeros(3), p)
 
 
-def test_marker_geometry_screen_refuses_non_float64_and_other_geometry(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    """Only float64 arrays of the shapes, and only core's geometry (the proof's subject)."""
+def test_marker_geometry_screen_refuses_non_float64() -> None:
+    """Only float64 arrays of the shapes (the proof's inputs)."""
     p = _spd(4, -9.0, 2.0)
     theta = np.array([1e-5, 0.0, 0.0])
     assert _marker_geometry_plainly_valid(theta, p)
     assert not _marker_geometry_plainly_valid(theta.astype(np.float32), p)
     assert not _marker_geometry_plainly_valid(theta, p[:2])
-    monkeypatch.setattr(alignment_node, 'ellipsoid_marker_geometry',
-                        lambda t, q: ellipsoid_marker_geometry(t, q))
-    assert not _marker_geometry_plainly_valid(theta, p)
 
 
 # -- finiteness -------------------------------------------------------------------------------
@@ -410,10 +406,8 @@ def test_unsubscribed_generic_update_skips_the_geometry(node: AlignmentNode,
     calls: list[str] = []
     real_chol = np.linalg.cholesky
     monkeypatch.setattr(np.linalg, 'cholesky', lambda a: (calls.append('chol'), real_chol(a))[1])
-    monkeypatch.setattr(alignment_node.core_markers, 'ellipsoid_marker_geometry',
-                        lambda *a: calls.append('geometry'))
     monkeypatch.setattr(alignment_node, 'ellipsoid_marker_geometry',
-                        alignment_node.core_markers.ellipsoid_marker_geometry)
+                        lambda *a: calls.append('geometry'))
     node._pairs['st2'].last_published_stamp_ns = None
     assert node._publish_update(update)
     assert calls == []

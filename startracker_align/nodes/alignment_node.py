@@ -131,7 +131,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from startracker_align.core import kernels, markers as core_markers
+from startracker_align.core import kernels
 from startracker_align.core.attitude import FusedAttitude
 from startracker_align.core.config import (GLOBAL_PARAMETERS, NODE_ONLY_PARAMETERS,
                                            TRACKER_PARAMETERS, AlignmentConfig)
@@ -244,11 +244,7 @@ def _marker_geometry_plainly_valid(theta_rad: np.ndarray, p_rad2: np.ndarray) ->
     4 for a rotation), so the square root it takes is of a number >= 1 − O(ε): the
     quaternion is finite and of norm about 1 before ``matrix_to_quat`` divides it by its
     norm, after which the norm is 1 within a few u, far inside 1e-6.
-
-    The proof is about core's function: with another one in its place (a test's), False.
     """
-    if ellipsoid_marker_geometry is not core_markers.ellipsoid_marker_geometry:
-        return False
     if not (type(theta_rad) is np.ndarray and theta_rad.dtype == np.float64
             and theta_rad.shape == (3,) and type(p_rad2) is np.ndarray
             and p_rad2.dtype == np.float64 and p_rad2.shape == (3, 3)):
@@ -505,23 +501,7 @@ class AlignmentNode(Node):
 
     # -- inputs ----------------------------------------------------------------------------
     def _now_ns(self) -> int:
-        """The node clock's time, ns: ``self.get_clock().now().nanoseconds``, without the
-        ``Time`` object (about 1.3 µs of 2.2; five calls an exposure).
-
-        rclpy's ``Clock.now()`` (rclpy/clock.py) is ``with self.handle: t =
-        self.handle.get_now()``, then ``Time(nanoseconds=t.nanoseconds, clock_type=...)``,
-        whose ``nanoseconds`` is ``t.nanoseconds`` again (an int64 stored as given) unless it
-        is negative, which ``Time`` refuses (``ValueError``): that case goes through
-        ``now()`` itself. The handle is the node's one clock, the one ``use_sim_time``'s time
-        source overrides, so the value is the same under ROS time too.
-        """
-        clock = self.get_clock()
-        handle = clock.handle
-        with handle:
-            ns: int = handle.get_now().nanoseconds
-        if ns < 0:
-            return clock.now().nanoseconds
-        return ns
+        return self.get_clock().now().nanoseconds
 
     def _on_refused(self, tracker: str, kind: str, reason: DropReason,
                     error: AdapterError) -> None:

@@ -361,7 +361,11 @@ def fuse_attitude(trackers: Sequence[TrackerStars],
 
 
 def _sym(x: FloatArray) -> FloatArray:
-    return 0.5 * (x + x.T)
+    """``0.5 (X + Xᵀ)`` of a float ``(3, 3)``: the sum (a new array) halved in place, the same
+    products as ``0.5 * (x + x.T)`` with one temporary array fewer (once per exposure)."""
+    s = x + x.T
+    s *= 0.5
+    return s
 
 
 # ----------------------------------------------------------------------------------------------
@@ -533,10 +537,12 @@ class ExposureFusion:
             prepared = self._work[key] = (_FusionWork(counts), np.empty((n, 3)),
                                           np.empty((n, 3)))
         work, measured, catalog = prepared
-        # the stacking of fuse_exposure's call, into the arrays kept for it (the star arrays
-        # are float64: StarFrame's; the same values as np.concatenate(..., dtype=np.float64))
-        np.concatenate([s.measured_unit for s in stars], out=measured)
-        np.concatenate([s.catalog_unit for s in stars], out=catalog)
+        # the stacking of fuse_exposure's call, into the arrays kept for it: each tracker's
+        # stars copied into its rows (the star arrays are float64 (m_t, 3): StarFrame's; the
+        # same values as np.concatenate(..., dtype=np.float64), without its two lists)
+        for s, rows in zip(stars, work.rows):
+            measured[rows] = s.measured_unit
+            catalog[rows] = s.catalog_unit
         out = _fuse_call(kc, self.names, counts, measured, catalog, q_rel, theta, cov,
                          self._noise_arrays, True, True, work)
         q, c, used = out[1], out[2], out[5]
@@ -682,18 +688,23 @@ _FUSION_WORK_SIZES: int = 64
 class _FusionWork:
     """The per-call arrays of ``attitude_c.fuse`` for fixed star counts (one per tracker):
     ``start`` ``(T + 1,)`` (the stacked rows of each tracker; only read by the kernel), and the
-    ``keep`` ``(n,)``, ``used`` ``(T,)``, ``C_stars`` and ``C_align`` ``(3, 3)`` outputs. The
+    ``keep`` ``(n,)``, ``used`` ``(T,)``, ``C_stars`` and ``C_align`` ``(3, 3)`` outputs, and
+    ``rows``, the slice of each tracker's rows (``start[t]:start[t + 1]``). The
     outputs are reusable only by a caller that hands none of them out (as
     :meth:`ExposureFusion.fuse`: it reads ``used`` into a dict, the others not at all);
     :func:`_fuse_call` makes new ones for every other caller."""
 
-    __slots__ = ("start", "keep", "used", "c_stars", "c_align")
+    __slots__ = ("start", "keep", "used", "c_stars", "c_align", "rows")
 
     def __init__(self, counts: Sequence[int]) -> None:
         self.start = np.array([0, *itertools.accumulate(counts)], dtype=np.int64)
         self.keep = np.empty(int(self.start[-1]), dtype=np.int64)
         self.used = np.empty(len(counts), dtype=np.int64)
         self.c_stars, self.c_align = np.empty((3, 3)), np.empty((3, 3))
+        bounds = self.start.tolist()
+        #: ExposureFusion.fuse copies each tracker's stars into its rows (one slice assignment
+        #: per array: cheaper than a concatenation of lists built per exposure)
+        self.rows: list[slice] = [slice(lo, hi) for lo, hi in zip(bounds, bounds[1:])]
 
 
 def _fuse_call(kc: Any, names: list[str], counts: list[int], measured: FloatArray,

@@ -428,13 +428,14 @@ class AlignmentEngine:
         ref = self.cfg.reference_tracker
         names = [n for n in self.cfg.trackers if n in matched and self.pairs[n].q_nom is not None]
         estimates: list[AlignmentEstimate] = []
+        exposures = [matched[ref]]          # (with the estimates, in one pass over names)
         for n in names:
             p = self.pairs[n]
             # what output() published (the same arrays: fusing only reads them)
             theta, _, q_rel = p._relative_attitude()
             estimates.append(AlignmentEstimate(q_rel, theta,
                                                estimate_covariance_rad2(p.estimator)))
-        exposures = [matched[ref], *(matched[n] for n in names)]
+            exposures.append(matched[n])
         try:
             # validate=False (ExposureFusion's): the stars passed _star_problem, q_rel is unit
             # by construction and the covariance is that of an estimator state that passed the

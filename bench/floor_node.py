@@ -45,13 +45,13 @@ from geometry_msgs.msg import QuaternionStamped  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from sensor_msgs.msg import PointCloud2  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
-from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from msg_adapters import (attitude_covariance_cdr, ellipsoid_cdr, feasible_set_cdr,  # noqa: E402
                           quaternion_stamped_cdr)
 from startracker_align.core.config import AlignmentConfig  # noqa: E402
 from startracker_align.nodes._main import run_node  # noqa: E402
-from startracker_align.nodes.alignment_node import INPUT_QOS, OUTPUT_QOS  # noqa: E402
+from startracker_align.nodes.alignment_node import (  # noqa: E402
+    ATTITUDE_OUTPUTS, INPUT_QOS, OUTPUT_QOS, PAIR_OUTPUTS)
 
 #: (sec, nanosec) right after the 4-byte encapsulation header of a message starting with a
 #: std_msgs/Header (both tracker types and the stamped outputs).
@@ -90,21 +90,13 @@ class FloorNode(Node):
             feasible_set_cdr(0, self.reference, vertices_rad))
         self.attitude_templates = (quaternion_stamped_cdr(0, identity, 'icrf'),
                                    attitude_covariance_cdr(p_rad2))
+        # the node's own output list: the same topics, types and QoS in the same order
         self.outputs = {
-            name: [self.create_publisher(QuaternionStamped,
-                                         f'/alignment/{name}/relative_attitude', OUTPUT_QOS),
-                   self.create_publisher(QuaternionStamped, f'/alignment/{name}/misalignment',
-                                         OUTPUT_QOS),
-                   self.create_publisher(Float64MultiArray, f'/alignment/{name}/ellipsoid',
-                                         OUTPUT_QOS),
-                   self.create_publisher(PointCloud2, f'/alignment/{name}/feasible_set',
-                                         OUTPUT_QOS),
-                   self.create_publisher(MarkerArray, f'/alignment/{name}/markers', OUTPUT_QOS)]
+            name: [self.create_publisher(msg_type, f'/alignment/{name}/{topic}', OUTPUT_QOS)
+                   for topic, msg_type in PAIR_OUTPUTS]
             for name in self.trackers}
-        self.attitude_outputs = (
-            self.create_publisher(QuaternionStamped, '/alignment/attitude', OUTPUT_QOS),
-            self.create_publisher(Float64MultiArray, '/alignment/attitude_covariance',
-                                  OUTPUT_QOS))
+        self.attitude_outputs = [self.create_publisher(msg_type, topic, OUTPUT_QOS)
+                                 for topic, msg_type in ATTITUDE_OUTPUTS]
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         #: stamp -> {(tracker, kind)} arrived
         self.arrived: dict[int, set[tuple[str, str]]] = {}

@@ -155,8 +155,8 @@ from startracker_align.nodes._ros_params import (declare_spec, merged_values, re
                                                  take_overrides, wants_help)
 from startracker_align.feed import ATTITUDE_FRAME_ID, EngineFeed, FeedOutput, rejection_reason
 
-__all__ = ['AlignmentNode', 'INPUT_QOS', 'NODE_PARAMETERS', 'OUTPUT_QOS', 'main',
-           'rejection_reason']
+__all__ = ['ATTITUDE_OUTPUTS', 'AlignmentNode', 'INPUT_QOS', 'NODE_PARAMETERS', 'OUTPUT_QOS',
+           'PAIR_OUTPUTS', 'main', 'rejection_reason']
 
 NODE_NAME = 'alignment_node'
 READY_MESSAGE = 'alignment_node ready'
@@ -175,6 +175,21 @@ OUTPUT_QOS = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
     history=HistoryPolicy.KEEP_LAST,
     depth=10,
+)
+
+#: The outputs of each aligned tracker ``<name>``, published together in this order
+#: (``/alignment/<name>/<topic>``; docs/interfaces.md), each with :data:`OUTPUT_QOS`.
+PAIR_OUTPUTS: tuple[tuple[str, type], ...] = (
+    ('relative_attitude', QuaternionStamped),
+    ('misalignment', QuaternionStamped),
+    ('ellipsoid', Float64MultiArray),
+    ('feasible_set', PointCloud2),
+    ('markers', MarkerArray),
+)
+#: The fused attitude's two outputs (``fused_attitude`` on), published together in this order.
+ATTITUDE_OUTPUTS: tuple[tuple[str, type], ...] = (
+    ('/alignment/attitude', QuaternionStamped),
+    ('/alignment/attitude_covariance', Float64MultiArray),
 )
 
 #: The rows of the core's table that schedule this node (the offline tools ignore them).
@@ -395,22 +410,12 @@ class AlignmentNode(Node):
         self._hulls: dict[str, tuple[bytes, np.ndarray]] = {}
         self._outputs: dict[str, tuple[Any, ...]] = {}
         for name in self.cfg.trackers:
-            self._outputs[name] = (
-                self.create_publisher(QuaternionStamped, f'/alignment/{name}/relative_attitude',
-                                      OUTPUT_QOS),
-                self.create_publisher(QuaternionStamped, f'/alignment/{name}/misalignment',
-                                      OUTPUT_QOS),
-                self.create_publisher(Float64MultiArray, f'/alignment/{name}/ellipsoid',
-                                      OUTPUT_QOS),
-                self.create_publisher(PointCloud2, f'/alignment/{name}/feasible_set',
-                                      OUTPUT_QOS),
-                self.create_publisher(MarkerArray, f'/alignment/{name}/markers', OUTPUT_QOS),
-            )
-        self._attitude_outputs = (
-            self.create_publisher(QuaternionStamped, '/alignment/attitude', OUTPUT_QOS),
-            self.create_publisher(Float64MultiArray, '/alignment/attitude_covariance',
-                                  OUTPUT_QOS),
-        )
+            self._outputs[name] = tuple(
+                self.create_publisher(msg_type, f'/alignment/{name}/{topic}', OUTPUT_QOS)
+                for topic, msg_type in PAIR_OUTPUTS)
+        self._attitude_outputs = tuple(
+            self.create_publisher(msg_type, topic, OUTPUT_QOS)
+            for topic, msg_type in ATTITUDE_OUTPUTS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         overrides = QoSOverridingOptions.with_default_policies()
         for name in self.cfg.all_trackers:

@@ -92,14 +92,11 @@ static int mv_cholesky(const double *a, int n, double *l)
     return 0;
 }
 
-/* Inverse of an SPD matrix through its Cholesky factor: a^-1 = L^-T L^-1. Returns 0 or -1. */
-static int mv_spd_inverse(const double *a, int n, double *inv)
+/* L^-1 (n x n, lower triangular, row-major) of the lower Cholesky factor l: forward
+ * substitution on the columns of the identity, in this one order (mv_spd_inverse and
+ * mv_containment_factor both use it; mvee._containment_factor mirrors it). */
+static void mv_lower_inverse(const double *l, int n, double *li)
 {
-    double l[MV_NMAX * MV_NMAX];
-    double li[MV_NMAX * MV_NMAX];         /* L^-1, lower triangular */
-    if (mv_cholesky(a, n, l) != 0) {
-        return -1;
-    }
     for (int i = 0; i < n * n; i++) {
         li[i] = 0.0;
     }
@@ -113,6 +110,17 @@ static int mv_spd_inverse(const double *a, int n, double *inv)
             li[i * n + c] = -s / l[i * n + i];
         }
     }
+}
+
+/* Inverse of an SPD matrix through its Cholesky factor: a^-1 = L^-T L^-1. Returns 0 or -1. */
+static int mv_spd_inverse(const double *a, int n, double *inv)
+{
+    double l[MV_NMAX * MV_NMAX];
+    double li[MV_NMAX * MV_NMAX];         /* L^-1, lower triangular */
+    if (mv_cholesky(a, n, l) != 0) {
+        return -1;
+    }
+    mv_lower_inverse(l, n, li);
     for (int i = 0; i < n; i++) {
         for (int j = i; j < n; j++) {
             double s = 0.0;
@@ -562,19 +570,7 @@ static double mv_containment_factor(const double *l, double m_max, double rows_r
 {
     const int n = MV_DIM;
     double li[MV_DIM * MV_DIM];
-    for (int i = 0; i < n * n; i++) {
-        li[i] = 0.0;
-    }
-    for (int c = 0; c < n; c++) {
-        li[c * n + c] = 1.0 / l[c * n + c];
-        for (int i = c + 1; i < n; i++) {
-            double s = 0.0;
-            for (int k = c; k < i; k++) {
-                s += l[i * n + k] * li[k * n + c];
-            }
-            li[i * n + c] = -s / l[i * n + i];
-        }
-    }
+    mv_lower_inverse(l, n, li);
     double kappa_b = 0.0;
     double tau = 0.0;
     for (int i = 0; i < n; i++) {

@@ -18,12 +18,17 @@ share = os.path.join('share', package_name)
 # The compiled kernels of the core (docs/architecture.md, "Compiled kernels"): one C file each,
 # core/csrc/_<name>.c -> startracker_align.core._<name>; they need only Python.h (the buffer
 # protocol, no numpy headers), so pip and colcon build them with the system compiler. No
-# -ffast-math: IEEE arithmetic, the results do not depend on the flags.
+# -ffast-math and no implicit contraction into fused multiply-adds (-ffp-contract=off: GCC's
+# ISO mode does not contract, clang's does unless told; the kernels call fma() where they mean
+# it): IEEE arithmetic in the written order, so the results do not depend on the optimisation
+# level. -O3 rather than -O2: the same bits (test_process_pinned, the kernels' equivalence
+# tests), ~5 % less time in the kernels (48-51 against 52.5 µs an exposure, in-process,
+# alternated, 2026-12-16; below the noise of a whole `process` run).
 # msg_adapters/csrc/_<name>.c -> msg_adapters._<name> likewise (the compiled reader of the
 # serialized tracker messages), with the same flags and the core's kernel_common.h.
 _CSRC = os.path.join(package_name, 'core', 'csrc')
 _MSG_CSRC = os.path.join('msg_adapters', 'csrc')
-_FLAGS = ['-O2', '-std=c99', '-fno-fast-math', '-Wall']
+_FLAGS = ['-O3', '-std=c99', '-fno-fast-math', '-ffp-contract=off', '-Wall']
 _HEADERS = _files(os.path.join(_CSRC, '*.h')) + _files(os.path.join(_MSG_CSRC, '*.h'))
 kernels = [
     Extension(f'{package}.{os.path.splitext(os.path.basename(src))[0]}', [src],

@@ -68,7 +68,7 @@ from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements
                           as_index_array, as_kernel_array, build_pair_measurements,
                           pair_indices, pair_noise_factor, tangent_covariances, tangent_factors)
 from .mvee import MveeResult, max_mahalanobis2, mvee, mvee_centered
-from .polytope import KERNEL_MAX_ROWS, EmptySetError, FeasiblePolytope
+from .polytope import KERNEL_MAX_ROWS, MAX_FACETS, EmptySetError, FeasiblePolytope
 from .rotations import (matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix,
                         quat_to_rotvec, rotvec_to_quat, skew)
 from .types import FloatArray, TrackerExposure
@@ -1059,6 +1059,11 @@ class GuaranteedEstimator(_PolytopeEstimator):
 _BUFFER_SIZES: int = 16
 """Exposure geometries (star counts, pairing) whose work arrays a hybrid keeps
 (:meth:`HybridEstimator._buffers`)."""
+_EXPOSURE_CONSTANTS: FloatArray = np.array(
+    [LINEARIZATION_CONSTANT, obs.CONSISTENCY_RTOL, KERNEL_MAX_ROWS, MAX_FACETS], dtype=np.float64)
+"""The constants ``_exposure_c.hybrid_step`` takes, in its order (one source each: the
+modules that define them)."""
+_EXPOSURE_CONSTANTS.flags.writeable = False
 
 
 class _PairBuffers:
@@ -1177,6 +1182,9 @@ class HybridEstimator(_PolytopeEstimator):
         other_m = c64(other.measured_unit, dtype=np.float64)
         q_nom = c64(ctx.q_nom_xyzw, dtype=np.float64)
         i64, j64 = b.ref_index64, b.other_index64
+        ec = kernels.get("exposure_c")
+        if ec is not None:
+            return self._update_one_call(ec, ctx, b, theta, d, ref_m, other_m, q_nom, verts)
         pc.build(ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
                  c64(other.catalog_unit, dtype=np.float64), q_nom, theta, d, i64, j64,
                  b.innovation, b.h, b.noise_bound, b.cos_catalog, b.r_meas, b.s_hat, b.y)
@@ -1207,6 +1215,42 @@ class HybridEstimator(_PolytopeEstimator):
         point._add_information(info, vec)
         self._combine()
         return ExposureReport(pairs_total=n, pairs_used=n)
+
+    def _update_one_call(self, ec: Any, ctx: ExposureContext, b: "_PairBuffers",
+                         theta: FloatArray, d: float, ref_m: FloatArray, other_m: FloatArray,
+                         q_nom: FloatArray, verts: FloatArray) -> ExposureReport | None:
+        """:meth:`_update_compiled`'s kernels from ``build`` to ``information`` in one compiled
+        call (``_exposure_c.hybrid_step``: the same kernel functions on the same inputs in the
+        same order, so the same numbers), then the GLS update and the fit as there. ``None``,
+        with nothing changed, when the call declines (any exposure :meth:`_update_compiled`
+        would leave to the general steps, and the rare paths of ``intersect`` and
+        ``information`` it would take itself: the general steps take them then, with the same
+        numbers). ``theta``, ``ref_m``, ``other_m``, ``q_nom``, ``verts``: the C-contiguous
+        float64 inputs :meth:`_update_compiled` made; ``d`` the pairs' noise bound (rad)."""
+        start = self.feasible.polytope
+        ref, other = ctx.ref.stars, ctx.other.stars
+        c64 = np.ascontiguousarray
+        a0, b0 = c64(start.normals, dtype=np.float64), c64(start.offsets, dtype=np.float64)
+        cap_f = a0.shape[0] + 2 * b.n
+        cap_v = 2 * cap_f + verts.shape[0] + 16      # as _intersect_compiled sizes them
+        out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))
+        out_src = np.empty(cap_v, dtype=np.intp)
+        status, m, nv = ec.hybrid_step(
+            ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
+            c64(other.catalog_unit, dtype=np.float64), q_nom, theta, b.ref_index64,
+            b.other_index64, a0, b0, verts, d, float(ctx.noise_ref.sigma_rad),
+            _noise_model_code(ctx.noise_ref.model), float(ctx.noise_other.sigma_rad),
+            _noise_model_code(ctx.noise_other.model), _EXPOSURE_CONSTANTS, out_a, out_b, out_v,
+            out_src, b.info, b.vec)
+        if status == ec.DECLINED:
+            return None
+        if status == ec.CHANGED:
+            # _finish of a clip that passed Euler's check and the cap: the clipped set itself
+            self.feasible.polytope = FeasiblePolytope(out_a[:m], out_b[:m], out_v[:nv],
+                                                      (start.vertices, out_src[:nv]))
+        self.point._add_information(b.info, b.vec)
+        self._combine()
+        return ExposureReport(pairs_total=b.n, pairs_used=b.n)
 
     def _buffers(self, m_ref: int, m_other: int, pairing: str) -> "_PairBuffers":
         """:meth:`_update_compiled`'s pair indices and work arrays for ``m_ref`` and ``m_other``

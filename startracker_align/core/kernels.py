@@ -38,7 +38,7 @@ from types import ModuleType
 ENV_VAR: str = "STARTRACKER_ALIGN_KERNELS"
 """Environment variable: ``reference`` forces the numpy references (else ``compiled``)."""
 
-_CORE_KERNELS = ("pairs_c", "polytope_c", "mvee_c", "attitude_c")
+_CORE_KERNELS = ("pairs_c", "polytope_c", "mvee_c", "attitude_c", "exposure_c")
 KERNEL_MODULES: dict[str, str] = {
     **{name: f"{__package__}._{name}" for name in _CORE_KERNELS},
     "wire_c": "msg_adapters._wire_c",

@@ -607,10 +607,10 @@ static double mv_containment_factor(const double *l, double m_max, double rows_r
  * (the factor on m_max minus 1). *status MV_OK: done; MV_USE_REFERENCE: run the numpy
  * reference for this call (a non-finite input, a matrix that is not numerically SPD, or a
  * containment margin above containment_margin_max). Returns 0, or -1 with MemoryError set. */
-static int mv_fit_core(const double *v, Py_ssize_t npts, const double *center, const double *w,
-                       const mv_params *prm, double *u, double *center_out, double *shape_out,
-                       int *status_res, Py_ssize_t *iterations_res, double *ratio_res,
-                       double *margin_res)
+static inline int mv_fit_core(const double *v, Py_ssize_t npts, const double *center,
+                              const double *w, const mv_params *prm, double *u, double *center_out,
+                              double *shape_out, int *status_res, Py_ssize_t *iterations_res,
+                              double *ratio_res, double *margin_res)
 {
     double *scratch = NULL;
     int status = MV_USE_REFERENCE;
@@ -756,8 +756,8 @@ finished:
  * ellipsoid fit, estimators._PolytopeEstimator._keep_weights) into *m_max. Returns 0; 1 when P
  * is not numerically positive definite or a value is not finite (the caller's numpy
  * reference decides); -1 with MemoryError set. */
-static int mv_max_mahalanobis2_points(const double *v, Py_ssize_t npts, const double *c,
-                                      const double *a, double *m_max)
+static inline int mv_max_mahalanobis2_points(const double *v, Py_ssize_t npts, const double *c,
+                                             const double *a, double *m_max)
 {
     double *d = malloc((size_t)npts * MV_DIM * sizeof(double));
     if (!d) {

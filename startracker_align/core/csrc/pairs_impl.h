@@ -69,11 +69,11 @@ static void tangent_factor(const double u[3], double sigma, int model, double l[
  * m2): rm, rc (m1, 3), om, oc (m2, 3), q_nom (4,), theta (3,); outputs innov, noise, coscat
  * (n,), h, rmeas, shat (n, 3) and, when `linear` is not NULL, linear (n,) = innov + h @ theta
  * with numpy's rounding of the product (OpenBLAS: dgemv for n >= 2, ddot for n = 1). */
-static void pairs_build_core(const double *rm, const double *rc, const double *om,
-                             const double *oc, const double *q_nom, const double *theta,
-                             double d, const long long *ii, const long long *jj, Py_ssize_t n,
-                             double *innov, double *h, double *noise, double *coscat,
-                             double *rmeas, double *shat, double *linear)
+static inline void pairs_build_core(const double *rm, const double *rc, const double *om,
+                                    const double *oc, const double *q_nom, const double *theta,
+                                    double d, const long long *ii, const long long *jj,
+                                    Py_ssize_t n, double *innov, double *h, double *noise,
+                                    double *coscat, double *rmeas, double *shat, double *linear)
 {
     /* rot = Exp(theta) R(q_nom), as rotvec_to_matrix(theta) @ quat_to_matrix(q_nom) */
     double q_theta[4], r_theta[9], r_nom[9], rot[9], jl[9];
@@ -173,18 +173,20 @@ static void cholesky_solve4(const double *l, Py_ssize_t n, double *x)
  * when n <= 2 (m1 + m2) and it is well conditioned, else by G + eps I. Returns 0; 1 when there
  * is no pair or the Cholesky factorisation of G + eps I broke down (outputs then undefined: run
  * the reference); -1 with MemoryError set. */
-static int pairs_information_core(const double *rm, Py_ssize_t m1, const double *om,
-                                  Py_ssize_t m2, const double *q_nom, const double *theta,
-                                  double sigma_ref, int model_ref, double sigma_other,
-                                  int model_other, const long long *ri, const long long *oi,
-                                  Py_ssize_t n, const double *rmeas, const double *shat,
-                                  const double *h, const double *y, double *info, double *vec)
+static inline int pairs_information_core(const double *rm, Py_ssize_t m1, const double *om,
+                                         Py_ssize_t m2, const double *q_nom, const double *theta,
+                                         double sigma_ref, int model_ref, double sigma_other,
+                                         int model_other, const long long *ri, const long long *oi,
+                                         Py_ssize_t n, const double *rmeas, const double *shat,
+                                         const double *h, const double *y, double *info,
+                                         double *vec)
 {
     if (n == 0) {               /* G = 0: the reference's own path (LU fails, pinv: zeros) */
         return 1;
     }
     const Py_ssize_t nn = 2 * (m1 + m2);
-    double *work = (double *)calloc((size_t)(nn * nn + 4 * nn + 6 * (m1 + m2) + 4 * n), sizeof(double));
+    double *work = (double *)calloc((size_t)(nn * nn + 4 * nn + 6 * (m1 + m2) + 4 * n),
+                                    sizeof(double));
     if (work == NULL) {
         PyErr_NoMemory();
         return -1;
@@ -332,10 +334,10 @@ static int pairs_information_core(const double *rm, Py_ssize_t m1, const double 
  * bad = (y - delta - hi > slack) | (lo - y - delta > slack); rows = [h; -h],
  * offs = [y + delta; delta - y]. h (n, 3), y, noise, lo, hi (n,); outputs delta (n,), bad (n,)
  * (0/1 bytes), rows (2n, 3), offs (2n,). Returns the number of bad pairs. */
-static Py_ssize_t pairs_strips_core(const double *h, const double *y, const double *noise,
-                                    const double *lo, const double *hi, Py_ssize_t n,
-                                    double lin_term, double rtol, double *delta,
-                                    unsigned char *bad, double *rows, double *offs)
+static inline Py_ssize_t pairs_strips_core(const double *h, const double *y, const double *noise,
+                                           const double *lo, const double *hi, Py_ssize_t n,
+                                           double lin_term, double rtol, double *delta,
+                                           unsigned char *bad, double *rows, double *offs)
 {
     Py_ssize_t n_bad = 0;
     for (Py_ssize_t l = 0; l < n; l++) {
@@ -398,9 +400,9 @@ static void gls_inv3(double c[3][3], const int piv[2], double *out)
  * oeta = eta + vec, oth = solve(olam, oeta), ocov = inv(olam), osh = scale * ocov; (3, 3)
  * row-major and (3,), as numpy computes them. Returns 0, or LAPACK's info (a zero pivot: the
  * outputs are not written and the caller's numpy reference raises). */
-static int pairs_gls_core(const double *lam, const double *eta, const double *info,
-                          const double *vec, double scale, double *olam, double *oeta,
-                          double *oth, double *ocov, double *osh)
+static inline int pairs_gls_core(const double *lam, const double *eta, const double *info,
+                                 const double *vec, double scale, double *olam, double *oeta,
+                                 double *oth, double *ocov, double *osh)
 {
     double sum[9], sym[9], cov[9], c[3][3], x[3], e[3];
     int piv[2];

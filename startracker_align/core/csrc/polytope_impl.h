@@ -721,12 +721,12 @@ done:
  * (cap_v_out, 3) and, when out_src is not NULL, each vertex's input row (-1 for a new one) into
  * out_src (cap_v_out,), on ST_DONE and ST_EULER_FAILED; *status, and the counts (m', N') in
  * *m_res, *n_res (on ST_CAPACITY the sizes needed). Returns 0, or -1 with MemoryError set. */
-static int poly_intersect_core(const double *A0, const double *B0, Py_ssize_t m,
-                               const double *V0, Py_ssize_t nv0, const double *R,
-                               const double *BE, Py_ssize_t n, double *out_a,
-                               Py_ssize_t cap_f_out, double *out_b, double *out_v,
-                               Py_ssize_t cap_v_out, long long *out_src, int *status_res,
-                               Py_ssize_t *m_res, Py_ssize_t *n_res)
+static inline int poly_intersect_core(const double *A0, const double *B0, Py_ssize_t m,
+                                      const double *V0, Py_ssize_t nv0, const double *R,
+                                      const double *BE, Py_ssize_t n, double *out_a,
+                                      Py_ssize_t cap_f_out, double *out_b, double *out_v,
+                                      Py_ssize_t cap_v_out, long long *out_src, int *status_res,
+                                      Py_ssize_t *m_res, Py_ssize_t *n_res)
 {
     workspace w;
     memset(&w, 0, sizeof(w));
@@ -937,8 +937,8 @@ fail:
 /* FeasiblePolytope.support_range: lo[i], hi[i] = min, max over the vertices v (nv >= 1, 3) of
  * r_i . v for the rows r (nr, 3), as numpy's rows @ vertices.T rounds them. Returns 0, or -1
  * with MemoryError set. */
-static int poly_support_range_core(const double *r, Py_ssize_t nr, const double *v,
-                                   Py_ssize_t nv, double *lo, double *hi)
+static inline int poly_support_range_core(const double *r, Py_ssize_t nr, const double *v,
+                                          Py_ssize_t nv, double *lo, double *hi)
 {
     /* fast values first; the exact (fma) value only for the vertices that can be the
      * extreme: within twice the rounding bound of the fast extreme (see on_plane) */
@@ -1013,7 +1013,7 @@ static int poly_support_range_core(const double *r, Py_ssize_t nr, const double 
 
 /* FeasiblePolytope.radius_about: max |v_i - p| over the vertices v (nv >= 1, 3), einsum's
  * order; NaN first as numpy's max. */
-static double poly_radius_about_core(const double *v, Py_ssize_t nv, const double *p)
+static inline double poly_radius_about_core(const double *v, Py_ssize_t nv, const double *p)
 {
     double r2max = -INFINITY;
     for (Py_ssize_t i = 0; i < nv; i++) {

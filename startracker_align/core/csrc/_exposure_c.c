@@ -1,0 +1,256 @@
+/*
+ * _exposure_c.c -- the hybrid estimator's usual exposure in one compiled call (issue 11):
+ * HybridEstimator._update_compiled's chain of kernels without the Python between them.
+ *
+ *   pairs_build_core          measurement.build_pair_measurements (+ linear_measurement)
+ *   poly_radius_about_core    FeasibleSetFilter._consistency: the linearisation remainder
+ *   poly_support_range_core   ... the strips' consistency with the set
+ *   pairs_strips_core         ... delta, `bad`, the half-spaces of every strip
+ *   poly_intersect_core       FeasiblePolytope.intersect (its compiled path)
+ *   pairs_information_core    estimators._pair_information of every pair
+ *
+ * the functions _pairs_c.c and _polytope_c.c call, on the same inputs in the same order, so
+ * the same bits. Anything that is not the usual exposure -- no pair, a set outside the
+ * kernels' range, a strip that misses the set, an intersection that is empty or leaves the
+ * kernel's path (Qhull after a failed Euler check, the facet cap, the grid dedupe, outputs too
+ * small), an information the kernel declines -- returns EXPOSURE_DECLINED having written
+ * nothing but the caller's work outputs: the caller then runs its general steps, which meet
+ * that case as they always do.
+ *
+ * Arrays come through the buffer protocol (kernel_common.h); every shape is checked exactly and
+ * every star index range-checked before use. Scratch: one malloc per call, freed on every
+ * path. No global mutable state.
+ */
+#include "pairs_impl.h"
+#include "polytope_impl.h"
+
+/* hybrid_step's status */
+#define EXPOSURE_CHANGED 0      /* the set was cut: outputs (m', N') rows of the out_* arrays */
+#define EXPOSURE_UNCHANGED 1    /* no strip cuts the set: it stays as it is */
+#define EXPOSURE_DECLINED 2     /* not the usual exposure: nothing done, run the general steps */
+
+/* the constants array (estimators._EXPOSURE_CONSTANTS), one source for each in Python */
+enum {
+    K_LINEARIZATION,        /* measurement.LINEARIZATION_CONSTANT */
+    K_CONSISTENCY_RTOL,     /* observers.CONSISTENCY_RTOL */
+    K_MAX_ROWS,             /* polytope.KERNEL_MAX_ROWS */
+    K_MAX_FACETS,           /* polytope.MAX_FACETS */
+    K_COUNT
+};
+
+static int exp_indices_ok(const long long *idx, Py_ssize_t n, Py_ssize_t m, const char *name)
+{
+    for (Py_ssize_t l = 0; l < n; l++) {
+        if (idx[l] < 0 || idx[l] >= m) {
+            PyErr_Format(PyExc_ValueError, "%s[%zd] = %lld is not a star index in [0, %zd)",
+                         name, l, idx[l], m);
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* A Python float (or int) argument; -1 with the exception set. */
+static int exp_double(PyObject *o, const char *name, double *out)
+{
+    double x = PyFloat_AsDouble(o);
+    if (x == -1.0 && PyErr_Occurred()) {
+        PyErr_Format(PyExc_TypeError, "%s must be a float", name);
+        return -1;
+    }
+    *out = x;
+    return 0;
+}
+
+/* A noise model code (0 isotropic, 1 polar_angles: estimators._noise_model_code). */
+static int exp_model(PyObject *o, const char *name, int *out)
+{
+    long x = PyLong_AsLong(o);
+    if (x == -1 && PyErr_Occurred()) {
+        return -1;
+    }
+    if (x != 0 && x != 1) {
+        PyErr_Format(PyExc_ValueError, "%s must be 0 or 1", name);
+        return -1;
+    }
+    *out = (int)x;
+    return 0;
+}
+
+PyDoc_STRVAR(hybrid_step_doc,
+"hybrid_step(ref_meas, ref_cat, other_meas, other_cat, q_nom, theta, ref_index, other_index,\n"
+"            normals, offsets, vertices, d_rad, sigma_ref, model_ref, sigma_other,\n"
+"            model_other, constants, out_normals, out_offsets, out_vertices, out_source,\n"
+"            info, vec) -> (status, m, n)\n\n"
+"HybridEstimator._update_compiled's kernels for one exposure, up to the pair information.\n"
+"ref_* (m1, 3), other_* (m2, 3), q_nom (4,), theta (3,) the linearisation point, ref_index,\n"
+"other_index (n,) int64 the pairs; the set: normals (m, 3), offsets (m,), vertices (N, 3);\n"
+"d_rad = the two noise bounds' sum, sigma_* and model_* (0 isotropic, 1 polar_angles) the\n"
+"star noise; constants (4,) float64: LINEARIZATION_CONSTANT, CONSISTENCY_RTOL,\n"
+"KERNEL_MAX_ROWS, MAX_FACETS. Outputs: the cut set out_normals (F, 3), out_offsets (F,),\n"
+"out_vertices (V, 3), out_source (V,) int64 (its first m, n rows), info (3, 3), vec (3,).\n"
+"status 0: the set was cut; 1: it is unchanged; 2: declined (not the usual exposure; the\n"
+"outputs are meaningless, run the general steps).");
+
+enum {
+    A_REF_MEAS, A_REF_CAT, A_OTH_MEAS, A_OTH_CAT, A_QNOM, A_THETA, A_RIDX, A_OIDX,
+    A_NORMALS, A_OFFSETS, A_VERTICES, A_D, A_SIGMA_REF, A_MODEL_REF, A_SIGMA_OTH, A_MODEL_OTH,
+    A_CONSTANTS, A_OUT_A, A_OUT_B, A_OUT_V, A_OUT_SRC, A_INFO, A_VEC, A_COUNT
+};
+
+static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != A_COUNT) {
+        PyErr_Format(PyExc_TypeError, "hybrid_step expects %d arguments, got %zd", A_COUNT,
+                     nargs);
+        return NULL;
+    }
+    sta_buffer b[A_COUNT];
+    memset(b, 0, sizeof(b));
+    double *scratch = NULL;
+    PyObject *result = NULL;
+    double d, sigma_ref, sigma_other;
+    int model_ref, model_other;
+    if (exp_double(args[A_D], "d_rad", &d) != 0
+        || exp_double(args[A_SIGMA_REF], "sigma_ref", &sigma_ref) != 0
+        || exp_model(args[A_MODEL_REF], "model_ref", &model_ref) != 0
+        || exp_double(args[A_SIGMA_OTH], "sigma_other", &sigma_other) != 0
+        || exp_model(args[A_MODEL_OTH], "model_other", &model_other) != 0) {
+        return NULL;
+    }
+    Py_ssize_t s_rm[2] = {-1, 3}, s_om[2] = {-1, 3}, s_q[1] = {4}, s_t[1] = {3}, s_i[1] = {-1};
+    if (sta_get_f64(args[A_REF_MEAS], &b[A_REF_MEAS], "ref_meas", 2, s_rm, 0) != 0) goto fail;
+    Py_ssize_t s_rc[2] = {s_rm[0], 3};
+    if (sta_get_f64(args[A_REF_CAT], &b[A_REF_CAT], "ref_cat", 2, s_rc, 0) != 0) goto fail;
+    if (sta_get_f64(args[A_OTH_MEAS], &b[A_OTH_MEAS], "other_meas", 2, s_om, 0) != 0) goto fail;
+    Py_ssize_t s_oc[2] = {s_om[0], 3};
+    if (sta_get_f64(args[A_OTH_CAT], &b[A_OTH_CAT], "other_cat", 2, s_oc, 0) != 0) goto fail;
+    if (sta_get_f64(args[A_QNOM], &b[A_QNOM], "q_nom", 1, s_q, 0) != 0) goto fail;
+    if (sta_get_f64(args[A_THETA], &b[A_THETA], "theta", 1, s_t, 0) != 0) goto fail;
+    if (sta_get_i64(args[A_RIDX], &b[A_RIDX], "ref_index", 1, s_i, 0) != 0) goto fail;
+    const Py_ssize_t n = s_i[0];
+    Py_ssize_t s_n[1] = {n};
+    if (sta_get_i64(args[A_OIDX], &b[A_OIDX], "other_index", 1, s_n, 0) != 0) goto fail;
+    Py_ssize_t s_a[2] = {-1, 3}, s_v[2] = {-1, 3};
+    if (sta_get_f64(args[A_NORMALS], &b[A_NORMALS], "normals", 2, s_a, 0) != 0) goto fail;
+    Py_ssize_t s_b[1] = {s_a[0]};
+    if (sta_get_f64(args[A_OFFSETS], &b[A_OFFSETS], "offsets", 1, s_b, 0) != 0) goto fail;
+    if (sta_get_f64(args[A_VERTICES], &b[A_VERTICES], "vertices", 2, s_v, 0) != 0) goto fail;
+    Py_ssize_t s_k[1] = {K_COUNT};
+    if (sta_get_f64(args[A_CONSTANTS], &b[A_CONSTANTS], "constants", 1, s_k, 0) != 0) goto fail;
+    Py_ssize_t s_oa[2] = {-1, 3}, s_ov[2] = {-1, 3};
+    if (sta_get_f64(args[A_OUT_A], &b[A_OUT_A], "out_normals", 2, s_oa, 1) != 0) goto fail;
+    Py_ssize_t s_ob[1] = {s_oa[0]};
+    if (sta_get_f64(args[A_OUT_B], &b[A_OUT_B], "out_offsets", 1, s_ob, 1) != 0) goto fail;
+    if (sta_get_f64(args[A_OUT_V], &b[A_OUT_V], "out_vertices", 2, s_ov, 1) != 0) goto fail;
+    Py_ssize_t s_os[1] = {s_ov[0]};
+    if (sta_get_i64(args[A_OUT_SRC], &b[A_OUT_SRC], "out_source", 1, s_os, 1) != 0) goto fail;
+    Py_ssize_t s_33[2] = {3, 3}, s_3[1] = {3};
+    if (sta_get_f64(args[A_INFO], &b[A_INFO], "info", 2, s_33, 1) != 0) goto fail;
+    if (sta_get_f64(args[A_VEC], &b[A_VEC], "vec", 1, s_3, 1) != 0) goto fail;
+    const Py_ssize_t m1 = s_rm[0], m2 = s_om[0], m = s_a[0], nv0 = s_v[0];
+    const long long *ri = STA_I64(b[A_RIDX]), *oi = STA_I64(b[A_OIDX]);
+    if (!exp_indices_ok(ri, n, m1, "ref_index") || !exp_indices_ok(oi, n, m2, "other_index")) {
+        goto fail;
+    }
+    const double *k = STA_F64(b[A_CONSTANTS]);
+    const double max_rows = k[K_MAX_ROWS];
+    int status = EXPOSURE_DECLINED;
+    Py_ssize_t m_out = 0, n_out = 0;
+    /* the kernels' range (_update_compiled's and FeasiblePolytope._intersect_compiled's tests:
+     * 2 <= N <= KERNEL_MAX_ROWS, m + 2n <= KERNEL_MAX_ROWS), and at least one pair */
+    if (n == 0 || m < 1 || nv0 < 2 || (double)nv0 > max_rows || (double)(m + 2 * n) > max_rows) {
+        goto done;
+    }
+    /* scratch: innovation, noise, cos_cat, y, lo, hi, delta (n each), h, r_meas, s_hat (3n
+     * each), rows (6n), offsets (2n), bad (n bytes, in n doubles) */
+    scratch = malloc((size_t)n * 26 * sizeof(double));
+    if (!scratch) {
+        PyErr_NoMemory();
+        goto fail;
+    }
+    double *innov = scratch, *noise = innov + n, *coscat = noise + n, *y = coscat + n;
+    double *lo = y + n, *hi = lo + n, *delta = hi + n, *h = delta + n, *rmeas = h + 3 * n;
+    double *shat = rmeas + 3 * n, *rows = shat + 3 * n, *offs = rows + 6 * n;
+    unsigned char *bad = (unsigned char *)(offs + 2 * n);
+    const double *rm = STA_F64(b[A_REF_MEAS]), *om = STA_F64(b[A_OTH_MEAS]);
+    const double *q_nom = STA_F64(b[A_QNOM]), *theta = STA_F64(b[A_THETA]);
+    const double *a0 = STA_F64(b[A_NORMALS]), *b0 = STA_F64(b[A_OFFSETS]);
+    const double *v0 = STA_F64(b[A_VERTICES]);
+    /* build_pair_measurements */
+    pairs_build_core(rm, STA_F64(b[A_REF_CAT]), om, STA_F64(b[A_OTH_CAT]), q_nom, theta, d, ri,
+                     oi, n, innov, h, noise, coscat, rmeas, shat, y);
+    /* FeasibleSetFilter._consistency: delta with the remainder over the set, `bad` */
+    const double rad = poly_radius_about_core(v0, nv0, theta);
+    const double lin_term = k[K_LINEARIZATION] * rad * rad;
+    if (poly_support_range_core(h, n, v0, nv0, lo, hi) != 0) {
+        goto fail;
+    }
+    if (pairs_strips_core(h, y, noise, lo, hi, n, lin_term, k[K_CONSISTENCY_RTOL], delta, bad,
+                          rows, offs) != 0) {
+        goto done;                          /* a strip misses the set: the general screening */
+    }
+    /* FeasiblePolytope.intersect, and _finish's tests: the usual outcome or decline */
+    int st = ST_UNCHANGED;
+    if (poly_intersect_core(a0, b0, m, v0, nv0, rows, offs, 2 * n, STA_F64(b[A_OUT_A]),
+                            s_oa[0], STA_F64(b[A_OUT_B]), STA_F64(b[A_OUT_V]), s_ov[0],
+                            STA_I64(b[A_OUT_SRC]), &st, &m_out, &n_out) != 0) {
+        goto fail;
+    }
+    if (!(st == ST_UNCHANGED || (st == ST_DONE && (double)m_out <= k[K_MAX_FACETS]))) {
+        goto done;
+    }
+    /* _pair_information of every pair (1: the kernel declines, the reference decides) */
+    int rc = pairs_information_core(rm, m1, om, m2, q_nom, theta, sigma_ref, model_ref,
+                                    sigma_other, model_other, ri, oi, n, rmeas, shat, h, y,
+                                    STA_F64(b[A_INFO]), STA_F64(b[A_VEC]));
+    if (rc < 0) {
+        goto fail;
+    }
+    if (rc != 0) {
+        goto done;
+    }
+    status = st == ST_UNCHANGED ? EXPOSURE_UNCHANGED : EXPOSURE_CHANGED;
+done:
+    if (status == EXPOSURE_DECLINED || status == EXPOSURE_UNCHANGED) {
+        m_out = 0;
+        n_out = 0;
+    }
+    result = Py_BuildValue("(inn)", status, m_out, n_out);
+fail:
+    free(scratch);
+    for (int q = 0; q < A_COUNT; q++) {
+        sta_release(&b[q]);
+    }
+    return result;
+}
+
+static PyMethodDef exposure_methods[] = {
+    {"hybrid_step", (PyCFunction)(void (*)(void))exposure_hybrid_step, METH_FASTCALL,
+     hybrid_step_doc},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef exposure_module = {
+    PyModuleDef_HEAD_INIT, "_exposure_c",
+    "The hybrid estimator's usual exposure in one compiled call (core/estimators.py, "
+    "HybridEstimator._update_compiled; the kernels of _pairs_c and _polytope_c chained).",
+    -1, exposure_methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__exposure_c(void)
+{
+    PyObject *mod = PyModule_Create(&exposure_module);
+    if (mod == NULL) {
+        return NULL;
+    }
+    if (PyModule_AddIntConstant(mod, "CHANGED", EXPOSURE_CHANGED) < 0
+        || PyModule_AddIntConstant(mod, "UNCHANGED", EXPOSURE_UNCHANGED) < 0
+        || PyModule_AddIntConstant(mod, "DECLINED", EXPOSURE_DECLINED) < 0
+        || PyModule_AddIntConstant(mod, "CONSTANTS", K_COUNT) < 0) {
+        Py_DECREF(mod);
+        return NULL;
+    }
+    return mod;
+}

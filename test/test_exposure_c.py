@@ -1,0 +1,218 @@
+"""The hybrid estimator's one compiled call per exposure (``_exposure_c.hybrid_step``, taken by
+``HybridEstimator._update_compiled``) leaves the estimator in the state the multi-call path
+leaves it in (``kernels.reference_only("exposure_c")``), bit for bit, exposure after exposure:
+θ̂ and P, the polytope (normals, offsets, vertices and their provenance), the GLS information,
+vector and estimate, and the fit's warm start; on the usual exposures, on outliers (strips that
+miss the set), under drift and on near-degenerate star sets. The call declines whatever is not
+the usual exposure, and a declined call changes nothing."""
+
+import copy
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from startracker_align.benchmarks.common import assumed_noise
+from startracker_align.core import kernels
+from startracker_align.core.estimators import ExposureContext, HybridEstimator, make_estimator
+from startracker_align.core.rotations import ARCSEC_PER_RAD, rotvec_to_matrix
+from startracker_align.core.simulator import load_scenario
+from startracker_align.core.types import StarFrame, TrackerExposure
+
+R0 = math.radians(30.0 / 60.0)
+AS = 1.0 / ARCSEC_PER_RAD
+DT_S = 0.1
+EC = kernels.get("exposure_c")
+needs_kernel = pytest.mark.skipif(EC is None, reason="_exposure_c not built")
+
+
+def _contexts(n, seed=1, overrides=None, pairing="all"):
+    scn = load_scenario("paper", overrides={"seed": seed, **(overrides or {})})
+    s1, s2 = scn.simulator("st1"), scn.simulator("st2")
+    noise = (assumed_noise(scn.tracker("st1")), assumed_noise(scn.tracker("st2")))
+    q_nom = scn.nominal_relative_attitude_xyzw("st1", "st2")
+    return [ExposureContext(s1.exposure(k), s2.exposure(k), q_nom, noise[0], noise[1], pairing,
+                            DT_S if k else 0.0) for k in range(n)]
+
+
+def _state(est):
+    """Every array of the hybrid's state, by name (the polytope's provenance as its rows and
+    the bytes of the parent it names)."""
+    poly, gls = est.feasible.polytope, est.point
+    out = {"theta": est.theta_rad, "shape": est.shape_rad2, "normals": poly.normals,
+           "offsets": poly.offsets, "vertices": poly.vertices, "fit_vertices": est.fit_vertices,
+           "fit_weights": est.fit_weights, "gls_information": gls.information,
+           "gls_vector": gls.info_vector, "gls_theta": gls.theta_rad, "gls_shape": gls.shape_rad2,
+           "gls_covariance": gls.covariance_rad2}
+    if poly.source is not None:
+        out["source_parent"], out["source_rows"] = poly.source
+    return out
+
+
+def _assert_same_state(fast, ref, where):
+    a, b = _state(fast), _state(ref)
+    assert a.keys() == b.keys(), where
+    for name in a:
+        x, y = np.asarray(a[name]), np.asarray(b[name])
+        assert x.shape == y.shape and x.dtype == y.dtype, (where, name)
+        assert x.tobytes() == y.tobytes(), (where, name)
+
+
+@pytest.fixture
+def statuses(monkeypatch):
+    """The status of every ``hybrid_step`` call, in order."""
+    seen = []
+    step = EC.hybrid_step
+
+    def counted(*args):
+        result = step(*args)
+        seen.append(result[0])
+        return result
+
+    monkeypatch.setattr(EC, "hybrid_step", counted)
+    return seen
+
+
+def _lockstep(ctxs, rate_rad_s=0.0, fast=None, ref=None):
+    """Both paths on the same exposures; the states compared after every one."""
+    fast = fast or make_estimator("hybrid", R0, rate_rad_s)
+    ref = ref or make_estimator("hybrid", R0, rate_rad_s)
+    for k, ctx in enumerate(ctxs):
+        report_f = fast.update(ctx)
+        with kernels.reference_only("exposure_c"):
+            report_r = ref.update(ctx)
+        assert dataclasses.asdict(report_f) == dataclasses.asdict(report_r), k
+        _assert_same_state(fast, ref, k)
+    return fast, ref
+
+
+def test_the_compiled_module_is_active():
+    assert kernels.get("exposure_c") is not None
+    assert kernels.status()["exposure_c"] == "compiled"
+    with kernels.reference_only("exposure_c"):
+        assert kernels.get("exposure_c") is None
+
+
+#: (scenario overrides, drift bound arcsec/s, pairing): the usual case; outliers; drift (the
+#: set widened and the GLS predicted every exposure); ``paper`` pairing.
+CASES = {
+    "usual": ({}, 0.0, "all"),
+    "outliers": ({"trackers": {"st2": {"misid_rate_per_exposure": 0.3}}}, 0.0, "all"),
+    "drift": ({}, 0.05, "all"),
+    "paper_pairing": ({}, 0.0, "paper"),
+}
+
+
+@needs_kernel
+@pytest.mark.parametrize("case", list(CASES))
+def test_200_paper_exposures_leave_the_multi_call_state(case, statuses):
+    overrides, rate_arcsec_s, pairing = CASES[case]
+    _lockstep(_contexts(200, 3, overrides, pairing), rate_arcsec_s * AS)
+    assert len(statuses) > 100                  # the one call ran (hybrid_step is counted)
+    assert EC.CHANGED in statuses               # ... and cut the set
+    if case == "outliers":
+        assert EC.DECLINED in statuses          # the bad strips went to the general steps
+    if case == "usual":
+        assert EC.UNCHANGED in statuses
+
+
+def _outlier_context(ctx, star, angle_rad):
+    """``ctx`` with P2's star ``star`` moved by ``angle_rad`` (a misidentified star)."""
+    m = ctx.other.stars.measured_unit.copy()
+    m[star] = rotvec_to_matrix(np.array([angle_rad, 0.0, 0.0])) @ m[star]
+    stars = StarFrame(m, ctx.other.stars.catalog_unit)
+    other = TrackerExposure(ctx.other.tracker, ctx.other.stamp_ns, ctx.other.attitude_xyzw,
+                            stars)
+    return dataclasses.replace(ctx, other=other)
+
+
+@needs_kernel
+def test_a_declined_exposure_changes_nothing(statuses):
+    """An outlier (a strip far outside the set) makes the call decline; the estimator's state
+    is then the very objects it was (nothing replaced, nothing written), and the general steps
+    give the multi-call path's result."""
+    ctxs = _contexts(31, 5)
+    fast, ref = _lockstep(ctxs[:30])
+    bad = _outlier_context(ctxs[30], 0, 600.0 * AS)
+    before = _state(fast)
+    before_bytes = {k: np.asarray(v).tobytes() for k, v in before.items()}
+    fast.point.predict(bad.dt_s)
+    fast._predict_set(bad.dt_s)
+    assert fast._update_compiled(bad) is None
+    assert statuses[-1] == EC.DECLINED
+    after = _state(fast)
+    for k, v in before.items():
+        if k == "gls_covariance":        # a copy per access
+            continue
+        assert after[k] is v, k
+        assert np.asarray(after[k]).tobytes() == before_bytes[k], k
+    # the whole update: the general steps take the exposure, as without the one call
+    fast2, ref2 = copy.deepcopy(fast), copy.deepcopy(ref)
+    del statuses[:]
+    _lockstep([bad], fast=fast2, ref=ref2)
+    assert statuses == [EC.DECLINED]
+
+
+def _subset_context(ctx, keep_ref, keep_other):
+    def sub(e, keep):
+        s = e.stars
+        return TrackerExposure(e.tracker, e.stamp_ns, e.attitude_xyzw,
+                               StarFrame(s.measured_unit[keep], s.catalog_unit[keep]))
+    return dataclasses.replace(ctx, ref=sub(ctx.ref, keep_ref), other=sub(ctx.other, keep_other))
+
+
+@needs_kernel
+@settings(max_examples=40, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 10**6), warmup=st.integers(1, 25),
+       moved=st.lists(st.tuples(st.integers(0, 9), st.floats(-80.0, 80.0)), max_size=3),
+       n_ref=st.integers(1, 5), n_other=st.integers(1, 10),
+       rate_arcsec_s=st.sampled_from([0.0, 0.02]))
+def test_perturbed_exposures_leave_the_multi_call_state(seed, warmup, moved, n_ref, n_other,
+                                                        rate_arcsec_s, statuses):
+    """From a state after ``warmup`` exposures: exposures with a few stars moved by up to 80
+    arcsec (some strips miss the set, some only graze it) and with only the first ``n_ref``,
+    ``n_other`` stars (down to one pair: a thin, near-degenerate cut)."""
+    ctxs = _contexts(warmup + 3, seed % 97 + 1)
+    fast, ref = _lockstep(ctxs[:warmup], rate_arcsec_s * AS)
+    tail = []
+    for ctx in ctxs[warmup:]:
+        for star, arcsec in moved:
+            ctx = _outlier_context(ctx, star % ctx.other.stars.count, arcsec * AS)
+        tail.append(_subset_context(ctx, np.arange(min(n_ref, ctx.ref.stars.count)),
+                                    np.arange(min(n_other, ctx.other.stars.count))))
+    _lockstep(tail, rate_arcsec_s * AS, fast=fast, ref=ref)
+
+
+@needs_kernel
+def test_the_call_checks_its_arguments():
+    """Shapes and star indices are checked exactly (ValueError), never read out of bounds."""
+    ctx = _contexts(1)[0]
+    est = make_estimator("hybrid", R0)
+    assert isinstance(est, HybridEstimator)
+    seen = []
+
+    def spy(*args):
+        seen.append(args)
+        return EC.hybrid_step(*args)
+
+    class Module:
+        DECLINED, CHANGED, UNCHANGED = EC.DECLINED, EC.CHANGED, EC.UNCHANGED
+        hybrid_step = staticmethod(spy)
+
+    b = est._buffers(ctx.ref.stars.count, ctx.other.stars.count, ctx.pairing)
+    theta = np.zeros(3)
+    est._update_one_call(Module(), ctx, b, theta, 1e-5, ctx.ref.stars.measured_unit,
+                         ctx.other.stars.measured_unit, np.asarray(ctx.q_nom_xyzw),
+                         est.feasible.polytope.vertices)
+    args = list(seen[0])
+    bad_index = args[6].copy()
+    bad_index[0] = ctx.ref.stars.count
+    with pytest.raises(ValueError):
+        EC.hybrid_step(*args[:6], bad_index, *args[7:])
+    with pytest.raises(ValueError):
+        EC.hybrid_step(*args[:5], np.zeros(2), *args[6:])
+    with pytest.raises(TypeError):
+        EC.hybrid_step(*args[:-1])

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from startracker_align.benchmarks.common import assumed_noise
+from startracker_align.core import kernels
 from startracker_align.core.ellipsoid import is_spd, mahalanobis
 from startracker_align.core.estimators import (ESTIMATORS, ExposureContext, crlb_information,
                                                make_estimator, wahba_attitude)
@@ -182,6 +183,9 @@ def test_warm_start_by_vertex_provenance_equals_byte_matching(name, pairing):
         return w
 
     est._warm_weights = spy
-    for ctx in ctxs:
-        est.update(ctx)
+    # the multi-call path, where the warm start is _warm_weights' (the hybrid's one compiled
+    # call maps the weights by the same provenance in C: test_exposure_c.py)
+    with kernels.reference_only("exposure_c"):
+        for ctx in ctxs:
+            est.update(ctx)
     assert len(calls) > 60 and sum(calls) > 30

@@ -62,26 +62,31 @@ def _assert_same_state(fast, ref, where):
 
 @pytest.fixture
 def statuses(monkeypatch):
-    """The status of every ``hybrid_step`` call, in order."""
+    """``(status, fitted)`` of every ``hybrid_step`` call, in order."""
     seen = []
     step = EC.hybrid_step
 
     def counted(*args):
         result = step(*args)
-        seen.append(result[0])
+        seen.append((result[0], result[3]))
         return result
 
     monkeypatch.setattr(EC, "hybrid_step", counted)
     return seen
 
 
-def _lockstep(ctxs, rate_rad_s=0.0, fast=None, ref=None):
-    """Both paths on the same exposures; the states compared after every one."""
+def _lockstep(ctxs, rate_rad_s=0.0, fast=None, ref=None, also_reference=()):
+    """Both paths on the same exposures; the states compared after every one.
+    ``also_reference``: kernels both run without."""
     fast = fast or make_estimator("hybrid", R0, rate_rad_s)
     ref = ref or make_estimator("hybrid", R0, rate_rad_s)
     for k, ctx in enumerate(ctxs):
-        report_f = fast.update(ctx)
-        with kernels.reference_only("exposure_c"):
+        if also_reference:
+            with kernels.reference_only(*also_reference):
+                report_f = fast.update(ctx)
+        else:
+            report_f = fast.update(ctx)
+        with kernels.reference_only("exposure_c", *also_reference):
             report_r = ref.update(ctx)
         assert dataclasses.asdict(report_f) == dataclasses.asdict(report_r), k
         _assert_same_state(fast, ref, k)
@@ -111,11 +116,24 @@ def test_200_paper_exposures_leave_the_multi_call_state(case, statuses):
     overrides, rate_arcsec_s, pairing = CASES[case]
     _lockstep(_contexts(200, 3, overrides, pairing), rate_arcsec_s * AS)
     assert len(statuses) > 100                  # the one call ran (hybrid_step is counted)
-    assert EC.CHANGED in statuses               # ... and cut the set
+    assert (EC.CHANGED, 1) in statuses          # ... cut the set and fitted
     if case == "outliers":
-        assert EC.DECLINED in statuses          # the bad strips went to the general steps
+        assert (EC.DECLINED, 0) in statuses     # the bad strips went to the general steps
+    if case in ("usual", "drift"):
+        # the set and the GLS in the call, the fit left to _combine (the first fit: no warm
+        # start; an early set cut to little of the fitted weight: the m^8 start)
+        assert (EC.CHANGED, 0) in statuses
     if case == "usual":
-        assert EC.UNCHANGED in statuses
+        assert (EC.UNCHANGED, 1) in statuses
+
+
+@needs_kernel
+def test_without_the_fit_kernel_the_call_leaves_the_fit_to_combine(statuses):
+    """With ``mvee_c`` off (its numpy reference fits), the one call does the set and the GLS
+    only: the state is the multi-call path's, the fit the reference's in both."""
+    _lockstep(_contexts(60, 4), also_reference=("mvee_c",))
+    assert {fitted for _, fitted in statuses} == {0}
+    assert {status for status, _ in statuses} >= {EC.CHANGED, EC.UNCHANGED}
 
 
 def _outlier_context(ctx, star, angle_rad):
@@ -141,7 +159,7 @@ def test_a_declined_exposure_changes_nothing(statuses):
     fast.point.predict(bad.dt_s)
     fast._predict_set(bad.dt_s)
     assert fast._update_compiled(bad) is None
-    assert statuses[-1] == EC.DECLINED
+    assert statuses[-1] == (EC.DECLINED, 0)
     after = _state(fast)
     for k, v in before.items():
         if k == "gls_covariance":        # a copy per access
@@ -152,7 +170,7 @@ def test_a_declined_exposure_changes_nothing(statuses):
     fast2, ref2 = copy.deepcopy(fast), copy.deepcopy(ref)
     del statuses[:]
     _lockstep([bad], fast=fast2, ref=ref2)
-    assert statuses == [EC.DECLINED]
+    assert statuses == [(EC.DECLINED, 0)]
 
 
 def _subset_context(ctx, keep_ref, keep_other):

@@ -91,4 +91,5 @@ def test_the_wire_kernel_is_imported_at_its_first_use_only() -> None:
 def test_the_wire_kernel_is_named_by_module_and_known_to_the_switch() -> None:
     assert kernels.KERNEL_MODULES['wire_c'] == 'msg_adapters._wire_c'
     assert set(kernels.KERNEL_NAMES) == set(kernels.KERNEL_MODULES)
-    assert {'pairs_c', 'polytope_c', 'mvee_c', 'attitude_c', 'wire_c'} == set(kernels.KERNEL_NAMES)
+    assert {'pairs_c', 'polytope_c', 'mvee_c', 'attitude_c', 'exposure_c', 'wire_c'} == \
+        set(kernels.KERNEL_NAMES)

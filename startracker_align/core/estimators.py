@@ -67,6 +67,7 @@ from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
 from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements,
                           as_index_array, as_kernel_array, build_pair_measurements,
                           pair_indices, pair_noise_factor, tangent_covariances, tangent_factors)
+from . import mvee as _mvee
 from .mvee import MveeResult, max_mahalanobis2, mvee, mvee_centered
 from .polytope import KERNEL_MAX_ROWS, MAX_FACETS, EmptySetError, FeasiblePolytope
 from .rotations import (matrix_to_quat, quat_conjugate, quat_multiply, quat_to_matrix,
@@ -924,7 +925,7 @@ class _PolytopeEstimator(Estimator):
             w = _match_weights(v, prev_v, prev_w)
         # w.sum() without the method's Python wrapper (numpy's _methods._sum): the same
         # reduction, np.add.reduce over the whole 1-D array, so the same bits
-        if np.add.reduce(w, axis=None) >= 0.5:
+        if np.add.reduce(w, axis=None) >= WARM_START_MIN_WEIGHT:
             return w
         d = v - self.theta_rad
         m = np.einsum("ij,ij->i", d, np.linalg.solve(self.shape_rad2, d.T).T)
@@ -1059,8 +1060,16 @@ class GuaranteedEstimator(_PolytopeEstimator):
 _BUFFER_SIZES: int = 16
 """Exposure geometries (star counts, pairing) whose work arrays a hybrid keeps
 (:meth:`HybridEstimator._buffers`)."""
+WARM_START_MIN_WEIGHT: float = 0.5
+""":meth:`_PolytopeEstimator._warm_weights` keeps the previous fit's surviving weights when
+they sum to at least this (else the ``m_i⁸`` start)."""
 _EXPOSURE_CONSTANTS: FloatArray = np.array(
-    [LINEARIZATION_CONSTANT, obs.CONSISTENCY_RTOL, KERNEL_MAX_ROWS, MAX_FACETS], dtype=np.float64)
+    [LINEARIZATION_CONSTANT, obs.CONSISTENCY_RTOL, KERNEL_MAX_ROWS, MAX_FACETS,
+     COVARIANCE_ELLIPSOID_SCALE, WARM_START_MIN_WEIGHT,
+     _mvee.DIM * (1.0 + _mvee.VOLUME_RTOL) ** (2.0 / _mvee.DIM),   # as mvee._fit_compiled's
+     _mvee.MAX_ITERATIONS, _mvee.RESYNC_PERIOD, _mvee.WARM_START_MIN_CONDITION,
+     _mvee.CERTIFIED_MIN_CONDITION, _mvee.CERTIFIED_RTOL, _mvee.CONTAINMENT_MARGIN,
+     _mvee.CONTAINMENT_MARGIN_MAX], dtype=np.float64)
 """The constants ``_exposure_c.hybrid_step`` takes, in its order (one source each: the
 modules that define them)."""
 _EXPOSURE_CONSTANTS.flags.writeable = False
@@ -1161,6 +1170,10 @@ class HybridEstimator(_PolytopeEstimator):
         no star (its early return), the half-spaces are all the strips (``strips``' output),
         and ``meas.subset(keep)`` is every pair. State changes in the general steps' order (the
         set, the GLS, the fit), so an exception leaves what they would leave.
+
+        With ``exposure_c`` built and active, the chain from ``build`` on is one compiled call
+        (:meth:`_update_one_call`, the same kernel functions); the calls below are its
+        reference (``kernels.reference_only("exposure_c")``).
         """
         pc, yc = kernels.get("pairs_c"), kernels.get("polytope_c")
         if pc is None or yc is None:
@@ -1219,15 +1232,24 @@ class HybridEstimator(_PolytopeEstimator):
     def _update_one_call(self, ec: Any, ctx: ExposureContext, b: "_PairBuffers",
                          theta: FloatArray, d: float, ref_m: FloatArray, other_m: FloatArray,
                          q_nom: FloatArray, verts: FloatArray) -> ExposureReport | None:
-        """:meth:`_update_compiled`'s kernels from ``build`` to ``information`` in one compiled
-        call (``_exposure_c.hybrid_step``: the same kernel functions on the same inputs in the
-        same order, so the same numbers), then the GLS update and the fit as there. ``None``,
-        with nothing changed, when the call declines (any exposure :meth:`_update_compiled`
-        would leave to the general steps, and the rare paths of ``intersect`` and
-        ``information`` it would take itself: the general steps take them then, with the same
-        numbers). ``theta``, ``ref_m``, ``other_m``, ``q_nom``, ``verts``: the C-contiguous
-        float64 inputs :meth:`_update_compiled` made; ``d`` the pairs' noise bound (rad)."""
-        start = self.feasible.polytope
+        """:meth:`_update_compiled`'s steps in one compiled call (``_exposure_c.hybrid_step``:
+        the same kernel functions on the same inputs in the same order, so the same numbers):
+        the set, the GLS update, and the fit with its containment check.
+
+        ``None``, with nothing changed, when the call declines: any exposure
+        :meth:`_update_compiled` leaves to the general steps, and the rare paths it takes
+        itself (``intersect``'s and ``information``'s numpy paths, a singular GLS
+        information); the general steps then take the exposure, with the same numbers. The
+        fit is left to :meth:`_combine` (``fitted`` false, the set and the GLS kept) when the
+        warm start is not :meth:`_warm_weights`' usual case (the set about to be cut is the
+        fitted one, with its weights: the cut set's weights follow by its source rows), or
+        ``mvee_c`` is not active, or the warm start keeps too little weight, or the fit
+        kernel hands the fit to its reference, or the fit misses a vertex: :meth:`_combine`
+        meets each as the general steps do.
+
+        ``theta``, ``ref_m``, ``other_m``, ``q_nom``, ``verts``: the C-contiguous float64
+        inputs :meth:`_update_compiled` made; ``d`` the pairs' noise bound (rad)."""
+        start, point = self.feasible.polytope, self.point
         ref, other = ctx.ref.stars, ctx.other.stars
         c64 = np.ascontiguousarray
         a0, b0 = c64(start.normals, dtype=np.float64), c64(start.offsets, dtype=np.float64)
@@ -1235,21 +1257,38 @@ class HybridEstimator(_PolytopeEstimator):
         cap_v = 2 * cap_f + verts.shape[0] + 16      # as _intersect_compiled sizes them
         out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))
         out_src = np.empty(cap_v, dtype=np.intp)
-        status, m, nv = ec.hybrid_step(
+        # every output the state keeps is a new array (an update replaces, never writes)
+        lam, eta, gls_theta = np.empty((3, 3)), np.empty(3), np.empty(3)
+        cov, gls_shape = np.empty((3, 3)), np.empty((3, 3))
+        weights, center, shape = np.empty(cap_v), np.empty(3), np.empty((3, 3))
+        prev_w = self.fit_weights
+        warm = c64(prev_w, dtype=np.float64) if (
+            start.vertices is self.fit_vertices and len(prev_w) == verts.shape[0]
+            and kernels.get("mvee_c") is not None) else None
+        status, m, nv, fitted = ec.hybrid_step(
             ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
             c64(other.catalog_unit, dtype=np.float64), q_nom, theta, b.ref_index64,
             b.other_index64, a0, b0, verts, d, float(ctx.noise_ref.sigma_rad),
             _noise_model_code(ctx.noise_ref.model), float(ctx.noise_other.sigma_rad),
             _noise_model_code(ctx.noise_other.model), _EXPOSURE_CONSTANTS, out_a, out_b, out_v,
-            out_src, b.info, b.vec)
+            out_src, b.info, b.vec, c64(point.information, dtype=np.float64),
+            c64(point.info_vector, dtype=np.float64), lam, eta, gls_theta, cov, gls_shape,
+            warm, weights, center, shape)
         if status == ec.DECLINED:
             return None
+        # the state in the general steps' order: the set, the GLS, the fit
         if status == ec.CHANGED:
             # _finish of a clip that passed Euler's check and the cap: the clipped set itself
             self.feasible.polytope = FeasiblePolytope(out_a[:m], out_b[:m], out_v[:nv],
                                                       (start.vertices, out_src[:nv]))
-        self.point._add_information(b.info, b.vec)
-        self._combine()
+        point.information, point.info_vector, point.theta_rad = lam, eta, gls_theta
+        point._covariance_of = (lam, cov)
+        point.shape_rad2 = gls_shape
+        if fitted:
+            self.fit_vertices, self.fit_weights = self.feasible.polytope.vertices, weights[:nv]
+            self.theta_rad, self.shape_rad2 = center, shape
+        else:
+            self._combine()
         return ExposureReport(pairs_total=b.n, pairs_used=b.n)
 
     def _buffers(self, m_ref: int, m_other: int, pairing: str) -> "_PairBuffers":

@@ -6,6 +6,13 @@ built by ``setup.py`` into the extension module ``startracker_align.core._<name>
 stays the reference: it is what the kernel is tested against (property tests on random
 inputs), what runs when the extension is not built, and what a reader checks the equations in.
 
+One core kernel chains others: ``exposure_c`` (``core/csrc/_exposure_c.c``) is the hybrid
+estimator's usual exposure in one call (``HybridEstimator._update_one_call``), the computations
+of ``pairs_c``, ``polytope_c`` and ``mvee_c`` (their ``*_impl.h`` headers, shared by both
+modules) without the Python between them; its reference is the multi-call path of those
+kernels (``reference_only("exposure_c")``), which it reproduces bit for bit, and it is used only
+while they are active.
+
 One kernel lives outside the core: ``wire_c`` (``msg_adapters/csrc/_wire_c.c``, module
 ``msg_adapters._wire_c``, the compiled reader of the serialized tracker messages). The core
 knows only its module *name* (:data:`KERNEL_MODULES`) and imports it lazily, at the first

@@ -2,27 +2,36 @@
  * _exposure_c.c -- the hybrid estimator's usual exposure in one compiled call (issue 11):
  * HybridEstimator._update_compiled's chain of kernels without the Python between them.
  *
- *   pairs_build_core          measurement.build_pair_measurements (+ linear_measurement)
- *   poly_radius_about_core    FeasibleSetFilter._consistency: the linearisation remainder
- *   poly_support_range_core   ... the strips' consistency with the set
- *   pairs_strips_core         ... delta, `bad`, the half-spaces of every strip
- *   poly_intersect_core       FeasiblePolytope.intersect (its compiled path)
- *   pairs_information_core    estimators._pair_information of every pair
+ *   pairs_build_core            measurement.build_pair_measurements (+ linear_measurement)
+ *   poly_radius_about_core      FeasibleSetFilter._consistency: the linearisation remainder
+ *   poly_support_range_core     ... the strips' consistency with the set
+ *   pairs_strips_core           ... delta, `bad`, the half-spaces of every strip
+ *   poly_intersect_core         FeasiblePolytope.intersect (its compiled path) + _finish
+ *   pairs_information_core      estimators._pair_information of every pair
+ *   pairs_gls_core              GlsEstimator._add_information
+ *   (the weights' mapping)      _PolytopeEstimator._warm_weights, its usual case
+ *   mv_fit_core                 mvee.mvee_centered (its compiled path, _mvee_c.fit)
+ *   mv_max_mahalanobis2_points  _PolytopeEstimator._keep_weights' containment check
  *
- * the functions _pairs_c.c and _polytope_c.c call, on the same inputs in the same order, so
- * the same bits. Anything that is not the usual exposure -- no pair, a set outside the
- * kernels' range, a strip that misses the set, an intersection that is empty or leaves the
+ * the functions _pairs_c.c, _polytope_c.c and _mvee_c.c call, on the same inputs in the same
+ * order, so the same bits. Anything that is not the usual exposure -- no pair, a set outside
+ * the kernels' range, a strip that misses the set, an intersection that is empty or leaves the
  * kernel's path (Qhull after a failed Euler check, the facet cap, the grid dedupe, outputs too
- * small), an information the kernel declines -- returns EXPOSURE_DECLINED having written
- * nothing but the caller's work outputs: the caller then runs its general steps, which meet
- * that case as they always do.
+ * small), an information the kernel declines, a singular GLS information -- returns
+ * EXPOSURE_DECLINED having written nothing but the caller's outputs: the caller then runs its
+ * general steps, which meet that case as they always do. The fit is left to the caller
+ * (`fitted` 0, everything before it done) when the caller has no usual warm start to pass, the
+ * warm start keeps too little weight (the Mahalanobis^8 start), the fit kernel hands the fit
+ * to the reference, or the fit misses a vertex: the caller's _combine then does the fit as the
+ * general steps would, and meets these cases as they do.
  *
  * Arrays come through the buffer protocol (kernel_common.h); every shape is checked exactly and
- * every star index range-checked before use. Scratch: one malloc per call, freed on every
+ * every star index range-checked before use. Scratch: malloc'ed once per call, freed on every
  * path. No global mutable state.
  */
 #include "pairs_impl.h"
 #include "polytope_impl.h"
+#include "mvee_impl.h"
 
 /* hybrid_step's status */
 #define EXPOSURE_CHANGED 0      /* the set was cut: outputs (m', N') rows of the out_* arrays */
@@ -35,6 +44,16 @@ enum {
     K_CONSISTENCY_RTOL,     /* observers.CONSISTENCY_RTOL */
     K_MAX_ROWS,             /* polytope.KERNEL_MAX_ROWS */
     K_MAX_FACETS,           /* polytope.MAX_FACETS */
+    K_GLS_SCALE,            /* estimators.COVARIANCE_ELLIPSOID_SCALE */
+    K_WARM_MIN,             /* the warm start's least surviving weight (_warm_weights: 0.5) */
+    K_KAPPA_TARGET,         /* mvee_centered's target: DIM (1 + VOLUME_RTOL)^(2 / DIM) */
+    K_MAX_ITERATIONS,       /* mvee.MAX_ITERATIONS */
+    K_RESYNC_PERIOD,        /* mvee.RESYNC_PERIOD */
+    K_WARM_MIN_CONDITION,   /* mvee.WARM_START_MIN_CONDITION */
+    K_CERTIFIED_MIN_CONDITION,  /* mvee.CERTIFIED_MIN_CONDITION */
+    K_CERTIFIED_RTOL,       /* mvee.CERTIFIED_RTOL */
+    K_CONTAINMENT_MARGIN,   /* mvee.CONTAINMENT_MARGIN */
+    K_CONTAINMENT_MARGIN_MAX,   /* mvee.CONTAINMENT_MARGIN_MAX */
     K_COUNT
 };
 
@@ -81,21 +100,30 @@ PyDoc_STRVAR(hybrid_step_doc,
 "hybrid_step(ref_meas, ref_cat, other_meas, other_cat, q_nom, theta, ref_index, other_index,\n"
 "            normals, offsets, vertices, d_rad, sigma_ref, model_ref, sigma_other,\n"
 "            model_other, constants, out_normals, out_offsets, out_vertices, out_source,\n"
-"            info, vec) -> (status, m, n)\n\n"
-"HybridEstimator._update_compiled's kernels for one exposure, up to the pair information.\n"
-"ref_* (m1, 3), other_* (m2, 3), q_nom (4,), theta (3,) the linearisation point, ref_index,\n"
-"other_index (n,) int64 the pairs; the set: normals (m, 3), offsets (m,), vertices (N, 3);\n"
-"d_rad = the two noise bounds' sum, sigma_* and model_* (0 isotropic, 1 polar_angles) the\n"
-"star noise; constants (4,) float64: LINEARIZATION_CONSTANT, CONSISTENCY_RTOL,\n"
-"KERNEL_MAX_ROWS, MAX_FACETS. Outputs: the cut set out_normals (F, 3), out_offsets (F,),\n"
-"out_vertices (V, 3), out_source (V,) int64 (its first m, n rows), info (3, 3), vec (3,).\n"
-"status 0: the set was cut; 1: it is unchanged; 2: declined (not the usual exposure; the\n"
-"outputs are meaningless, run the general steps).");
+"            info, vec, information, info_vector, out_information, out_vector, out_theta,\n"
+"            out_covariance, out_gls_shape, weights, out_weights, out_center, out_shape)\n"
+"            -> (status, m, n, fitted)\n\n"
+"HybridEstimator._update_compiled's steps for one exposure, from the pair measurements to the\n"
+"published ellipsoid. ref_* (m1, 3), other_* (m2, 3), q_nom (4,), theta (3,) the\n"
+"linearisation point (the GLS estimate), ref_index, other_index (n,) int64 the pairs; the\n"
+"set: normals (m, 3), offsets (m,), vertices (N, 3); d_rad = the two noise bounds' sum,\n"
+"sigma_* and model_* (0 isotropic, 1 polar_angles) the star noise; constants (CONSTANTS,)\n"
+"float64: estimators._EXPOSURE_CONSTANTS; the GLS state information (3, 3), info_vector (3,);\n"
+"weights (N,): the previous fit's weights on these vertices, or None (no usual warm start:\n"
+"the fit is left to the caller). Outputs: the cut set out_normals (F, 3), out_offsets (F,),\n"
+"out_vertices (V, 3), out_source (V,) int64 (its first m, n rows); info (3, 3), vec (3,);\n"
+"the GLS update out_information, out_covariance, out_gls_shape (3, 3), out_vector,\n"
+"out_theta (3,); the fit out_weights (V,) (first n), out_center (3,), out_shape (3, 3).\n"
+"status 0: the set was cut; 1: it is unchanged (m, n: its own counts); 2: declined (not the\n"
+"usual exposure: nothing to keep, run the general steps). fitted 1: the fit's outputs hold\n"
+"the published ellipsoid; 0: the caller fits (everything before the fit is done).");
 
 enum {
     A_REF_MEAS, A_REF_CAT, A_OTH_MEAS, A_OTH_CAT, A_QNOM, A_THETA, A_RIDX, A_OIDX,
     A_NORMALS, A_OFFSETS, A_VERTICES, A_D, A_SIGMA_REF, A_MODEL_REF, A_SIGMA_OTH, A_MODEL_OTH,
-    A_CONSTANTS, A_OUT_A, A_OUT_B, A_OUT_V, A_OUT_SRC, A_INFO, A_VEC, A_COUNT
+    A_CONSTANTS, A_OUT_A, A_OUT_B, A_OUT_V, A_OUT_SRC, A_INFO, A_VEC, A_LAM, A_ETA,
+    A_OUT_LAM, A_OUT_ETA, A_OUT_THETA, A_OUT_COV, A_OUT_GSHAPE, A_WEIGHTS, A_OUT_W,
+    A_OUT_CENTER, A_OUT_SHAPE, A_COUNT
 };
 
 static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
@@ -108,7 +136,7 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     }
     sta_buffer b[A_COUNT];
     memset(b, 0, sizeof(b));
-    double *scratch = NULL;
+    double *scratch = NULL, *weights = NULL;
     PyObject *result = NULL;
     double d, sigma_ref, sigma_other;
     int model_ref, model_other;
@@ -146,9 +174,30 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     if (sta_get_f64(args[A_OUT_V], &b[A_OUT_V], "out_vertices", 2, s_ov, 1) != 0) goto fail;
     Py_ssize_t s_os[1] = {s_ov[0]};
     if (sta_get_i64(args[A_OUT_SRC], &b[A_OUT_SRC], "out_source", 1, s_os, 1) != 0) goto fail;
-    Py_ssize_t s_33[2] = {3, 3}, s_3[1] = {3};
-    if (sta_get_f64(args[A_INFO], &b[A_INFO], "info", 2, s_33, 1) != 0) goto fail;
-    if (sta_get_f64(args[A_VEC], &b[A_VEC], "vec", 1, s_3, 1) != 0) goto fail;
+    static const char *const names[A_COUNT] = {
+        [A_INFO] = "info", [A_VEC] = "vec", [A_LAM] = "information",
+        [A_ETA] = "info_vector", [A_OUT_LAM] = "out_information", [A_OUT_ETA] = "out_vector",
+        [A_OUT_THETA] = "out_theta", [A_OUT_COV] = "out_covariance",
+        [A_OUT_GSHAPE] = "out_gls_shape", [A_OUT_CENTER] = "out_center",
+        [A_OUT_SHAPE] = "out_shape"};
+    static const int small[] = {A_INFO, A_VEC, A_LAM, A_ETA, A_OUT_LAM, A_OUT_ETA, A_OUT_THETA,
+                                A_OUT_COV, A_OUT_GSHAPE, A_OUT_CENTER, A_OUT_SHAPE};
+    for (size_t t = 0; t < sizeof(small) / sizeof(small[0]); t++) {
+        const int q = small[t];
+        const int vector = q == A_VEC || q == A_ETA || q == A_OUT_ETA || q == A_OUT_THETA
+                           || q == A_OUT_CENTER;
+        Py_ssize_t sm[2] = {3, 3}, sv[1] = {3};
+        if (sta_get_f64(args[q], &b[q], names[q], vector ? 1 : 2, vector ? sv : sm,
+                        q != A_LAM && q != A_ETA) != 0) {
+            goto fail;
+        }
+    }
+    const int warm = args[A_WEIGHTS] != Py_None;
+    Py_ssize_t s_w[1] = {s_v[0]}, s_ow[1] = {-1};
+    if (warm && sta_get_f64(args[A_WEIGHTS], &b[A_WEIGHTS], "weights", 1, s_w, 0) != 0) {
+        goto fail;
+    }
+    if (sta_get_f64(args[A_OUT_W], &b[A_OUT_W], "out_weights", 1, s_ow, 1) != 0) goto fail;
     const Py_ssize_t m1 = s_rm[0], m2 = s_om[0], m = s_a[0], nv0 = s_v[0];
     const long long *ri = STA_I64(b[A_RIDX]), *oi = STA_I64(b[A_OIDX]);
     if (!exp_indices_ok(ri, n, m1, "ref_index") || !exp_indices_ok(oi, n, m2, "other_index")) {
@@ -156,7 +205,7 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     }
     const double *k = STA_F64(b[A_CONSTANTS]);
     const double max_rows = k[K_MAX_ROWS];
-    int status = EXPOSURE_DECLINED;
+    int status = EXPOSURE_DECLINED, fitted = 0;
     Py_ssize_t m_out = 0, n_out = 0;
     /* the kernels' range (_update_compiled's and FeasiblePolytope._intersect_compiled's tests:
      * 2 <= N <= KERNEL_MAX_ROWS, m + 2n <= KERNEL_MAX_ROWS), and at least one pair */
@@ -165,7 +214,7 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     }
     /* scratch: innovation, noise, cos_cat, y, lo, hi, delta (n each), h, r_meas, s_hat (3n
      * each), rows (6n), offsets (2n), bad (n bytes, in n doubles) */
-    scratch = malloc((size_t)n * 26 * sizeof(double));
+    scratch = malloc((size_t)n * 25 * sizeof(double));
     if (!scratch) {
         PyErr_NoMemory();
         goto fail;
@@ -201,6 +250,10 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     if (!(st == ST_UNCHANGED || (st == ST_DONE && (double)m_out <= k[K_MAX_FACETS]))) {
         goto done;
     }
+    if (st == ST_UNCHANGED) {
+        m_out = m;
+        n_out = nv0;
+    }
     /* _pair_information of every pair (1: the kernel declines, the reference decides) */
     int rc = pairs_information_core(rm, m1, om, m2, q_nom, theta, sigma_ref, model_ref,
                                     sigma_other, model_other, ri, oi, n, rmeas, shat, h, y,
@@ -211,15 +264,82 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     if (rc != 0) {
         goto done;
     }
+    /* GlsEstimator._add_information (a zero pivot: the reference raises) */
+    double *oth = STA_F64(b[A_OUT_THETA]);
+    if (pairs_gls_core(STA_F64(b[A_LAM]), STA_F64(b[A_ETA]), STA_F64(b[A_INFO]),
+                       STA_F64(b[A_VEC]), k[K_GLS_SCALE], STA_F64(b[A_OUT_LAM]),
+                       STA_F64(b[A_OUT_ETA]), oth, STA_F64(b[A_OUT_COV]),
+                       STA_F64(b[A_OUT_GSHAPE])) != 0) {
+        goto done;
+    }
     status = st == ST_UNCHANGED ? EXPOSURE_UNCHANGED : EXPOSURE_CHANGED;
+    /* the fit (from here on, a case this call does not take leaves the fit to the caller) */
+    const Py_ssize_t nv = n_out;
+    if (!warm || nv < 3 || nv > s_ow[0]) {
+        goto done;                          /* no usual warm start; mvee_centered's ValueError */
+    }
+    /* _warm_weights, its usual case (the only one the caller passes `weights` in): the set is
+     * the fitted one (the weights themselves) or was clipped out of it (each vertex's weight
+     * there by its source row, 0 for a new one) */
+    const double *v = st == ST_UNCHANGED ? v0 : STA_F64(b[A_OUT_V]);
+    const double *prev_w = STA_F64(b[A_WEIGHTS]);
+    const double *w = prev_w;
+    if (st != ST_UNCHANGED) {
+        const long long *src = STA_I64(b[A_OUT_SRC]);
+        weights = malloc((size_t)nv * sizeof(double));
+        if (!weights) {
+            PyErr_NoMemory();
+            goto fail;
+        }
+        for (Py_ssize_t i = 0; i < nv; i++) {
+            weights[i] = src[i] >= 0 ? prev_w[src[i]] : 0.0;
+        }
+        w = weights;
+    }
+    if (!(mv_np_sum(w, nv) >= k[K_WARM_MIN])) {
+        goto done;                          /* the Mahalanobis^8 start */
+    }
+    /* mvee_centered about the GLS estimate (_mvee_c.fit's path) */
+    mv_params prm;
+    prm.kappa_target = k[K_KAPPA_TARGET];
+    prm.max_iterations = (Py_ssize_t)k[K_MAX_ITERATIONS];
+    prm.resync_period = (Py_ssize_t)k[K_RESYNC_PERIOD];
+    prm.warm_min_condition = k[K_WARM_MIN_CONDITION];
+    prm.certified_min_condition = k[K_CERTIFIED_MIN_CONDITION];
+    prm.certified_rtol = k[K_CERTIFIED_RTOL];
+    prm.containment_margin = k[K_CONTAINMENT_MARGIN];
+    prm.containment_margin_max = k[K_CONTAINMENT_MARGIN_MAX];
+    if (prm.max_iterations < 1 || prm.resync_period < 1) {
+        PyErr_SetString(PyExc_ValueError, "max_iterations and resync_period must be >= 1");
+        goto fail;
+    }
+    double *c_out = STA_F64(b[A_OUT_CENTER]), *p_out = STA_F64(b[A_OUT_SHAPE]);
+    int fit_status;
+    Py_ssize_t iterations;
+    double ratio, margin;
+    if (mv_fit_core(v, nv, oth, w, &prm, STA_F64(b[A_OUT_W]), c_out, p_out, &fit_status,
+                    &iterations, &ratio, &margin) != 0) {
+        goto fail;
+    }
+    if (fit_status != MV_OK) {
+        goto done;                          /* the fit's reference decides */
+    }
+    /* _keep_weights: every vertex inside, up to the fit's margin (else LinAlgError) */
+    double m_max;
+    rc = mv_max_mahalanobis2_points(v, nv, c_out, p_out, &m_max);
+    if (rc < 0) {
+        goto fail;
+    }
+    fitted = rc == 0 && m_max <= 1.0 + margin;
 done:
-    if (status == EXPOSURE_DECLINED || status == EXPOSURE_UNCHANGED) {
+    if (status == EXPOSURE_DECLINED) {
         m_out = 0;
         n_out = 0;
     }
-    result = Py_BuildValue("(inn)", status, m_out, n_out);
+    result = Py_BuildValue("(inni)", status, m_out, n_out, fitted);
 fail:
     free(scratch);
+    free(weights);
     for (int q = 0; q < A_COUNT; q++) {
         sta_release(&b[q]);
     }
@@ -235,7 +355,8 @@ static PyMethodDef exposure_methods[] = {
 static struct PyModuleDef exposure_module = {
     PyModuleDef_HEAD_INIT, "_exposure_c",
     "The hybrid estimator's usual exposure in one compiled call (core/estimators.py, "
-    "HybridEstimator._update_compiled; the kernels of _pairs_c and _polytope_c chained).",
+    "HybridEstimator._update_one_call; the kernels of _pairs_c, _polytope_c and _mvee_c "
+    "chained).",
     -1, exposure_methods, NULL, NULL, NULL, NULL,
 };
 

@@ -9,14 +9,18 @@ the usual exposure, and a declined call changes nothing."""
 import copy
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from startracker_align.benchmarks.common import assumed_noise
-from startracker_align.core import kernels
+from startracker_align.core import estimators, kernels, mvee
 from startracker_align.core.estimators import ExposureContext, HybridEstimator, make_estimator
+from startracker_align.core.measurement import LINEARIZATION_CONSTANT
+from startracker_align.core.observers import CONSISTENCY_RTOL
+from startracker_align.core.polytope import KERNEL_MAX_ROWS, MAX_FACETS
 from startracker_align.core.rotations import ARCSEC_PER_RAD, rotvec_to_matrix
 from startracker_align.core.simulator import load_scenario
 from startracker_align.core.types import StarFrame, TrackerExposure
@@ -94,6 +98,8 @@ def _lockstep(ctxs, rate_rad_s=0.0, fast=None, ref=None, also_reference=()):
 
 
 def test_the_compiled_module_is_active():
+    if os.environ.get(kernels.ENV_VAR, "").strip().lower() == "reference":
+        pytest.skip(f"{kernels.ENV_VAR}=reference selects the numpy references")
     assert kernels.get("exposure_c") is not None
     assert kernels.status()["exposure_c"] == "compiled"
     with kernels.reference_only("exposure_c"):
@@ -125,6 +131,39 @@ def test_200_paper_exposures_leave_the_multi_call_state(case, statuses):
         assert (EC.CHANGED, 0) in statuses
     if case == "usual":
         assert (EC.UNCHANGED, 1) in statuses
+
+
+@needs_kernel
+@pytest.mark.parametrize("constant, value", [
+    ("warm start least weight", 2.0),      # never enough weight left: the m^8 start
+    ("containment margin max", 1e-300),    # the fit kernel hands every fit to its reference
+])
+def test_a_fit_the_call_does_not_take_is_left_to_combine(constant, value, statuses,
+                                                         monkeypatch):
+    """The call's own fit cases that leave the fit to ``_combine`` (``fitted`` 0; here forced
+    by the call's constants, ``_combine`` keeps the real ones): the state is still the
+    multi-call path's."""
+    index = {"warm start least weight": 5, "containment margin max": 13}[constant]
+    changed = estimators._EXPOSURE_CONSTANTS.copy()
+    changed[index] = value
+    monkeypatch.setattr(estimators, "_EXPOSURE_CONSTANTS", changed)
+    _lockstep(_contexts(60, 6))
+    assert {fitted for _, fitted in statuses} == {0}
+    assert {status for status, _ in statuses} >= {EC.CHANGED, EC.UNCHANGED}
+
+
+def test_the_constants_are_the_sources_in_the_calls_order():
+    k = estimators._EXPOSURE_CONSTANTS
+    assert EC is None or EC.CONSTANTS == len(k)
+    assert not k.flags.writeable
+    assert list(k[:6]) == [LINEARIZATION_CONSTANT, CONSISTENCY_RTOL, KERNEL_MAX_ROWS,
+                           MAX_FACETS, estimators.COVARIANCE_ELLIPSOID_SCALE,
+                           estimators.WARM_START_MIN_WEIGHT]
+    assert k[6] == mvee.DIM * (1.0 + mvee.VOLUME_RTOL) ** (2.0 / mvee.DIM)
+    assert list(k[7:]) == [mvee.MAX_ITERATIONS, mvee.RESYNC_PERIOD,
+                           mvee.WARM_START_MIN_CONDITION, mvee.CERTIFIED_MIN_CONDITION,
+                           mvee.CERTIFIED_RTOL, mvee.CONTAINMENT_MARGIN,
+                           mvee.CONTAINMENT_MARGIN_MAX]
 
 
 @needs_kernel
@@ -183,13 +222,13 @@ def _subset_context(ctx, keep_ref, keep_other):
 
 @needs_kernel
 @settings(max_examples=40, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+          suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10**6), warmup=st.integers(1, 25),
        moved=st.lists(st.tuples(st.integers(0, 9), st.floats(-80.0, 80.0)), max_size=3),
        n_ref=st.integers(1, 5), n_other=st.integers(1, 10),
        rate_arcsec_s=st.sampled_from([0.0, 0.02]))
 def test_perturbed_exposures_leave_the_multi_call_state(seed, warmup, moved, n_ref, n_other,
-                                                        rate_arcsec_s, statuses):
+                                                        rate_arcsec_s):
     """From a state after ``warmup`` exposures: exposures with a few stars moved by up to 80
     arcsec (some strips miss the set, some only graze it) and with only the first ``n_ref``,
     ``n_other`` stars (down to one pair: a thin, near-degenerate cut)."""

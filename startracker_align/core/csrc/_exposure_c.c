@@ -57,6 +57,7 @@ enum {
     K_COUNT
 };
 
+/* Whether every idx[l] is a star index in [0, m) (else ValueError set). */
 static int exp_indices_ok(const long long *idx, Py_ssize_t n, Py_ssize_t m, const char *name)
 {
     for (Py_ssize_t l = 0; l < n; l++) {

@@ -265,38 +265,77 @@ class EngineFeed:
         """
         return self._many(items, quaternion_stamped_batch_cdr, stars_batch_cdr, deserialize)
 
+    def many_cdr_into(self, items: Sequence[tuple[str, str, bytes | memoryview, int | None]],
+                      deserialize: Callable[[str, bytes | memoryview], Any],
+                      updates: list[PairUpdate], attitudes: list[FusedAttitude]) -> None:
+        """:meth:`many_cdr` with the outputs appended to ``updates`` and ``attitudes`` (every
+        message's pair updates and fused attitudes, in message order: the concatenation of the
+        :class:`FeedOutput` s :meth:`many_cdr` would return) instead of one
+        :class:`FeedOutput` a message: what ``process`` keeps. Args as :meth:`many_cdr`."""
+        self._many(items, quaternion_stamped_batch_cdr, stars_batch_cdr, deserialize,
+                   (updates, attitudes))
+
     def _many(self, items: Sequence[tuple[str, str, Any, int | None]],
               read_attitudes: Callable[..., Sequence[Any]],
               read_stars: Callable[..., Sequence[Any]],
-              deserialize: Callable[[str, Any], Any] | None) -> list[FeedOutput]:
+              deserialize: Callable[[str, Any], Any] | None,
+              into: tuple[list[PairUpdate], list[FusedAttitude]] | None = None
+              ) -> list[FeedOutput]:
         """:meth:`many` with the given batch readers; a payload they leave (``None``) goes
         through :meth:`attitude` / :meth:`stars`, ``deserialize(kind, payload)`` first if
-        given."""
+        given. ``into``: the outputs appended to these two lists (and ``[]`` returned) instead
+        of a :class:`FeedOutput` a message."""
         groups: dict[tuple[str, str], list[int]] = {}
         for i, (kind, tracker, _, _) in enumerate(items):
-            if kind not in ('attitude', 'stars'):
-                raise ValueError(f"item {i}: kind {kind!r}, expected 'attitude' or 'stars'")
-            groups.setdefault((kind, tracker), []).append(i)
+            idx = groups.get((kind, tracker))
+            if idx is None:  # a new (kind, tracker): the kind checked once (the first bad item)
+                if kind not in ('attitude', 'stars'):
+                    raise ValueError(f"item {i}: kind {kind!r}, expected 'attitude' or 'stars'")
+                idx = groups[kind, tracker] = []
+            idx.append(i)
         values: list[Any] = [None] * len(items)
         max_points = self.engine.cfg.max_stars_per_frame
+        proven = StarFrame.proven
         for (kind, tracker), idx in groups.items():
             payloads = [items[i][2] for i in idx]
-            read: Sequence[Any]
             if kind == 'attitude':
                 read = read_attitudes(payloads, expected_frame_id=ATTITUDE_FRAME_ID)
-            else:
-                read = read_stars(payloads, expected_frame_id=tracker, max_points=max_points)
-            for i, v in zip(idx, read):
-                values[i] = v
-        out = []
+                for i, v in zip(idx, read):
+                    values[i] = v
+                continue
+            for i, v in zip(idx, read_stars(payloads, expected_frame_id=tracker,
+                                            max_points=max_points)):
+                if v is not None:
+                    # the readers' arrays are those StarFrame keeps unchanged (_proven_stars)
+                    a = v[1]
+                    values[i] = (v[0], proven(a.measured_unit, a.catalog_unit, a.star_id,
+                                              a.magnitude))
+        # the engine's calls bound once: the engine is not replaced during a call (many's doc)
+        engine = self.engine
+        add_attitude, add_stars = engine.add_attitude, engine.add_stars
+        take = engine.take_fused_attitudes
+        quaternion_proven, stars_proven = _ADAPTERS_PROVE_QUATERNION, _BATCH_PROVES_STARS
+        out: list[FeedOutput] = []
         for (kind, tracker, payload, receive_ns), v in zip(items, values):
             if v is not None:
-                out.append((self._proven_attitude if kind == 'attitude' else self._proven_stars)(
-                    tracker, v, receive_ns))
-                continue
-            msg = payload if deserialize is None else deserialize(kind, payload)
-            out.append((self.attitude if kind == 'attitude' else self.stars)(
-                tracker, msg, receive_ns))
+                if kind == 'attitude':
+                    done = add_attitude(tracker, v[0], v[1], receive_ns,
+                                        prevalidated=quaternion_proven)
+                else:
+                    done = add_stars(tracker, v[0], v[1], receive_ns, prevalidated=stars_proven)
+                fused = take()  # after every message, as _output
+            else:
+                msg = payload if deserialize is None else deserialize(kind, payload)
+                one = (self.attitude if kind == 'attitude' else self.stars)(
+                    tracker, msg, receive_ns)
+                done, fused = one.updates, one.attitudes
+            if into is None:
+                out.append(FeedOutput(done, fused))
+            else:
+                if done:
+                    into[0].extend(done)
+                if fused:
+                    into[1].extend(fused)
         return out
 
     def _proven_attitude(self, tracker: str, read: tuple[int, FloatArray],
@@ -307,10 +346,22 @@ class EngineFeed:
 
     def _proven_stars(self, tracker: str, read: tuple[int, StarArrays],
                       receive_ns: int | None) -> FeedOutput:
-        """A cloud the batch or wire readers proved valid: ``(stamp_ns, stars)``."""
+        """A cloud the batch or wire readers proved valid: ``(stamp_ns, stars)``.
+
+        Its arrays go into the frame unchecked (:meth:`StarFrame.proven`): every
+        :class:`StarArrays` those readers return holds fresh base-class arrays of exactly
+        StarFrame's dtypes and shapes, ``m >= 1`` (the compiled wire reader: ``np.empty`` of
+        ``(m, 3)`` float64 twice, ``(m,)`` uint32, ``(m,)`` float32, filled in place
+        (``msg_adapters.wire._new_stars``); the Python readers: ``star_columns``'
+        ``np.array`` / ``astype`` / ``zeros`` / ``full`` of those dtypes, or row slices of
+        them; all decline a cloud of no point): ``StarFrame(...)`` would keep them unchanged
+        (test/test_lean_paths.py checks it on every reader).
+        """
+        a = read[1]
         return self._output(self.engine.add_stars(
-            tracker, read[0], star_frame(read[1]), receive_ns,
-            prevalidated=_BATCH_PROVES_STARS))
+            tracker, read[0], StarFrame.proven(a.measured_unit, a.catalog_unit, a.star_id,
+                                               a.magnitude),
+            receive_ns, prevalidated=_BATCH_PROVES_STARS))
 
     def _output(self, updates: list[PairUpdate]) -> FeedOutput:
         """The updates and every fused attitude the engine holds: taken after every message

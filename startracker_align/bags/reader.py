@@ -188,13 +188,8 @@ class BagReader:
             BagError: unknown topic, or the storage is truncated or corrupt (also detected
                 when fewer messages can be read than the metadata promises).
         """
-        if not self._readers:
-            raise BagError(f'bag {str(self.path)!r} is closed')
-        wanted = set(self.topics) if topics is None else set(topics)
-        if unknown := sorted(wanted - set(self.topics)):
-            raise BagError(f"topics not in the bag: {', '.join(unknown)}")
+        wanted, expected = self._wanted(topics)
         sources = self._file_readers or [self._main]
-        expected = sum(self.message_counts[t] for t in wanted)
         read = 0
         try:
             streams = [
@@ -209,6 +204,52 @@ class BagReader:
             raise
         except Exception as exc:
             raise BagError(f'corrupt bag {str(self.path)!r}: {one_line(exc)}') from None
+        self._check_count(read, expected)
+
+    def raw_messages(self, topics: Iterable[str] | None = None
+                     ) -> Iterator[tuple[str, bytes, int]]:
+        """:meth:`messages` as plain ``(topic, cdr_bytes, log_time_ns)`` tuples: the same
+        messages in the same order with the same checks and errors, without a
+        :class:`BagMessage` each (what ``process`` reads; the type is ``topics[topic]``).
+
+        One storage file (a bare file, a one-file bag, or the files of a compressed bag read
+        through one reader): the storage's messages passed straight on, with their count. A
+        split bag: :meth:`messages`' merge, unpacked.
+
+        Raises:
+            BagError: as :meth:`messages`.
+        """
+        if self._file_readers:
+            for msg in self.messages(topics):
+                yield msg.topic, msg.cdr_bytes, msg.log_time_ns
+            return
+        wanted, expected = self._wanted(topics)
+        conns = [c for c in self._main.connections if c.topic in wanted]
+        read = 0
+        try:
+            if conns:  # (rosbags reads every connection when given none)
+                # bytes() and int() as BagMessage's: the storage's own bytes and int (no copy)
+                for conn, timestamp, data in self._main.messages(connections=conns):
+                    read += 1
+                    yield conn.topic, bytes(data), int(timestamp)
+        except BagError:
+            raise
+        except Exception as exc:
+            raise BagError(f'corrupt bag {str(self.path)!r}: {one_line(exc)}') from None
+        self._check_count(read, expected)
+
+    def _wanted(self, topics: Iterable[str] | None) -> tuple[set[str], int]:
+        """The topics to read (``None`` = all) and how many messages the metadata lists for
+        them; :class:`BagError` for a closed bag or an unknown topic."""
+        if not self._readers:
+            raise BagError(f'bag {str(self.path)!r} is closed')
+        wanted = set(self.topics) if topics is None else set(topics)
+        if unknown := sorted(wanted - set(self.topics)):
+            raise BagError(f"topics not in the bag: {', '.join(unknown)}")
+        return wanted, sum(self.message_counts[t] for t in wanted)
+
+    def _check_count(self, read: int, expected: int) -> None:
+        """:class:`BagError` when a bag directory gave fewer messages than its metadata lists."""
         if self._meta is not None and read < expected:
             raise BagError(
                 f'truncated bag {str(self.path)!r}: read {read} of {expected} messages the '

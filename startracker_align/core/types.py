@@ -68,6 +68,25 @@ class StarFrame:
             if value is not getattr(self, name):
                 object.__setattr__(self, name, value)
 
+    @classmethod
+    def proven(cls, measured_unit: FloatArray, catalog_unit: FloatArray,
+               star_id: NDArray[np.uint32], magnitude: NDArray[np.float32]) -> StarFrame:
+        """The frame of arrays its caller has proven to be those :meth:`__post_init__` keeps
+        unchanged, without checking them again: base-class ``np.ndarray`` s, ``measured_unit``
+        and ``catalog_unit`` float64 ``(m, 3)``, ``star_id`` uint32 ``(m,)``, ``magnitude``
+        float32 ``(m,)``, ``m >= 1``. The result equals ``StarFrame(...)`` of the same arrays
+        (the same array objects in it).
+
+        Only for a reader that made the arrays itself (``startracker_align.feed``: the
+        compiled wire reader's ``np.empty`` of those dtypes and shapes, filled in place);
+        anything else goes through ``StarFrame(...)``, which checks and converts.
+        """
+        frame = object.__new__(cls)
+        # a frozen dataclass refuses setattr; its fields live in the instance dict (no slots)
+        frame.__dict__.update(measured_unit=measured_unit, catalog_unit=catalog_unit,
+                              star_id=star_id, magnitude=magnitude)
+        return frame
+
     @property
     def count(self) -> int:
         """Number of stars ``m``."""

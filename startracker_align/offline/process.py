@@ -157,28 +157,35 @@ def process_bag(
             route[f'/{name}/attitude'] = ('attitude', name)
             route[f'/{name}/stars'] = ('stars', name)
         total = sum(bag.message_counts.get(t, 0) for t in route)
-        messages = iter(bag.messages([t for t in route if t in bag.topics]))
+        wanted = [t for t in route if t in bag.topics]
         # BATCH_MESSAGES at a time through the batch readers (the same outcome per message as
         # one by one, fewer numpy calls); the engine sees them in order. The built-in decoder:
-        # the wire readers straight from the CDR bytes (EngineFeed.many_cdr), the built-in
-        # decoder for what they leave; the others: decoded, then the batch adapters (many).
-        while chunk := list(itertools.islice(messages, BATCH_MESSAGES)):
-            if decoder == 'builtin':
-                outs = feed.many_cdr([(*route[m.topic], m.cdr_bytes, m.log_time_ns)
-                                      for m in chunk], fallback)
-            else:
-                outs = feed.many([(*route[m.topic], decode(m.msgtype, m.cdr_bytes),
-                                   m.log_time_ns) for m in chunk])
-            for out in outs:
-                for update in out.updates:
-                    result.history.append(update)
-                    result.final[update.tracker] = update
-                result.attitudes.extend(out.attitudes)
-            result.messages += len(chunk)
-            if progress is not None:
-                progress(result.messages, total)
+        # the wire readers straight from the CDR bytes (EngineFeed.many_cdr_into: the outputs
+        # straight into the result's lists; the bag read as plain tuples, raw_messages), the
+        # built-in decoder for what they leave; the others: decoded (with each message's own
+        # type, BagMessage.msgtype), then the batch adapters (many).
+        if decoder == 'builtin':
+            raws = bag.raw_messages(wanted)
+            while chunk := list(itertools.islice(raws, BATCH_MESSAGES)):
+                feed.many_cdr_into([(*route[topic], raw, log_ns) for topic, raw, log_ns in chunk],
+                                   fallback, result.history, result.attitudes)
+                result.messages += len(chunk)
+                if progress is not None:
+                    progress(result.messages, total)
+        else:
+            messages = bag.messages(wanted)
+            while batch := list(itertools.islice(messages, BATCH_MESSAGES)):
+                for out in feed.many([(*route[m.topic], decode(m.msgtype, m.cdr_bytes),
+                                       m.log_time_ns) for m in batch]):
+                    result.history.extend(out.updates)
+                    result.attitudes.extend(out.attitudes)
+                result.messages += len(batch)
+                if progress is not None:
+                    progress(result.messages, total)
         if progress is not None:
             progress(result.messages, total)
+        for update in result.history:  # the last update of every tracker
+            result.final[update.tracker] = update
     result.counters = {t: dict(c) for t, c in engine.counters.items() if c}
     result.pairs_used = {n: int(p.total_pairs_used) for n, p in engine.pairs.items()}
     missing = [n for n in cfg.trackers if n not in result.final]

@@ -32,8 +32,10 @@ and returns them, or declines; a decline runs the Python reader (the reference, 
 which decides. The outcome of every call is therefore the Python reader's, bit for bit (same
 dtypes and shapes, fresh C-contiguous arrays); only the batch readers' array sharing differs:
 compiled, every attitude is a row of one ``(N, 4)`` array and every cloud has arrays of its own
-(not row slices of arrays shared by the batch). This package never imports
-``startracker_align``: the shell installs the switch with :func:`set_kernel_lookup`
+(not row slices of arrays shared by the batch). :func:`stars_batch_cdr_as` is
+:func:`stars_batch_cdr` with each cloud's arrays in the caller's own record (the compiled reader
+makes it when it allocates the arrays: no :class:`StarArrays` in between). This package never
+imports ``startracker_align``: the shell installs the switch with :func:`set_kernel_lookup`
 (``startracker_align.feed`` does, at import, with ``kernels.get('wire_c')``); until then, and
 whenever the lookup returns ``None`` (``STARTRACKER_ALIGN_KERNELS=reference``,
 ``kernels.reference_only('wire_c')``, the extension not built), only the Python readers run.
@@ -53,7 +55,7 @@ from collections.abc import Callable, Sequence
 import math
 import struct
 from types import ModuleType, SimpleNamespace
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -68,6 +70,9 @@ from msg_adapters.star_cloud import (
     _layout,
     star_columns,
 )
+
+
+R = TypeVar('R')
 
 
 # -- the plain CDR reader (named tuples) ------------------------------------------------------
@@ -303,14 +308,35 @@ def _kernel_args(expected_frame_id: str | None, max_points: Any, unit_tolerance:
     return want, bound, unit_tolerance - NORM_MARGIN
 
 
-def _new_stars(n: int) -> tuple[StarArrays, FloatArray, FloatArray, NDArray[np.uint32],
-                                NDArray[np.float32]]:
-    """The arrays the compiled reader fills for a cloud of ``n`` stars, and their record."""
-    measured = np.empty((n, 3), dtype=np.float64)
-    catalog = np.empty((n, 3), dtype=np.float64)
-    star_id = np.empty(n, dtype=np.uint32)
-    magnitude = np.empty(n, dtype=np.float32)
-    return StarArrays(measured, catalog, star_id, magnitude), measured, catalog, star_id, magnitude
+#: ``record(measured_unit, catalog_unit, star_id, magnitude) -> R``: the record of one cloud
+#: (:func:`stars_batch_cdr_as`) holding its four fresh arrays, ``(m, 3)`` float64 twice,
+#: ``(m,)`` uint32, ``(m,)`` float32; :class:`StarArrays` is one.
+StarsRecord = Callable[[FloatArray, FloatArray, NDArray[np.uint32], NDArray[np.float32]], R]
+#: ``alloc(n) -> (record, measured, catalog, star_id, magnitude)``: the compiled reader's
+#: allocation of a cloud of ``n`` stars (it fills the four arrays in place, returns the record).
+_Alloc = Callable[[int], tuple[Any, FloatArray, FloatArray, NDArray[np.uint32],
+                               NDArray[np.float32]]]
+_EMPTY = np.empty
+_F8, _U4, _F4 = np.dtype(np.float64), np.dtype(np.uint32), np.dtype(np.float32)
+
+
+def _allocator(record: StarsRecord[Any]) -> _Alloc:
+    """The compiled reader's ``alloc`` for records made by ``record`` (called before the arrays
+    are filled: it keeps them, never reads them)."""
+    def alloc(n: int) -> tuple[Any, FloatArray, FloatArray, NDArray[np.uint32],
+                               NDArray[np.float32]]:
+        measured = _EMPTY((n, 3), _F8)
+        catalog = _EMPTY((n, 3), _F8)
+        star_id = _EMPTY(n, _U4)
+        magnitude = _EMPTY(n, _F4)
+        return record(measured, catalog, star_id, magnitude), measured, catalog, star_id, magnitude
+    return alloc
+
+
+#: The arrays the compiled reader fills for a cloud, and their :class:`StarArrays`.
+_new_stars = _allocator(StarArrays)
+#: :func:`_allocator` of the records asked for lately (:func:`stars_batch_cdr_as`).
+_ALLOCATORS: dict[Any, _Alloc] = {StarArrays: _new_stars}
 
 
 #: Little-endian plain CDR encapsulation (``CDR_LE``), the only one the one-step readers take.
@@ -620,19 +646,55 @@ def stars_batch_cdr(
     shared by the batch). The compiled reader first, when active: the clouds it reads have
     arrays of their own; those it declines are read by the Python reader (a cloud's outcome does
     not depend on the other clouds of the batch)."""
+    return stars_batch_cdr_as(StarArrays, raws, expected_frame_id, max_points, unit_tolerance)
+
+
+def stars_batch_cdr_as(
+    record: StarsRecord[R],
+    raws: Sequence[bytes | memoryview],
+    expected_frame_id: str | None = None,
+    max_points: int | None = None,
+    unit_tolerance: float = STAR_UNIT_TOLERANCE,
+) -> list[tuple[int, R] | None]:
+    """:func:`stars_batch_cdr` with every cloud's arrays in a record of the caller's
+    (``record(measured_unit, catalog_unit, star_id, magnitude)``, e.g. the shell's own star
+    type) instead of a :class:`StarArrays`: the same values, no second object per cloud.
+
+    ``record`` must keep the arrays it is given and not read them: for the clouds the compiled
+    reader reads it is called with the fresh ``np.empty`` arrays the reader then fills
+    (``(m, 3)`` float64 twice, ``(m,)`` uint32, ``(m,)`` float32, ``m >= 1``); for the others
+    with the Python reader's arrays, once they hold the values.
+    """
     kernel = _KERNEL_LOOKUP[0]()
     args = None if kernel is None else _kernel_args(expected_frame_id, max_points,
                                                     unit_tolerance)
     if kernel is None or args is None:
-        return _stars_batch_cdr_py(raws, expected_frame_id, max_points, unit_tolerance)
-    out: list[tuple[int, StarArrays] | None] = kernel.stars_batch(raws, *args, _new_stars)
+        return _records(record, _stars_batch_cdr_py(raws, expected_frame_id, max_points,
+                                                    unit_tolerance))
+    alloc = _ALLOCATORS.get(record)
+    if alloc is None:
+        if len(_ALLOCATORS) >= 16:
+            _ALLOCATORS.clear()
+            _ALLOCATORS[StarArrays] = _new_stars
+        alloc = _ALLOCATORS[record] = _allocator(record)
+    out: list[tuple[int, R] | None] = kernel.stars_batch(raws, *args, alloc)
     declined = [i for i, value in enumerate(out) if value is None]
     if declined:
-        values = _stars_batch_cdr_py([raws[i] for i in declined], expected_frame_id, max_points,
-                                     unit_tolerance)
+        values = _records(record, _stars_batch_cdr_py(
+            [raws[i] for i in declined], expected_frame_id, max_points, unit_tolerance))
         for i, value in zip(declined, values):
             out[i] = value
     return out
+
+
+def _records(record: StarsRecord[R], values: list[tuple[int, StarArrays] | None]
+             ) -> list[tuple[int, R] | None]:
+    """``values`` with each cloud's arrays in ``record`` (unchanged for :class:`StarArrays`)."""
+    if record is StarArrays:
+        return values  # type: ignore[return-value]  # R is StarArrays
+    return [None if v is None else (v[0], record(v[1].measured_unit, v[1].catalog_unit,
+                                                 v[1].star_id, v[1].magnitude))
+            for v in values]
 
 
 def _stars_batch_cdr_py(raws: Sequence[bytes | memoryview], expected_frame_id: str | None,

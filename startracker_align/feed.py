@@ -49,7 +49,7 @@ from msg_adapters.wire import (
     quaternion_stamped_batch_cdr,
     quaternion_stamped_from_cdr,
     set_kernel_lookup,
-    stars_batch_cdr,
+    stars_batch_cdr_as,
     stars_from_cdr,
 )
 from startracker_align.core import kernels
@@ -114,6 +114,35 @@ def rejection_reason(error: AdapterError, kind: str) -> DropReason:
 def star_frame(arrays: StarArrays) -> StarFrame:
     """The core's :class:`StarFrame` of the adapter's :class:`~msg_adapters.StarArrays`."""
     return StarFrame(arrays.measured_unit, arrays.catalog_unit, arrays.star_id, arrays.magnitude)
+
+
+def _frame_of_proven(arrays: StarArrays) -> StarFrame:
+    """The frame of a :class:`StarArrays` from the batch or wire readers, not checked again:
+    every one they return holds fresh base-class arrays of exactly StarFrame's dtypes and
+    shapes, ``m >= 1`` (the compiled wire reader: ``np.empty`` of ``(m, 3)`` float64 twice,
+    ``(m,)`` uint32, ``(m,)`` float32, filled in place, ``msg_adapters.wire._allocator``; the
+    Python readers: ``star_columns``' ``np.array`` / ``astype`` / ``zeros`` / ``full`` of those
+    dtypes, or row slices of them; all decline a cloud of no point): ``StarFrame(...)`` would
+    keep them unchanged (:meth:`StarFrame.proven`; test/test_lean_paths.py checks it on every
+    reader)."""
+    return StarFrame.proven(arrays.measured_unit, arrays.catalog_unit, arrays.star_id,
+                            arrays.magnitude)
+
+
+def _cloud_frames(msgs: Sequence[Any], tracker: str, max_points: int | None
+                  ) -> list[tuple[int, StarFrame] | None]:
+    """``pointcloud2_batch`` of deserialized clouds, as ``(stamp_ns, StarFrame)``."""
+    return [None if v is None else (v[0], _frame_of_proven(v[1]))
+            for v in pointcloud2_batch(msgs, expected_frame_id=tracker, max_points=max_points)]
+
+
+def _cloud_frames_cdr(raws: Sequence[bytes | memoryview], tracker: str, max_points: int | None
+                      ) -> list[tuple[int, StarFrame] | None]:
+    """``stars_batch_cdr`` of serialized clouds, straight into ``(stamp_ns, StarFrame)``
+    (``stars_batch_cdr_as``: the compiled reader's arrays made into the frame at allocation,
+    the Python reader's once read; both as :func:`_frame_of_proven` proves)."""
+    return stars_batch_cdr_as(StarFrame.proven, raws, expected_frame_id=tracker,
+                              max_points=max_points)
 
 
 #: ``on_refused(tracker, kind, reason, error)``; kind is ``'attitude'`` or ``'stars'``.
@@ -248,7 +277,7 @@ class EngineFeed:
         in ``items`` order either way. ``max_stars_per_frame`` is the engine's at the call
         (:attr:`engine` must not be replaced during it).
         """
-        return self._many(items, quaternion_stamped_batch, pointcloud2_batch, None)
+        return self._many(items, quaternion_stamped_batch, _cloud_frames, None)
 
     def many_cdr(self, items: Sequence[tuple[str, str, bytes | memoryview, int | None]],
                  deserialize: Callable[[str, bytes | memoryview], Any]) -> list[FeedOutput]:
@@ -263,7 +292,7 @@ class EngineFeed:
                 readers do not prove valid (then fed through :meth:`attitude` / :meth:`stars`);
                 called in ``items`` order as they are fed, its exceptions propagate unchanged.
         """
-        return self._many(items, quaternion_stamped_batch_cdr, stars_batch_cdr, deserialize)
+        return self._many(items, quaternion_stamped_batch_cdr, _cloud_frames_cdr, deserialize)
 
     def many_cdr_into(self, items: Sequence[tuple[str, str, bytes | memoryview, int | None]],
                       deserialize: Callable[[str, bytes | memoryview], Any],
@@ -272,7 +301,7 @@ class EngineFeed:
         message's pair updates and fused attitudes, in message order: the concatenation of the
         :class:`FeedOutput` s :meth:`many_cdr` would return) instead of one
         :class:`FeedOutput` a message: what ``process`` keeps. Args as :meth:`many_cdr`."""
-        self._many(items, quaternion_stamped_batch_cdr, stars_batch_cdr, deserialize,
+        self._many(items, quaternion_stamped_batch_cdr, _cloud_frames_cdr, deserialize,
                    (updates, attitudes))
 
     def _many(self, items: Sequence[tuple[str, str, Any, int | None]],
@@ -281,10 +310,11 @@ class EngineFeed:
               deserialize: Callable[[str, Any], Any] | None,
               into: tuple[list[PairUpdate], list[FusedAttitude]] | None = None
               ) -> list[FeedOutput]:
-        """:meth:`many` with the given batch readers; a payload they leave (``None``) goes
-        through :meth:`attitude` / :meth:`stars`, ``deserialize(kind, payload)`` first if
-        given. ``into``: the outputs appended to these two lists (and ``[]`` returned) instead
-        of a :class:`FeedOutput` a message."""
+        """:meth:`many` with the given batch readers (``read_stars`` giving ``(stamp_ns,
+        StarFrame)``: :func:`_cloud_frames`, :func:`_cloud_frames_cdr`); a payload they leave
+        (``None``) goes through :meth:`attitude` / :meth:`stars`, ``deserialize(kind,
+        payload)`` first if given. ``into``: the outputs appended to these two lists (and
+        ``[]`` returned) instead of a :class:`FeedOutput` a message."""
         groups: dict[tuple[str, str], list[int]] = {}
         for i, (kind, tracker, _, _) in enumerate(items):
             idx = groups.get((kind, tracker))
@@ -295,21 +325,12 @@ class EngineFeed:
             idx.append(i)
         values: list[Any] = [None] * len(items)
         max_points = self.engine.cfg.max_stars_per_frame
-        proven = StarFrame.proven
         for (kind, tracker), idx in groups.items():
             payloads = [items[i][2] for i in idx]
-            if kind == 'attitude':
-                read = read_attitudes(payloads, expected_frame_id=ATTITUDE_FRAME_ID)
-                for i, v in zip(idx, read):
-                    values[i] = v
-                continue
-            for i, v in zip(idx, read_stars(payloads, expected_frame_id=tracker,
-                                            max_points=max_points)):
-                if v is not None:
-                    # the readers' arrays are those StarFrame keeps unchanged (_proven_stars)
-                    a = v[1]
-                    values[i] = (v[0], proven(a.measured_unit, a.catalog_unit, a.star_id,
-                                              a.magnitude))
+            read = (read_attitudes(payloads, ATTITUDE_FRAME_ID) if kind == 'attitude'
+                    else read_stars(payloads, tracker, max_points))
+            for i, v in zip(idx, read):
+                values[i] = v
         # the engine's calls bound once: the engine is not replaced during a call (many's doc)
         engine = self.engine
         add_attitude, add_stars = engine.add_attitude, engine.add_stars
@@ -346,22 +367,11 @@ class EngineFeed:
 
     def _proven_stars(self, tracker: str, read: tuple[int, StarArrays],
                       receive_ns: int | None) -> FeedOutput:
-        """A cloud the batch or wire readers proved valid: ``(stamp_ns, stars)``.
-
-        Its arrays go into the frame unchecked (:meth:`StarFrame.proven`): every
-        :class:`StarArrays` those readers return holds fresh base-class arrays of exactly
-        StarFrame's dtypes and shapes, ``m >= 1`` (the compiled wire reader: ``np.empty`` of
-        ``(m, 3)`` float64 twice, ``(m,)`` uint32, ``(m,)`` float32, filled in place
-        (``msg_adapters.wire._new_stars``); the Python readers: ``star_columns``'
-        ``np.array`` / ``astype`` / ``zeros`` / ``full`` of those dtypes, or row slices of
-        them; all decline a cloud of no point): ``StarFrame(...)`` would keep them unchanged
-        (test/test_lean_paths.py checks it on every reader).
-        """
-        a = read[1]
+        """A cloud the batch or wire readers proved valid: ``(stamp_ns, stars)``; its arrays
+        go into the frame unchecked (:func:`_frame_of_proven`)."""
         return self._output(self.engine.add_stars(
-            tracker, read[0], StarFrame.proven(a.measured_unit, a.catalog_unit, a.star_id,
-                                               a.magnitude),
-            receive_ns, prevalidated=_BATCH_PROVES_STARS))
+            tracker, read[0], _frame_of_proven(read[1]), receive_ns,
+            prevalidated=_BATCH_PROVES_STARS))
 
     def _output(self, updates: list[PairUpdate]) -> FeedOutput:
         """The updates and every fused attitude the engine holds: taken after every message

@@ -7,6 +7,8 @@
 * :meth:`StarFrame.proven` equals the checked constructor on the arrays every reader that
   feeds it returns (its precondition holds for them: base-class arrays of StarFrame's dtypes
   and shapes), compiled wire reader, Python wire reader and the batch adapter alike;
+  ``msg_adapters.wire.stars_batch_cdr_as`` reads what ``stars_batch_cdr`` reads, into the
+  caller's record;
 * :meth:`EngineFeed.many_cdr_into` appends what :meth:`EngineFeed.many_cdr` returns, message
   by message, on a stream full of malformed messages.
 """
@@ -193,6 +195,38 @@ def test_proven_frames_of_every_reader_equal_the_checked_ones(cases) -> None:
         _assert_proven_equals_checked(value[1])
 
 
+def _same_arrays(a, b) -> bool:
+    return all(x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y, equal_nan=True)
+               for x, y in ((a.measured_unit, b.measured_unit), (a.catalog_unit, b.catalog_unit),
+                            (a.star_id, b.star_id), (a.magnitude, b.magnitude)))
+
+
+@settings(max_examples=150, derandomize=True, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(st.lists(test_wire.cloud_messages(), min_size=1, max_size=4), st.booleans())
+def test_stars_batch_cdr_as_reads_the_values_of_stars_batch_cdr(cases, reference) -> None:
+    """Into StarFrame.proven (what EngineFeed asks for) or a plain record of the caller's: the
+    clouds stars_batch_cdr reads, with its values (compiled reader or not), none other."""
+    raws = [raw for _, raw in cases]
+    raws.insert(1, raws[0][:-3])  # a truncated one: None for both
+    frame = cases[0][0]
+    with kernels.reference_only('wire_c') if reference else _nothing():
+        general = stars_batch_cdr(raws, frame, test_wire.MAX_POINTS)
+        frames = wire.stars_batch_cdr_as(StarFrame.proven, raws, frame, test_wire.MAX_POINTS)
+        plain = wire.stars_batch_cdr_as(lambda *arrays: arrays, raws, frame,
+                                        test_wire.MAX_POINTS)
+    assert general[1] is None and general[0] is not None
+    assert len(general) == len(frames) == len(plain) == len(raws)
+    for g, f, p in zip(general, frames, plain):
+        if g is None:
+            assert f is None and p is None
+            continue
+        assert f is not None and p is not None and f[0] == p[0] == g[0]
+        assert type(f[1]) is StarFrame and _same_arrays(f[1], g[1])
+        _assert_proven_equals_checked(f[1])
+        assert _same_arrays(StarFrame(*p[1]), g[1])
+
+
 def test_proven_frames_of_the_compiled_reader_on_the_contract_layout(bag, cfg) -> None:
     """The paper bag's clouds (the contract's layout): every one read by the compiled reader
     (the Python reader is not asked: the kernel alone), its frame the checked one."""
@@ -208,6 +242,12 @@ def test_proven_frames_of_the_compiled_reader_on_the_contract_layout(bag, cfg) -
         assert len(read) == 2 * len(raws) and all(v is not None for v in read)
         for _, arrays in read:
             _assert_proven_equals_checked(arrays)
+        # the feed's path: the frames made at allocation, the values stars_batch_cdr's
+        frames = wire.stars_batch_cdr_as(StarFrame.proven, raws, tracker,
+                                         cfg.max_stars_per_frame)
+        for (stamp, f), (stamp_ref, ref) in zip(frames, read[:len(raws)]):
+            assert stamp == stamp_ref and type(f) is StarFrame and _same_arrays(f, ref)
+            _assert_proven_equals_checked(f)
 
 
 class _nothing:

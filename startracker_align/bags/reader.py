@@ -228,10 +228,12 @@ class BagReader:
         read = 0
         try:
             if conns:  # (rosbags reads every connection when given none)
-                # bytes() and int() as BagMessage's: the storage's own bytes and int (no copy)
+                # the storage's own bytes and int as they come (rosbags' messages() yields
+                # tuple[Connection, int, bytes]; BagMessage's bytes() and int() of them are
+                # the same objects; test_lean_paths checks the types)
                 for conn, timestamp, data in self._main.messages(connections=conns):
                     read += 1
-                    yield conn.topic, bytes(data), int(timestamp)
+                    yield conn.topic, data, timestamp
         except BagError:
             raise
         except Exception as exc:

@@ -130,7 +130,7 @@ def process_bag(
         cfg: alignment configuration (reference, aligned trackers, ...).
         decoder: one of :data:`DECODERS` (``"builtin"``, ``"rclpy"``, ``"rosbags"``). With
             ``"builtin"`` the messages are read straight from their CDR bytes by
-            ``msg_adapters.wire`` (:meth:`EngineFeed.many_cdr`) and only those it leaves are
+            ``msg_adapters.wire`` (:meth:`EngineFeed.many_cdr_into`) and only those it leaves are
             decoded (:func:`~startracker_align.bags.decode_tracker_message`); the others decode
             every message, then the batch adapters (:meth:`EngineFeed.many`). The same
             outcome either way.

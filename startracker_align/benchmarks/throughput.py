@@ -21,15 +21,17 @@ the figures are what this run saw):
   (the default) and, for comparison, rclpy's deserialiser; one run each, the shorter of two
   for the configurations whose stages are timed.
 * where the time of ``process`` goes: each stage alone over the same messages, in the same
-  order -- bag read (:meth:`BagReader.messages`), decoding with every check in one step (the
-  wire batch readers ``quaternion_stamped_batch_cdr`` / ``stars_batch_cdr`` of the CDR bytes
-  as ``process`` calls them through :meth:`EngineFeed.many_cdr`; printed under the table for
-  comparison: the two steps of before -- the plain CDR reader, then the batch adapters --, the
-  live node's one-message readers, and rclpy's deserialiser with the per-message adapters),
-  the engine (:class:`AlignmentEngine` fed the readers' arrays with the log time as receive
-  time) -- and the rest (``EngineFeed`` dispatch, the loop, result bookkeeping) as the
-  end-to-end time minus the three stages. The staged engine pass must end
-  with exactly the estimate of the end-to-end run (checked: it is the same computation).
+  order -- bag read (:meth:`BagReader.raw_messages`, as ``process`` reads), decoding with
+  every check in one step (the wire batch readers ``quaternion_stamped_batch_cdr`` /
+  ``stars_batch_cdr_as`` of the CDR bytes as ``process`` calls them through
+  :meth:`EngineFeed.many_cdr_into`; printed under the table for comparison: the two steps of
+  before -- the plain CDR reader, then the batch adapters --, the live node's one-message
+  readers, and rclpy's deserialiser with the per-message adapters), the engine
+  (:class:`AlignmentEngine` fed the readers' arrays with the log time as receive time, the
+  proven checks not repeated, as ``EngineFeed`` feeds it) -- and the rest (``EngineFeed``
+  dispatch, the loop, result bookkeeping) as the end-to-end time minus the three stages. The
+  staged engine pass must end with exactly the estimate of the end-to-end run (checked: it is
+  the same computation).
 * release 0.1.0 side by side (:func:`baseline`): its ``process`` (commit 5b30178, unpacked from
   the git history with ``git archive``) and this version's, each in its own interpreter of the
   same venv with PYTHONPATH = its tree, on the same bag, pairing ``all`` and ``paper`` with
@@ -75,10 +77,12 @@ from msg_adapters import (
     star_cloud_stamp_ns,
 )
 from startracker_align.benchmarks.update_cost import scalar_update_cost_us
-from startracker_align.feed import ATTITUDE_FRAME_ID, star_frame
+from startracker_align.core.types import StarFrame
+from startracker_align.feed import (ATTITUDE_FRAME_ID, _ADAPTERS_PROVE_QUATERNION,
+                                    _BATCH_PROVES_STARS, _cloud_frames_cdr, star_frame)
 from msg_adapters.batch import pointcloud2_batch, quaternion_stamped_batch
 from msg_adapters.wire import (quaternion_stamped_batch_cdr, quaternion_stamped_from_cdr,
-                               stars_batch_cdr, stars_from_cdr)
+                               stars_from_cdr)
 from startracker_align.offline.process import BATCH_MESSAGES, OfflineResult, process_bag
 from startracker_align.offline.simulate import write_scenario_bag
 
@@ -223,15 +227,19 @@ def _tracker(topic: str) -> str:
 
 
 def time_read(bag: Path, cfg: AlignmentConfig) -> tuple[float, list[BagMessage]]:
-    """Bag read alone, open included (best of :data:`CHEAP_STAGE_REPEATS`): the tracker
-    messages in log-time order."""
+    """Bag read alone, open included, as ``process`` reads it (:meth:`BagReader.raw_messages`:
+    plain ``(topic, bytes, log_time_ns)``; best of :data:`CHEAP_STAGE_REPEATS`); returns that
+    time and the tracker messages in log-time order as :class:`BagMessage` (read once more,
+    not timed: the other stages' comparisons need each message's type)."""
     topics = [f'/{n}/{k}' for n in cfg.all_trackers for k in ('attitude', 'stars')]
 
-    def read_all() -> list[BagMessage]:
+    def read_raw() -> list[tuple[str, bytes, int]]:
         with open_bag(bag) as reader:
-            return list(reader.messages(topics))
+            return list(reader.raw_messages(topics))
 
-    return _best(read_all, CHEAP_STAGE_REPEATS)
+    read_s, _ = _best(read_raw, CHEAP_STAGE_REPEATS)
+    with open_bag(bag) as reader:
+        return read_s, list(reader.messages(topics))
 
 
 def time_decode(msgs: list[BagMessage], decoder: str) -> tuple[float, list[Any]]:
@@ -257,7 +265,8 @@ def _engine_inputs(msgs: list[BagMessage], chunk: range, values: dict[int, Any],
         if v is None:
             raise RuntimeError(f'message {i} of the benchmark bag is not {what}')
         kind = 'attitude' if m.topic.endswith('/attitude') else 'stars'
-        value = v[1] if kind == 'attitude' else star_frame(v[1])
+        # (the batch CDR readers of process give the StarFrame itself: _cloud_frames_cdr)
+        value = v[1] if kind == 'attitude' or isinstance(v[1], StarFrame) else star_frame(v[1])
         out.append((kind, _tracker(m.topic), v[0], value, m.log_time_ns))
     return out
 
@@ -335,7 +344,7 @@ def time_wire(msgs: list[BagMessage], cfg: AlignmentConfig, batch: bool = True
             if topic.endswith('/attitude'):
                 read = quaternion_stamped_batch_cdr(raws, ATTITUDE_FRAME_ID)
             else:
-                read = stars_batch_cdr(raws, _tracker(topic), max_points)
+                read = _cloud_frames_cdr(raws, _tracker(topic), max_points)
             values.update(zip(idx, read))
         return values
 
@@ -358,9 +367,13 @@ def time_engine(cfg: AlignmentConfig, adapted: list[tuple[Any, ...]]
         engine = AlignmentEngine(cfg)
         last = None
         add = {'attitude': engine.add_attitude, 'stars': engine.add_stars}
+        # the value checks the readers proved are not made again, as EngineFeed feeds them
+        proven = {'attitude': _ADAPTERS_PROVE_QUATERNION, 'stars': _BATCH_PROVES_STARS}
         for kind, tracker, stamp_ns, value, log_ns in adapted:
-            for update in add[kind](tracker, stamp_ns, value, log_ns):
+            for update in add[kind](tracker, stamp_ns, value, log_ns,
+                                    prevalidated=proven[kind]):
                 last = update
+            engine.take_fused_attitudes()
         return last
 
     return _timed(run)

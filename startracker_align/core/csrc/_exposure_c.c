@@ -25,8 +25,9 @@
  * to the reference, or the fit misses a vertex: the caller's _combine then does the fit as the
  * general steps would, and meets these cases as they do.
  *
- * Arrays come through the buffer protocol (kernel_common.h); every shape is checked exactly and
- * every star index range-checked before use. Scratch: malloc'ed once per call, freed on every
+ * Arrays come through the buffer protocol (kernel_common.h); every shape is checked exactly,
+ * every star index range-checked before use, the constants checked (finite, the iteration
+ * counts integers >= 1), and no output may share memory with another argument (ValueError). Scratch: malloc'ed once per call, freed on every
  * path. No global mutable state.
  */
 #include "pairs_impl.h"
@@ -66,6 +67,60 @@ static int exp_indices_ok(const long long *idx, Py_ssize_t n, Py_ssize_t m, cons
                          name, l, idx[l], m);
             return 0;
         }
+    }
+    return 1;
+}
+
+/* Whether no output (out[p] != 0) shares a byte with any other buffer taken (else ValueError):
+ * an output that aliases an input (or another output) would change it under the kernels
+ * between the checks and the reads -- a star index, a source row -- and make them read out of
+ * bounds. */
+static int exp_disjoint(const sta_buffer *b, const unsigned char *out, const char *const *names,
+                        int count)
+{
+    for (int p = 0; p < count; p++) {
+        if (!out[p] || !b[p].held || b[p].view.len <= 0) {
+            continue;
+        }
+        const char *p0 = (const char *)b[p].view.buf, *p1 = p0 + b[p].view.len;
+        for (int q = 0; q < count; q++) {
+            if (q == p || !b[q].held || b[q].view.len <= 0) {
+                continue;
+            }
+            const char *q0 = (const char *)b[q].view.buf, *q1 = q0 + b[q].view.len;
+            if (p0 < q1 && q0 < p1) {
+                PyErr_Format(PyExc_ValueError, "hybrid_step: %s overlaps %s (outputs must be "
+                             "arrays of their own)", names[p], names[q]);
+                return 0;
+            }
+        }
+    }
+    return 1;
+}
+
+/* Whether the constants are usable (else ValueError): finite, the fit's iteration counts
+ * integers in [1, 2^31) (converted to Py_ssize_t only then: a cast of NaN or of a value out of
+ * range is undefined behaviour), the kernels' row limit and facet cap >= 0. */
+static int exp_constants_ok(const double *k, Py_ssize_t count)
+{
+    for (Py_ssize_t i = 0; i < count; i++) {
+        if (!isfinite(k[i])) {
+            PyErr_Format(PyExc_ValueError, "constants[%zd] is not finite", i);
+            return 0;
+        }
+    }
+    const int it[2] = {K_MAX_ITERATIONS, K_RESYNC_PERIOD};
+    for (int t = 0; t < 2; t++) {
+        const double x = k[it[t]];
+        if (!(x >= 1.0 && x < 2147483648.0 && x == floor(x))) {
+            PyErr_SetString(PyExc_ValueError,
+                            "max_iterations and resync_period must be integers >= 1");
+            return 0;
+        }
+    }
+    if (!(k[K_MAX_ROWS] >= 0.0 && k[K_MAX_FACETS] >= 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "the row limit and the facet cap must be >= 0");
+        return 0;
     }
     return 1;
 }
@@ -127,6 +182,17 @@ enum {
     A_OUT_CENTER, A_OUT_SHAPE, A_COUNT
 };
 
+static const char *const exp_names[] = {
+    "ref_meas", "ref_cat", "other_meas", "other_cat", "q_nom", "theta", "ref_index",
+    "other_index", "normals", "offsets", "vertices", "d_rad", "sigma_ref", "model_ref",
+    "sigma_other", "model_other", "constants", "out_normals", "out_offsets", "out_vertices",
+    "out_source", "info", "vec", "information", "info_vector", "out_information", "out_vector",
+    "out_theta", "out_covariance", "out_gls_shape", "weights", "out_weights", "out_center",
+    "out_shape"};
+/* one name an argument (C99 has no _Static_assert: a negative array size fails the build) */
+typedef char exp_names_cover_the_arguments[
+    sizeof(exp_names) / sizeof(exp_names[0]) == A_COUNT ? 1 : -1];
+
 static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)self;
@@ -168,6 +234,7 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     if (sta_get_f64(args[A_VERTICES], &b[A_VERTICES], "vertices", 2, s_v, 0) != 0) goto fail;
     Py_ssize_t s_k[1] = {K_COUNT};
     if (sta_get_f64(args[A_CONSTANTS], &b[A_CONSTANTS], "constants", 1, s_k, 0) != 0) goto fail;
+    if (!exp_constants_ok(STA_F64(b[A_CONSTANTS]), K_COUNT)) goto fail;
     Py_ssize_t s_oa[2] = {-1, 3}, s_ov[2] = {-1, 3};
     if (sta_get_f64(args[A_OUT_A], &b[A_OUT_A], "out_normals", 2, s_oa, 1) != 0) goto fail;
     Py_ssize_t s_ob[1] = {s_oa[0]};
@@ -175,12 +242,6 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     if (sta_get_f64(args[A_OUT_V], &b[A_OUT_V], "out_vertices", 2, s_ov, 1) != 0) goto fail;
     Py_ssize_t s_os[1] = {s_ov[0]};
     if (sta_get_i64(args[A_OUT_SRC], &b[A_OUT_SRC], "out_source", 1, s_os, 1) != 0) goto fail;
-    static const char *const names[A_COUNT] = {
-        [A_INFO] = "info", [A_VEC] = "vec", [A_LAM] = "information",
-        [A_ETA] = "info_vector", [A_OUT_LAM] = "out_information", [A_OUT_ETA] = "out_vector",
-        [A_OUT_THETA] = "out_theta", [A_OUT_COV] = "out_covariance",
-        [A_OUT_GSHAPE] = "out_gls_shape", [A_OUT_CENTER] = "out_center",
-        [A_OUT_SHAPE] = "out_shape"};
     static const int small[] = {A_INFO, A_VEC, A_LAM, A_ETA, A_OUT_LAM, A_OUT_ETA, A_OUT_THETA,
                                 A_OUT_COV, A_OUT_GSHAPE, A_OUT_CENTER, A_OUT_SHAPE};
     for (size_t t = 0; t < sizeof(small) / sizeof(small[0]); t++) {
@@ -188,7 +249,7 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
         const int vector = q == A_VEC || q == A_ETA || q == A_OUT_ETA || q == A_OUT_THETA
                            || q == A_OUT_CENTER;
         Py_ssize_t sm[2] = {3, 3}, sv[1] = {3};
-        if (sta_get_f64(args[q], &b[q], names[q], vector ? 1 : 2, vector ? sv : sm,
+        if (sta_get_f64(args[q], &b[q], exp_names[q], vector ? 1 : 2, vector ? sv : sm,
                         q != A_LAM && q != A_ETA) != 0) {
             goto fail;
         }
@@ -199,6 +260,11 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
         goto fail;
     }
     if (sta_get_f64(args[A_OUT_W], &b[A_OUT_W], "out_weights", 1, s_ow, 1) != 0) goto fail;
+    static const unsigned char outputs[A_COUNT] = {
+        [A_OUT_A] = 1, [A_OUT_B] = 1, [A_OUT_V] = 1, [A_OUT_SRC] = 1, [A_INFO] = 1, [A_VEC] = 1,
+        [A_OUT_LAM] = 1, [A_OUT_ETA] = 1, [A_OUT_THETA] = 1, [A_OUT_COV] = 1,
+        [A_OUT_GSHAPE] = 1, [A_OUT_W] = 1, [A_OUT_CENTER] = 1, [A_OUT_SHAPE] = 1};
+    if (!exp_disjoint(b, outputs, exp_names, A_COUNT)) goto fail;
     const Py_ssize_t m1 = s_rm[0], m2 = s_om[0], m = s_a[0], nv0 = s_v[0];
     const long long *ri = STA_I64(b[A_RIDX]), *oi = STA_I64(b[A_OIDX]);
     if (!exp_indices_ok(ri, n, m1, "ref_index") || !exp_indices_ok(oi, n, m2, "other_index")) {
@@ -293,6 +359,11 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
             goto fail;
         }
         for (Py_ssize_t i = 0; i < nv; i++) {
+            if (src[i] < -1 || src[i] >= nv0) {     /* intersect's rows: -1 or in [0, N) */
+                PyErr_Format(PyExc_RuntimeError, "hybrid_step: source row %lld out of range",
+                             src[i]);
+                goto fail;
+            }
             weights[i] = src[i] >= 0 ? prev_w[src[i]] : 0.0;
         }
         w = weights;
@@ -310,10 +381,6 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     prm.certified_rtol = k[K_CERTIFIED_RTOL];
     prm.containment_margin = k[K_CONTAINMENT_MARGIN];
     prm.containment_margin_max = k[K_CONTAINMENT_MARGIN_MAX];
-    if (prm.max_iterations < 1 || prm.resync_period < 1) {
-        PyErr_SetString(PyExc_ValueError, "max_iterations and resync_period must be >= 1");
-        goto fail;
-    }
     double *c_out = STA_F64(b[A_OUT_CENTER]), *p_out = STA_F64(b[A_OUT_SHAPE]);
     int fit_status;
     Py_ssize_t iterations;

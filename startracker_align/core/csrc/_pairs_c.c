@@ -45,6 +45,7 @@ PyDoc_STRVAR(build_doc,
 
 static PyObject *pairs_build(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[15];
     double d;
     o[14] = Py_None;
@@ -108,6 +109,7 @@ PyDoc_STRVAR(information_doc,
 
 static PyObject *pairs_information(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[14];
     double sigma_ref, sigma_other;
     int model_ref, model_other;
@@ -166,6 +168,7 @@ PyDoc_STRVAR(strips_doc,
 
 static PyObject *pairs_strips(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[9];
     double lin_term, rtol;
     if (!PyArg_ParseTuple(args, "OOOOOddOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &lin_term,
@@ -210,6 +213,7 @@ PyDoc_STRVAR(gls_assimilate_doc,
 
 static PyObject *pairs_gls_assimilate(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[9];
     double scale;
     if (!PyArg_ParseTuple(args, "OOOOdOOOOO", &o[0], &o[1], &o[2], &o[3], &scale, &o[4], &o[5],

@@ -14,6 +14,7 @@
  * the input vertex it is (the same bytes, carried over), -1 for a new one. */
 static PyObject *py_intersect(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[9];
     o[8] = Py_None;
     if (!PyArg_ParseTuple(args, "OOOOOOOO|O", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
@@ -79,6 +80,7 @@ fail:
  * vertices inside every widened facet); False: the caller enumerates by Qhull. */
 static PyObject *py_widened(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[5];
     double dist;
     if (!PyArg_ParseTuple(args, "OOOdOO", &o[0], &o[1], &o[2], &dist, &o[3], &o[4])) {
@@ -186,6 +188,7 @@ fail:
 /* support_range(rows (n,3), vertices (N,3), lo (n,), hi (n,)): min/max of rows @ vertices.T */
 static PyObject *py_support_range(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[4];
     if (!PyArg_ParseTuple(args, "OOOO", &o[0], &o[1], &o[2], &o[3])) {
         return NULL;
@@ -224,6 +227,7 @@ fail:
 /* radius_about(vertices (N,3), point (3,)) -> float */
 static PyObject *py_radius_about(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[2];
     if (!PyArg_ParseTuple(args, "OO", &o[0], &o[1])) {
         return NULL;
@@ -249,6 +253,7 @@ fail:
 /* centroid(vertices (N,3), out (3,)): the mean over rows */
 static PyObject *py_centroid(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[2];
     if (!PyArg_ParseTuple(args, "OO", &o[0], &o[1])) {
         return NULL;
@@ -287,6 +292,7 @@ fail:
 /* tolerance(vertices (N,3)) -> float: _tolerance (exposed for the equivalence test) */
 static PyObject *py_tolerance(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o;
     if (!PyArg_ParseTuple(args, "O", &o)) {
         return NULL;
@@ -310,6 +316,7 @@ static PyObject *py_tolerance(PyObject *self, PyObject *args)
  * each system (exposed for the equivalence test); x is NaN where singular. */
 static PyObject *py_solve3(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *o[4];
     if (!PyArg_ParseTuple(args, "OOOO", &o[0], &o[1], &o[2], &o[3])) {
         return NULL;

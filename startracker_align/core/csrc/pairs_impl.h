@@ -185,6 +185,10 @@ static inline int pairs_information_core(const double *rm, Py_ssize_t m1, const 
         return 1;
     }
     const Py_ssize_t nn = 2 * (m1 + m2);
+    if (nn > ((Py_ssize_t)1 << 30)) {       /* G is nn x nn: its size would overflow below */
+        PyErr_NoMemory();
+        return -1;
+    }
     double *work = (double *)calloc((size_t)(nn * nn + 4 * nn + 6 * (m1 + m2) + 4 * n),
                                     sizeof(double));
     if (work == NULL) {

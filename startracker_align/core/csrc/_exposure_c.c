@@ -34,6 +34,8 @@
 #include "polytope_impl.h"
 #include "mvee_impl.h"
 
+#include <stdint.h>
+
 /* hybrid_step's status */
 #define EXPOSURE_CHANGED 0      /* the set was cut: outputs (m', N') rows of the out_* arrays */
 #define EXPOSURE_UNCHANGED 1    /* no strip cuts the set: it stays as it is */
@@ -78,19 +80,24 @@ static int exp_indices_ok(const long long *idx, Py_ssize_t n, Py_ssize_t m, cons
 static int exp_disjoint(const sta_buffer *b, const unsigned char *out, const char *const *names,
                         int count)
 {
-    for (int p = 0; p < count; p++) {
-        if (!out[p] || !b[p].held || b[p].view.len <= 0) {
+    /* the byte ranges as integers (comparing pointers into different objects is undefined) */
+    uintptr_t lo[64], hi[64];
+    int idx[64], nb = 0;
+    for (int q = 0; q < count && q < 64; q++) {
+        if (b[q].held && b[q].view.len > 0) {
+            lo[nb] = (uintptr_t)b[q].view.buf;
+            hi[nb] = lo[nb] + (uintptr_t)b[q].view.len;
+            idx[nb++] = q;
+        }
+    }
+    for (int p = 0; p < nb; p++) {
+        if (!out[idx[p]]) {
             continue;
         }
-        const char *p0 = (const char *)b[p].view.buf, *p1 = p0 + b[p].view.len;
-        for (int q = 0; q < count; q++) {
-            if (q == p || !b[q].held || b[q].view.len <= 0) {
-                continue;
-            }
-            const char *q0 = (const char *)b[q].view.buf, *q1 = q0 + b[q].view.len;
-            if (p0 < q1 && q0 < p1) {
+        for (int q = 0; q < nb; q++) {
+            if (q != p && !(out[idx[q]] && q < p) && lo[p] < hi[q] && lo[q] < hi[p]) {
                 PyErr_Format(PyExc_ValueError, "hybrid_step: %s overlaps %s (outputs must be "
-                             "arrays of their own)", names[p], names[q]);
+                             "arrays of their own)", names[idx[p]], names[idx[q]]);
                 return 0;
             }
         }
@@ -172,7 +179,10 @@ PyDoc_STRVAR(hybrid_step_doc,
 "out_theta (3,); the fit out_weights (V,) (first n), out_center (3,), out_shape (3, 3).\n"
 "status 0: the set was cut; 1: it is unchanged (m, n: its own counts); 2: declined (not the\n"
 "usual exposure: nothing to keep, run the general steps). fitted 1: the fit's outputs hold\n"
-"the published ellipsoid; 0: the caller fits (everything before the fit is done).");
+"the published ellipsoid; 0: the caller fits (everything before the fit is done).\n"
+"ValueError/TypeError: a shape, dtype, contiguity or writability off, a star index out of\n"
+"range, a constant not finite (or an iteration count not an integer >= 1), an output sharing\n"
+"memory with another argument; nothing is computed then.");
 
 enum {
     A_REF_MEAS, A_REF_CAT, A_OTH_MEAS, A_OTH_CAT, A_QNOM, A_THETA, A_RIDX, A_OIDX,
@@ -192,6 +202,7 @@ static const char *const exp_names[] = {
 /* one name an argument (C99 has no _Static_assert: a negative array size fails the build) */
 typedef char exp_names_cover_the_arguments[
     sizeof(exp_names) / sizeof(exp_names[0]) == A_COUNT ? 1 : -1];
+typedef char exp_disjoint_takes_them_all[A_COUNT <= 64 ? 1 : -1];     /* its arrays of 64 */
 
 static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {

@@ -146,7 +146,7 @@ class Recorder:
     the estimator passes (smaller outputs, say)."""
 
     def __init__(self):
-        self.results, self.reasons, self.transform = [], [], None
+        self.calls, self.results, self.reasons, self.transform = [], [], [], None
 
     def __call__(self, *args):
         if self.transform is not None:
@@ -156,6 +156,7 @@ class Recorder:
         result = STEP(*args)
         for i, before in inputs.items():
             assert args[i].tobytes() == before, f"the call wrote its input {i}"
+        self.calls.append(args)
         self.results.append(result)
         if result[0] == EC.DECLINED:
             self.reasons.append(_why(args))
@@ -329,13 +330,17 @@ def test_intersect_statuses_through_the_estimator(reason, rec):
         assert rec.results[0][0] == EC.DECLINED and rec.reasons[0] == reason
 
 
-def test_the_facet_cap_declines(rec, monkeypatch):
-    """The call's facet cap (forced down to 37 through its constants; the general steps keep
-    MAX_FACETS): every cut set above it is declined, the general steps take it, and the state
-    is the multi-call path's."""
+@pytest.mark.parametrize("everywhere", [True, False])
+def test_the_facet_cap_declines(everywhere, rec, monkeypatch):
+    """The call's facet cap forced down to 37 (the paper sets reach 46 facets) through its
+    constants, and (``everywhere``) ``intersect``'s own: every cut set above it is declined,
+    the general steps cap it (or, with MAX_FACETS, keep it), and the state is the multi-call
+    path's."""
     k = estimators._EXPOSURE_CONSTANTS.copy()
     k[3] = 37.0
     monkeypatch.setattr(estimators, "_EXPOSURE_CONSTANTS", k)
+    if everywhere:
+        monkeypatch.setattr(FeasiblePolytope.intersect, "__defaults__", (37,))
     fast, ref = _pair()
     _lockstep(_contexts(40, 7), fast, ref)
     assert "facet cap" in rec.reasons
@@ -404,7 +409,15 @@ def test_a_fit_whose_check_fails_is_left_to_combine(rec):
     fast, ref = _pair(_with_set(poly))
     _lockstep([ctx], fast, ref)
     status, _, _, fitted = rec.results[0]
-    assert status != EC.DECLINED and fitted == 0
+    assert status == EC.UNCHANGED and fitted == 0
+    # the fit kernel itself takes this fit (status 0) and the check cannot factor its shape
+    args, k = rec.calls[0], estimators._EXPOSURE_CONSTANTS
+    v, gls_theta = args[A_VERTICES], args[27]
+    center, shape = np.empty(3), np.empty((3, 3))
+    assert MV.fit(v, gls_theta, args[A_WEIGHTS], k[6], int(k[7]), int(k[8]), *k[9:14],
+                  np.empty(len(v)), center, shape)[0] == 0
+    assert not np.all(np.isfinite(shape))
+    assert MV.max_mahalanobis2(v, center, shape) is None
 
 
 # -- malformed direct calls ------------------------------------------------------------------

@@ -202,7 +202,7 @@ def test_no_tracker_heard_warns_once_each_after_the_startup_grace(rig: Rig) -> N
     assert 'waiting for st1, st2' in infos
     # which implementation runs is said once, before ready: every kernel compiled here
     assert ('kernels: pairs_c compiled, polytope_c compiled, mvee_c compiled, '
-            'attitude_c compiled, wire_c compiled') in infos
+            'attitude_c compiled, exposure_c compiled, wire_c compiled') in infos
     assert log.index('kernels: ') < log.index('alignment_node ready')
     warns = _lines(log, 'WARN')
     assert len(warns) == 2, warns

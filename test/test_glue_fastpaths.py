@@ -11,7 +11,8 @@ from hypothesis import given, settings, strategies as st
 
 from startracker_align.benchmarks.attitude import engine_config
 from startracker_align.core import estimators, kernels
-from startracker_align.core.attitude import ExposureFusion, fuse_exposure
+from startracker_align.core.attitude import (AlignmentEstimate, ExposureFusion, _sym,
+                                             fuse_exposure)
 from startracker_align.core.engine import (_PLAIN_SCREEN_LIMIT, _PLAIN_SCREEN_MAX_STARS,
                                            AlignmentEngine, _plainly_unit, _star_problem)
 from startracker_align.core.reasons import DropReason
@@ -37,6 +38,13 @@ def _general_fuse(self, exposures, estimates):
                          dict(zip(self.names[1:], estimates)), validate=False)
 
 
+def _general_fuse_arrays(self, exposures, triples):
+    """:meth:`ExposureFusion.fuse_arrays` (the engine's) as its doc defines it: the general
+    call of the :class:`AlignmentEstimate` s with :func:`estimate_covariance_rad2`'s ``_sym``."""
+    return _general_fuse(self, exposures, [AlignmentEstimate(q, t, _sym(np.asarray(p, np.float64)))
+                                           for q, t, p in triples])
+
+
 def _run(overrides, cfg_overrides, general, monkeypatch=None):
     """Every pair update and fused attitude of the engine on one scenario, and the final
     estimator states; ``general``: with the fast paths switched off (the general code)."""
@@ -48,6 +56,7 @@ def _run(overrides, cfg_overrides, general, monkeypatch=None):
         for p in eng.pairs.values():
             p.estimator._update_compiled = lambda ctx: None
         monkeypatch.setattr(ExposureFusion, "fuse", _general_fuse)
+        monkeypatch.setattr(ExposureFusion, "fuse_arrays", _general_fuse_arrays)
     out = []
     for k in range(EXPOSURES):
         for n in scn.tracker_names:

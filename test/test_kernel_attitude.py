@@ -207,7 +207,8 @@ def test_fuse_exposure_compiled_equals_its_readable_reference(seed):
 
 def _engine_inputs(scenario, n, misid_rate):
     """The inputs ``AlignmentEngine`` gives :func:`fuse_exposure` (through its prepared
-    :class:`attitude.ExposureFusion`, whose result must be that call's, bit for bit) on the
+    :meth:`attitude.ExposureFusion.fuse_arrays`, whose result must be that call's, bit for bit,
+    on the :class:`attitude.AlignmentEstimate` s of its ``(q_rel, θ̂, P)``) on the
     first ``n`` exposures of ``scenario`` (the bench's configuration: hybrid, the assumed
     noise), with misidentified stars at ``misid_rate`` per exposure:
     ``[(reference, exposures, noise, estimates), ...]``."""
@@ -215,13 +216,15 @@ def _engine_inputs(scenario, n, misid_rate):
     engine = AlignmentEngine(engine_config(scn))
     sims = {name: scn.simulator(name) for name in scn.tracker_names}
     recorded = []
-    prepared_fuse = attitude.ExposureFusion.fuse
+    prepared_fuse = attitude.ExposureFusion.fuse_arrays
 
-    def record(self, exposures, estimates):
+    def record(self, exposures, triples):
+        estimates = [attitude.AlignmentEstimate(q, t, attitude._sym(np.asarray(p, np.float64)))
+                     for q, t, p in triples]
         args = (self.reference, dict(zip(self.names, exposures)), dict(self.noise),
                 dict(zip(self.names[1:], estimates)))
         recorded.append(args)
-        out = prepared_fuse(self, exposures, estimates)
+        out = prepared_fuse(self, exposures, triples)
         general = fuse_exposure(*args, validate=False)
         for f in dataclasses.fields(out):
             a, b = getattr(out, f.name), getattr(general, f.name)
@@ -229,7 +232,7 @@ def _engine_inputs(scenario, n, misid_rate):
         return out
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(attitude.ExposureFusion, "fuse", record)
+    mp.setattr(attitude.ExposureFusion, "fuse_arrays", record)
     try:
         for k in range(n):
             for name, sim in sims.items():

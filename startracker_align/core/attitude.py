@@ -175,6 +175,21 @@ class FusedAttitude:
     stars_used: dict[str, int]
     stars_rejected: dict[str, int]
 
+    @classmethod
+    def _made(cls, stamp_ns: int, reference: str, q_ref_in_icrf_xyzw: FloatArray,
+              covariance_rad2: FloatArray, stars_used: dict[str, int],
+              stars_rejected: dict[str, int]) -> FusedAttitude:
+        """``FusedAttitude(...)`` of the same values (equal to it, the same objects in it),
+        for :meth:`ExposureFusion.fuse_arrays`, once per exposure: the frozen dataclass's
+        ``__init__`` sets each field by ``object.__setattr__`` (~0.4 µs of the six); its
+        fields live in the instance dict (no slots), filled here at once."""
+        made = object.__new__(cls)
+        made.__dict__.update(stamp_ns=stamp_ns, reference=reference,
+                             q_ref_in_icrf_xyzw=q_ref_in_icrf_xyzw,
+                             covariance_rad2=covariance_rad2, stars_used=stars_used,
+                             stars_rejected=stars_rejected)
+        return made
+
 
 class NoiseLike(Protocol):
     """What the fusion needs of a tracker's noise model (``estimators.NoiseModel`` fits)."""
@@ -475,7 +490,11 @@ class ExposureFusion:
     noise, dict(zip(names[1:], estimates)), validate=False)``, the same result: compiled, the
     same kernel call on the same inputs (the noise arrays made here, not per exposure, the
     per-tracker estimates copied into arrays kept for them, no mappings built); else that call
-    itself. One fusion at a time per instance (the engine's are its own).
+    itself. ``fuse_arrays(exposures, estimates)`` (the engine's) is ``fuse`` of the
+    :class:`AlignmentEstimate` s of ``(q_rel, θ̂, P)`` triples, ``P`` an estimator's
+    ``estimate_covariance_rad2`` as it is, bit for bit, in one kernel call
+    (``attitude_c.fuse_matched``) on those arrays and the trackers' star arrays as they are.
+    One fusion at a time per instance (the engine's are its own).
 
     Args:
         reference: ``<ref>``, the first of ``names``.
@@ -499,6 +518,11 @@ class ExposureFusion:
         self._noise_arrays = _noise_arrays([m.sigma_rad for m in models],
                                            [m.model for m in models],
                                            [m.bound_rad for m in models])
+        #: ``fuse_matched``' parameters ``(4 + 3 T,)``: the constants, then σ, bound and model
+        #: code per tracker (the values of ``_noise_arrays``, one buffer instead of four)
+        sigma, model, bound = self._noise_arrays
+        self._frame_params = np.concatenate([_KERNEL_CONSTANTS, sigma, bound, model],
+                                            dtype=np.float64)
         n_tr = len(self.names)
         self._q_rel, self._theta = np.zeros((n_tr, 4)), np.zeros((n_tr, 3))    # (T, 4), (T, 3)
         self._cov = np.zeros((n_tr, 3, 3))                                      # (T, 3, 3)
@@ -549,6 +573,44 @@ class ExposureFusion:
         rejected = {name: m - used[name] for name, m in zip(self.names, counts)}
         return FusedAttitude(int(exposures[0].stamp_ns), self.reference, q, c, used, rejected)
 
+    def fuse_arrays(self, exposures: Sequence[TrackerExposure],
+                    estimates: Sequence[tuple[FloatArray, FloatArray, FloatArray]]
+                    ) -> FusedAttitude:
+        """``fuse(exposures, [AlignmentEstimate(q, θ, _sym(P)) for q, θ, P in estimates])``,
+        the same result bit for bit, with less work per exposure: ``exposures`` in the order of
+        ``names``, per aligned tracker (``names[1:]``) a tuple ``(q̂_rel (4,), θ̂ (3,), P
+        (3, 3))``, ``P`` the estimator's ``estimate_covariance_rad2`` before
+        :func:`estimate_covariance_rad2`'s symmetrisation (done in the kernel, the same
+        operations).
+
+        Compiled, one call of ``attitude_c.fuse_matched`` takes the exposures' star arrays
+        and the estimates as they are (no stacking, no :class:`AlignmentEstimate`), and gives
+        the ``stars_used`` / ``stars_rejected`` dicts. An array that is not C-contiguous float64 of
+        its shape (not the engine's: the star frames' are, the estimators' are) makes it
+        decline, and ``fuse`` runs on the converted arrays; so does a mismatch of lengths (for
+        ``fuse``'s errors) and the reference mode of ``core.kernels``.
+        Raises:
+            ValueError: fewer than two non-parallel stars (``fuse``'s message).
+            numpy.linalg.LinAlgError: a singular matrix (as ``fuse``).
+        """
+        kc = kernels.get("attitude_c")
+        if kc is not None and len(exposures) == len(self.names) and \
+                len(estimates) == len(self.names) - 1:
+            q, c = np.empty(4), np.empty((3, 3))
+            status, used, rejected = kc.fuse_matched(exposures, estimates,
+                                                     self._frame_params, self.names, q, c)
+            if status == _KERNEL_OK:
+                return FusedAttitude._made(int(exposures[0].stamp_ns), self.reference, q, c,
+                                           used, rejected)
+            if status == _KERNEL_TOO_FEW_STARS:
+                raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, "
+                                 f"got {sum(used.values())} ({used})")
+            if status != _KERNEL_NOT_TAKEN:     # what np.linalg.inv raises in the reference
+                raise np.linalg.LinAlgError("Singular matrix")
+        return self.fuse(exposures, [AlignmentEstimate(q_rel, theta,
+                                                       _sym(np.asarray(p, dtype=np.float64)))
+                                     for q_rel, theta, p in estimates])
+
 
 def _solve_exposure(inputs: Sequence[TrackerStars], bounds: Sequence[float],
                     weight_alignment: bool, reject_outliers: bool
@@ -591,6 +653,8 @@ _KERNEL_CONSTANTS: FloatArray = np.array([MIN_SPREAD, OUTLIER_GATE_SIGMA, CONVER
                                           float(MAX_ITERATIONS)])
 """The module's constants in the order the kernel takes them."""
 _KERNEL_OK, _KERNEL_TOO_FEW_STARS = 0, 1
+_KERNEL_NOT_TAKEN = 3
+"""``fuse_matched``' status for inputs it does not take as they are (nothing computed)."""
 _NOISE_MODEL_CODE: dict[str, int] = {"isotropic": 0, "polar_angles": 1}
 """The kernel's code of each noise model (``model`` argument)."""
 

@@ -33,8 +33,7 @@ from typing import Any
 import numpy as np
 
 from .atomic import write_text_atomic
-from .attitude import (AlignmentEstimate, ExposureFusion, FusedAttitude,
-                       estimate_covariance_rad2)
+from .attitude import ExposureFusion, FusedAttitude
 from .config import AlignmentConfig
 from .ellipsoid import is_spd, semi_axes_rad, semi_axes_rad_many
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
@@ -427,20 +426,21 @@ class AlignmentEngine:
         matched, slot.matched = slot.matched, None
         ref = self.cfg.reference_tracker
         names = [n for n in self.cfg.trackers if n in matched and self.pairs[n].q_nom is not None]
-        estimates: list[AlignmentEstimate] = []
+        estimates: list[tuple[FloatArray, FloatArray, FloatArray]] = []
         exposures = [matched[ref]]          # (with the estimates, in one pass over names)
         for n in names:
             p = self.pairs[n]
-            # what output() published (the same arrays: fusing only reads them)
+            # what output() published (the same arrays: fusing only reads them); the
+            # covariance as the estimator gives it: fuse_arrays symmetrises it as
+            # estimate_covariance_rad2 does (in the kernel), without an AlignmentEstimate
             theta, _, q_rel = p._relative_attitude()
-            estimates.append(AlignmentEstimate(q_rel, theta,
-                                               estimate_covariance_rad2(p.estimator)))
+            estimates.append((q_rel, theta, p.estimator.estimate_covariance_rad2))
             exposures.append(matched[n])
         try:
             # validate=False (ExposureFusion's): the stars passed _star_problem, q_rel is unit
             # by construction and the covariance is that of an estimator state that passed the
             # SPD check
-            self._fused.append(self._fusion(names).fuse(exposures, estimates))
+            self._fused.append(self._fusion(names).fuse_arrays(exposures, estimates))
         except (ValueError, np.linalg.LinAlgError):
             self.reject(ref, DropReason.ATTITUDE_NOT_FUSED)
 

@@ -636,6 +636,46 @@ static int screen(att_problem *p, long long *keep, const double *bound, int weig
     return status;
 }
 
+/* The inputs of one exposure as the solution takes them: n stars of T trackers stacked in
+ * tracker order (tracker t owns rows start[t]:start[t+1]) and the per-tracker arrays. */
+typedef struct {
+    Py_ssize_t n, n_trackers;
+    const double *measured, *catalog;   /* (n, 3) b~_i, r_i */
+    const long long *start;             /* (T + 1,) */
+    const double *q_rel, *theta, *cov;  /* (T, 4), (T, 3), (T, 3, 3) */
+    const double *sigma, *bound;        /* (T,) */
+    const long long *model;             /* (T,) 0 isotropic, 1 polar_angles */
+} att_inputs;
+
+/* fuse_exposure's solution and outlier screen of `in` (keep (n,) in/out, 0/1): the status
+ * (ATT_*), or -1 out of memory. The work space is one block per call, freed on every path. */
+static int fuse_inputs(const att_inputs *in, int weight_alignment, int reject_outliers,
+                       const att_const *k_, long long *keep, att_solution *sol,
+                       long long *n_rejected)
+{
+    const Py_ssize_t n = in->n, n_tr = in->n_trackers;
+    /* body (3n), sig_ref (9n), weight (n), M_t, K_t, C_t (9T each) */
+    double *work = malloc((size_t)(13 * n + 27 * n_tr + 1) * sizeof(double));
+    int *c_nonzero = malloc((size_t)(n_tr + 1) * sizeof(int));
+    if (work == NULL || c_nonzero == NULL) {
+        free(work);
+        free(c_nonzero);
+        return -1;
+    }
+    att_problem p = {n, n_tr, in->catalog, in->start, work + 13 * n + 18 * n_tr, work,
+                     work + 3 * n, work + 12 * n, work + 13 * n, work + 13 * n + 9 * n_tr,
+                     c_nonzero, 0};
+    *n_rejected = 0;
+    prepare(&p, in->measured, in->q_rel, in->theta, in->cov, in->sigma, in->model);
+    int status = solve(&p, keep, weight_alignment, k_, sol);
+    if (status == ATT_OK && reject_outliers) {
+        status = screen(&p, keep, in->bound, weight_alignment, k_, sol, n_rejected);
+    }
+    free(work);
+    free(c_nonzero);
+    return status;
+}
+
 /* the arguments of fuse(), in order (weight_alignment, reject_outliers follow "bound") */
 enum {
     A_MEASURED, A_CATALOG, A_START, A_Q_REL, A_THETA, A_COV, A_SIGMA, A_MODEL, A_BOUND,
@@ -658,8 +698,6 @@ static PyObject *fuse(PyObject *self, PyObject *args)
         buf[i].held = 0;
     }
     PyObject *result = NULL;
-    double *work = NULL;
-    int *c_nonzero = NULL;
     Py_ssize_t sh_meas[2] = {-1, 3}, sh_start[1] = {-1};
     if (sta_get_f64(obj[A_MEASURED], &buf[A_MEASURED], "measured", 2, sh_meas, 0) != 0
             || sta_get_i64(obj[A_START], &buf[A_START], "start", 1, sh_start, 0) != 0) {
@@ -724,27 +762,14 @@ static PyObject *fuse(PyObject *self, PyObject *args)
             goto done;
         }
     }
-    /* one block of work space: body (3n), sig_ref (9n), weight (n), M_t, K_t, C_t (9T each) */
-    work = malloc((size_t)(13 * n + 27 * n_tr + 1) * sizeof(double));
-    c_nonzero = malloc((size_t)(n_tr + 1) * sizeof(int));
-    if (work == NULL || c_nonzero == NULL) {
-        PyErr_NoMemory();
-        goto done;
-    }
-    att_problem p = {n, n_tr, STA_F64(buf[A_CATALOG]), start, work + 13 * n + 18 * n_tr, work,
-                     work + 3 * n, work + 12 * n, work + 13 * n, work + 13 * n + 9 * n_tr,
-                     c_nonzero, 0};
+    att_inputs in = {n, n_tr, STA_F64(buf[A_MEASURED]), STA_F64(buf[A_CATALOG]), start,
+                     STA_F64(buf[A_Q_REL]), STA_F64(buf[A_THETA]), STA_F64(buf[A_COV]),
+                     STA_F64(buf[A_SIGMA]), STA_F64(buf[A_BOUND]), model};
     att_solution sol;
     long long n_rejected = 0;
     int status;
     Py_BEGIN_ALLOW_THREADS
-    prepare(&p, STA_F64(buf[A_MEASURED]), STA_F64(buf[A_Q_REL]), STA_F64(buf[A_THETA]),
-            STA_F64(buf[A_COV]), STA_F64(buf[A_SIGMA]), model);
-    status = solve(&p, keep, weight_alignment, &k_, &sol);
-    if (status == ATT_OK && reject_outliers) {
-        status = screen(&p, keep, STA_F64(buf[A_BOUND]), weight_alignment, &k_, &sol,
-                        &n_rejected);
-    }
+    status = fuse_inputs(&in, weight_alignment, reject_outliers, &k_, keep, &sol, &n_rejected);
     Py_END_ALLOW_THREADS
     if (status < 0) {
         PyErr_NoMemory();
@@ -765,11 +790,257 @@ static PyObject *fuse(PyObject *self, PyObject *args)
     }
     result = Py_BuildValue("iLL", status, status == ATT_OK ? sol.iterations : 0LL, n_rejected);
 done:
-    free(work);
-    free(c_nonzero);
     for (int i = 0; i < N_ARGS; i++) {
         sta_release(&buf[i]);
     }
+    return result;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* fuse_matched: the engine's call, on the objects and arrays as the engine holds them */
+
+/* status of fuse_matched when an array is not as it takes them (nothing computed; the
+ * caller's general route then stacks and converts them) */
+enum { ATT_NOT_TAKEN = 3 };
+
+/* attribute names read by fuse_matched (interned once at import, never changed) */
+static PyObject *s_stars, *s_measured_unit, *s_catalog_unit;
+
+/* Take `obj` as a C-contiguous float64 array of `ndim` dimensions and `shape` (entries < 0
+ * free, written back), as sta_get_f64, but a mismatch is no error: 0 taken, 1 not (no
+ * exception left set). */
+static int take_f64(PyObject *obj, sta_buffer *b, int ndim, Py_ssize_t *shape)
+{
+    if (sta_get_f64(obj, b, "array", ndim, shape, 0) != 0) {
+        PyErr_Clear();
+        return 1;
+    }
+    return 0;
+}
+
+/* The star arrays of one TrackerExposure `e` (e.stars.measured_unit, .catalog_unit, (m, 3)
+ * float64 C-contiguous, one m) into *meas, *cat: 0 taken, 1 not (nothing held), -1 an error
+ * set (no such attribute). */
+static int take_stars(PyObject *e, sta_buffer *meas, sta_buffer *cat)
+{
+    PyObject *stars = PyObject_GetAttr(e, s_stars);
+    if (stars == NULL) {
+        return -1;
+    }
+    PyObject *mu = PyObject_GetAttr(stars, s_measured_unit);
+    PyObject *cu = mu != NULL ? PyObject_GetAttr(stars, s_catalog_unit) : NULL;
+    Py_DECREF(stars);
+    int status = -1;
+    if (cu != NULL) {                      /* (the buffers keep the arrays alive) */
+        Py_ssize_t sh_m[2] = {-1, 3};
+        status = take_f64(mu, meas, 2, sh_m);
+        if (status == 0) {
+            Py_ssize_t sh_c[2] = {sh_m[0], 3};
+            status = take_f64(cu, cat, 2, sh_c);
+            if (status != 0) {
+                sta_release(meas);
+            }
+        }
+    }
+    Py_XDECREF(mu);
+    Py_XDECREF(cu);
+    return status;
+}
+
+/* The outcome of fuse_matched: (status, stars_used, stars_rejected), the dicts by tracker
+ * name (`names`, a fast sequence of T), rejected = m_t - used_t. */
+static PyObject *matched_result(int status, PyObject *names, Py_ssize_t n_tr,
+                                const long long *start, const long long *used)
+{
+    PyObject *d_used = PyDict_New(), *d_rej = PyDict_New();
+    if (d_used == NULL || d_rej == NULL) {
+        goto fail;
+    }
+    for (Py_ssize_t t = 0; t < n_tr; t++) {
+        PyObject *name = PySequence_Fast_GET_ITEM(names, t);
+        PyObject *u = PyLong_FromLongLong(used[t]);
+        PyObject *r = PyLong_FromLongLong(start[t + 1] - start[t] - used[t]);
+        int bad = u == NULL || r == NULL || PyDict_SetItem(d_used, name, u) != 0
+            || PyDict_SetItem(d_rej, name, r) != 0;
+        Py_XDECREF(u);
+        Py_XDECREF(r);
+        if (bad) {
+            goto fail;
+        }
+    }
+    return Py_BuildValue("iNN", status, d_used, d_rej);
+fail:
+    Py_XDECREF(d_used);
+    Py_XDECREF(d_rej);
+    return NULL;
+}
+
+/* the arguments of fuse_matched(), in order */
+enum { F_EXPOSURES, F_ESTIMATES, F_PARAMS, F_NAMES, F_Q_OUT, F_COV_OUT, F_NARGS };
+
+static PyObject *fuse_matched(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != F_NARGS) {
+        PyErr_Format(PyExc_TypeError, "fuse_matched takes %d arguments, got %zd", F_NARGS,
+                     nargs);
+        return NULL;
+    }
+    PyObject *result = NULL, *exps = NULL, *ests = NULL, *names = NULL;
+    sta_buffer b_params, b_q, b_cov, *bufs = NULL;
+    b_params.held = b_q.held = b_cov.held = 0;
+    Py_ssize_t n_bufs = 0;                                  /* entries of bufs */
+    double *dwork = NULL;
+    long long *iwork = NULL;
+    exps = PySequence_Fast(args[F_EXPOSURES], "exposures must be a sequence");
+    ests = PySequence_Fast(args[F_ESTIMATES], "estimates must be a sequence");
+    names = PySequence_Fast(args[F_NAMES], "names must be a sequence");
+    if (exps == NULL || ests == NULL || names == NULL) {
+        goto done;
+    }
+    const Py_ssize_t n_tr = PySequence_Fast_GET_SIZE(exps);
+    if (n_tr < 1 || PySequence_Fast_GET_SIZE(names) != n_tr
+            || PySequence_Fast_GET_SIZE(ests) != n_tr - 1) {
+        PyErr_SetString(PyExc_ValueError, "expected T >= 1 exposures and names, and T - 1 "
+                        "estimates");
+        goto done;
+    }
+    Py_ssize_t sh_params[1] = {4 + 3 * n_tr}, sh_q[1] = {4}, sh_cov[2] = {3, 3};
+    if (sta_get_f64(args[F_PARAMS], &b_params, "params", 1, sh_params, 0) != 0
+            || sta_get_f64(args[F_Q_OUT], &b_q, "q_out", 1, sh_q, 1) != 0
+            || sta_get_f64(args[F_COV_OUT], &b_cov, "cov_out", 2, sh_cov, 1) != 0) {
+        goto done;
+    }
+    /* params: the constants (4, as fuse's), sigma (T), bound (T), model code (T) */
+    const double *prm = STA_F64(b_params);
+    if (!(prm[3] >= 1.0 && prm[3] <= 1000.0)) {
+        PyErr_SetString(PyExc_ValueError, "params[3] (MAX_ITERATIONS) must be in [1, 1000]");
+        goto done;
+    }
+    for (Py_ssize_t t = 0; t < n_tr; t++) {
+        double code = prm[4 + 2 * n_tr + t];
+        if (code != 0.0 && code != 1.0) {
+            PyErr_SetString(PyExc_ValueError, "model codes must be 0 (isotropic) or 1 "
+                            "(polar_angles)");
+            goto done;
+        }
+    }
+    att_const k_ = {prm[0], prm[1], prm[2], (long long)prm[3]};
+    /* the buffers: measured and catalog stars of every tracker, then q_rel, theta, P of
+     * every estimate; any one not a C-contiguous float64 of its shape: ATT_NOT_TAKEN */
+    n_bufs = 5 * n_tr - 3;
+    bufs = malloc((size_t)n_bufs * sizeof(sta_buffer));
+    if (bufs == NULL) {
+        n_bufs = 0;
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < n_bufs; i++) {
+        bufs[i].held = 0;
+    }
+    sta_buffer *b_meas = bufs, *b_cat = bufs + n_tr, *b_est = bufs + 2 * n_tr;
+    int not_taken = 0;
+    Py_ssize_t n = 0;
+    for (Py_ssize_t t = 0; t < n_tr && !not_taken; t++) {
+        not_taken = take_stars(PySequence_Fast_GET_ITEM(exps, t), &b_meas[t], &b_cat[t]);
+        if (not_taken < 0) {
+            goto done;
+        }
+        n += not_taken ? 0 : b_meas[t].view.shape[0];
+    }
+    for (Py_ssize_t e = 0; e < n_tr - 1 && !not_taken; e++) {
+        PyObject *est = PySequence_Fast_GET_ITEM(ests, e);
+        if (!PyTuple_Check(est) || PyTuple_GET_SIZE(est) != 3) {
+            PyErr_SetString(PyExc_ValueError, "each estimate must be a tuple (q_rel, theta, P)");
+            goto done;
+        }
+        Py_ssize_t sh_qr[1] = {4}, sh_th[1] = {3}, sh_p[2] = {3, 3};
+        not_taken = take_f64(PyTuple_GET_ITEM(est, 0), &b_est[3 * e], 1, sh_qr)
+            || take_f64(PyTuple_GET_ITEM(est, 1), &b_est[3 * e + 1], 1, sh_th)
+            || take_f64(PyTuple_GET_ITEM(est, 2), &b_est[3 * e + 2], 2, sh_p);
+    }
+    if (not_taken) {
+        result = Py_BuildValue("iOO", ATT_NOT_TAKEN, Py_None, Py_None);
+        goto done;
+    }
+    /* fuse()'s stacked inputs: stars (3n + 3n), q_rel (4T), theta (3T), C (9T); start
+     * (T + 1), keep (n), model (T), used (T) */
+    dwork = malloc((size_t)(6 * n + 16 * n_tr) * sizeof(double));
+    iwork = malloc((size_t)(n + 3 * n_tr + 1) * sizeof(long long));
+    if (dwork == NULL || iwork == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    double *measured = dwork, *catalog = dwork + 3 * n, *q_rel = dwork + 6 * n;
+    double *theta = q_rel + 4 * n_tr, *cov = theta + 3 * n_tr;
+    long long *start = iwork, *keep = iwork + n_tr + 1, *model = keep + n, *used = model + n_tr;
+    start[0] = 0;
+    for (Py_ssize_t t = 0; t < n_tr; t++) {
+        Py_ssize_t m = b_meas[t].view.shape[0];
+        start[t + 1] = start[t] + m;
+        memcpy(measured + 3 * start[t], b_meas[t].view.buf, (size_t)(3 * m) * sizeof(double));
+        memcpy(catalog + 3 * start[t], b_cat[t].view.buf, (size_t)(3 * m) * sizeof(double));
+        model[t] = (long long)prm[4 + 2 * n_tr + t];
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        keep[i] = 1;                                        /* every star kept to begin with */
+    }
+    /* tracker 0, the reference: q = 1, theta = 0, C = 0 */
+    memset(q_rel, 0, 4 * sizeof(double));
+    q_rel[3] = 1.0;
+    memset(theta, 0, 3 * sizeof(double));
+    memset(cov, 0, 9 * sizeof(double));
+    for (Py_ssize_t e = 0; e < n_tr - 1; e++) {
+        const Py_ssize_t t = e + 1;
+        memcpy(q_rel + 4 * t, b_est[3 * e].view.buf, 4 * sizeof(double));
+        memcpy(theta + 3 * t, b_est[3 * e + 1].view.buf, 3 * sizeof(double));
+        /* estimate_covariance_rad2's _sym: s = P + P^T; s *= 0.5 (the same operations) */
+        const double *p = STA_F64(b_est[3 * e + 2]);
+        for (int i = 0; i < 3; i++) {
+            for (int j = 0; j < 3; j++) {
+                cov[9 * t + 3 * i + j] = (p[3 * i + j] + p[3 * j + i]) * 0.5;
+            }
+        }
+    }
+    for (Py_ssize_t i = 0; i < n_bufs; i++) {               /* all read: copied above */
+        sta_release(&bufs[i]);
+    }
+    att_inputs in = {n, n_tr, measured, catalog, start, q_rel, theta, cov, prm + 4,
+                     prm + 4 + n_tr, model};
+    att_solution sol;
+    long long n_rejected = 0;
+    int status;
+    Py_BEGIN_ALLOW_THREADS
+    status = fuse_inputs(&in, 1, 1, &k_, keep, &sol, &n_rejected);
+    Py_END_ALLOW_THREADS
+    if (status < 0) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t t = 0; t < n_tr; t++) {
+        used[t] = 0;
+        for (long long i = start[t]; i < start[t + 1]; i++) {
+            used[t] += keep[i];
+        }
+    }
+    if (status == ATT_OK) {
+        memcpy(STA_F64(b_q), sol.q, 4 * sizeof(double));
+        memcpy(STA_F64(b_cov), sol.cov, 9 * sizeof(double));
+    }
+    result = matched_result(status, names, n_tr, start, used);
+done:
+    for (Py_ssize_t i = 0; i < n_bufs; i++) {
+        sta_release(&bufs[i]);
+    }
+    free(bufs);
+    free(dwork);
+    free(iwork);
+    sta_release(&b_params);
+    sta_release(&b_q);
+    sta_release(&b_cov);
+    Py_XDECREF(exps);
+    Py_XDECREF(ests);
+    Py_XDECREF(names);
     return result;
 }
 
@@ -784,6 +1055,16 @@ static PyMethodDef methods[] = {
      "C_t = sym(J_l(theta_t) cov_t J_l(theta_t)^T) (theta = 0: cov_t as it is).\n"
      "status 0: solved; 1: fewer than two non-parallel stars; 2: a singular 3x3 matrix.\n"
      "The fused attitude of one exposure with its outlier screen (core/attitude.py)."},
+    {"fuse_matched", (PyCFunction)(void (*)(void))fuse_matched, METH_FASTCALL,
+     "fuse_matched(exposures [T TrackerExposure: .stars.measured_unit, .stars.catalog_unit\n"
+     "             (m_t,3)], estimates [T-1 tuples (q_rel (4,), theta (3,), P (3,3))],\n"
+     "             params (4+3T,) [constants as fuse's, sigma (T,), bound (T,),\n"
+     "             model code (T,)], names [T], q_out (4,), cov_out (3,3))\n"
+     "    -> (status, stars_used {name: int}, stars_rejected {name: int})\n"
+     "fuse() with weight_alignment and reject_outliers on, tracker 0 the reference (q = 1,\n"
+     "theta = 0, P = 0), the stars stacked and each P symmetrised ((P + P^T) * 0.5) here.\n"
+     "status 0, 1, 2 as fuse's; 3: some array not C-contiguous float64 of its shape (nothing\n"
+     "computed; the dicts are None)."},
     {NULL, NULL, 0, NULL}
 };
 
@@ -795,5 +1076,11 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__attitude_c(void)
 {
+    s_stars = PyUnicode_InternFromString("stars");
+    s_measured_unit = PyUnicode_InternFromString("measured_unit");
+    s_catalog_unit = PyUnicode_InternFromString("catalog_unit");
+    if (s_stars == NULL || s_measured_unit == NULL || s_catalog_unit == NULL) {
+        return NULL;
+    }
     return PyModule_Create(&module);
 }

@@ -306,3 +306,41 @@ def test_an_engine_run_gives_the_old_calls_fused_attitudes(scenario, overrides, 
         _assert_same(got, want)
     assert new_drops == old_drops
     assert new_drops.get(DropReason.ATTITUDE_NOT_FUSED) == len(starve)
+
+
+def test_missing_estimates_raise_the_old_calls_error():
+    """Fewer estimates than aligned trackers: not the kernel's call; ``fuse``'s error (no
+    alignment estimate for the tracker)."""
+    names, noise, exposures, triples = _spread_case()
+    fusion = ExposureFusion(names[0], names, noise)
+    with pytest.raises(ValueError) as new:
+        fusion.fuse_arrays(exposures, triples[:1])
+    with pytest.raises(ValueError) as old:
+        fusion.fuse(exposures, _old_estimates(triples[:1]))
+    assert str(new.value) == str(old.value) and "no alignment estimate" in str(new.value)
+
+
+def test_fuse_matched_refuses_malformed_arguments():
+    """The kernel entry checks what its wrapper makes (lengths, the estimate tuples, the
+    parameter and output arrays, the exposures' attributes) and raises; no result written."""
+    kc = kernels.get("attitude_c")
+    names, noise, exposures, triples = _spread_case()
+    params = ExposureFusion(names[0], names, noise)._frame_params
+    q, c = np.full(4, 7.0), np.full((3, 3), 7.0)
+    bad_calls = [
+        (ValueError, (exposures[:2], triples, params, names, q, c)),           # T - 1 estimates
+        (ValueError, (exposures, [list(t) for t in triples], params, names, q, c)),  # tuples
+        (ValueError, (exposures, triples, params[:-1], names, q, c)),          # (4 + 3 T,)
+        (ValueError, (exposures, triples, params, names, q[:3], c)),           # q_out (4,)
+        (TypeError, (exposures, triples, params, names, q, c.T)),              # C-contiguous
+        (AttributeError, ([e.stars for e in exposures], triples, params, names, q, c)),
+        (TypeError, (exposures, triples, params, names, q)),                   # 6 arguments
+    ]
+    for err, args in bad_calls:
+        with pytest.raises(err):
+            kc.fuse_matched(*args)
+    bad_model = params.copy()
+    bad_model[-1] = 2.0                                                        # model code
+    with pytest.raises(ValueError, match="model codes"):
+        kc.fuse_matched(exposures, triples, bad_model, names, q, c)
+    assert np.all(q == 7.0) and np.all(c == 7.0)

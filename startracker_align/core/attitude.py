@@ -68,7 +68,9 @@ solution repeated, until none does (a misidentified star is degrees off).
 Implementations: :func:`fuse_attitude` / :func:`fuse_exposure_reference` are the readable
 form; :func:`fuse_exposure` runs either the numpy fast path (:class:`_PreparedTrackers`) or the
 compiled kernel ``core/csrc/_attitude_c.c`` (``core.kernels``), which starts Gauss–Newton from
-Davenport's q-method instead of the SVD (same optimum; why, in the C file's header).
+Davenport's q-method instead of the SVD (same optimum; why, in the C file's header). The
+engine calls :meth:`ExposureFusion.fuse_arrays`: the same kernel computation, bit for bit, in
+one call on the exposures and estimates as it holds them (``fuse_matched``).
 
 From an estimator to ``C_t`` (:func:`estimate_covariance_rad2`): the hybrid estimator publishes
 the GLS centre, so its GLS covariance is used; every other estimator's ``shape_rad2`` is read as

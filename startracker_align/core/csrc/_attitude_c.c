@@ -6,6 +6,11 @@
  * the whole star-rejection loop. The equations, symbols and their reasons are in the module
  * docstring of core/attitude.py; this file follows its numpy code step by step (same loop
  * order, same tests), and a property test (test/test_kernel_attitude.py) holds the two equal.
+ * Two entries: fuse() on stacked arrays (fuse_exposure's call), and fuse_matched(), the
+ * engine's (ExposureFusion.fuse_arrays): the same computation (fuse_inputs) on the exposures'
+ * star arrays and the estimates as they are, stacked and symmetrised here, the per-tracker
+ * star counts handed back as dicts -- the Python glue of the old call moved into this file
+ * (test/test_fuse_fast.py holds the two entries equal bit for bit).
  *
  * The one difference of method: the Wahba start. numpy takes the SVD of the attitude profile
  * B = U S V^T (LAPACK); here it is Davenport's q-method -- the quaternion of the largest

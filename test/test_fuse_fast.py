@@ -321,14 +321,14 @@ def test_missing_estimates_raise_the_old_calls_error():
 
 
 def test_fuse_matched_refuses_malformed_arguments():
-    """The kernel entry checks what its wrapper makes (lengths, the estimate tuples, the
-    parameter and output arrays, the exposures' attributes) and raises; no result written."""
+    """The kernel entry checks what its wrapper makes (the estimate tuples, the parameter and
+    output arrays, the exposures' attributes) and raises; no result written. Lengths other
+    than the names' it declines (status 3: ``fuse`` then raises its errors)."""
     kc = kernels.get("attitude_c")
     names, noise, exposures, triples = _spread_case()
     params = ExposureFusion(names[0], names, noise)._frame_params
     q, c = np.full(4, 7.0), np.full((3, 3), 7.0)
     bad_calls = [
-        (ValueError, (exposures[:2], triples, params, names, q, c)),           # T - 1 estimates
         (ValueError, (exposures, [list(t) for t in triples], params, names, q, c)),  # tuples
         (ValueError, (exposures, triples, params[:-1], names, q, c)),          # (4 + 3 T,)
         (ValueError, (exposures, triples, params, names, q[:3], c)),           # q_out (4,)
@@ -343,4 +343,7 @@ def test_fuse_matched_refuses_malformed_arguments():
     bad_model[-1] = 2.0                                                        # model code
     with pytest.raises(ValueError, match="model codes"):
         kc.fuse_matched(exposures, triples, bad_model, names, q, c)
+    for args in [(exposures[:2], triples, params, names, q, c),
+                 (exposures, triples[:1], params, names, q, c)]:
+        assert kc.fuse_matched(*args) == (3, None, None)
     assert np.all(q == 7.0) and np.all(c == 7.0)

@@ -589,15 +589,14 @@ class ExposureFusion:
         and the estimates as they are (no stacking, no :class:`AlignmentEstimate`), and gives
         the ``stars_used`` / ``stars_rejected`` dicts. An array that is not C-contiguous float64 of
         its shape (not the engine's: the star frames' are, the estimators' are) makes it
-        decline, and ``fuse`` runs on the converted arrays; so does a mismatch of lengths (for
-        ``fuse``'s errors) and the reference mode of ``core.kernels``.
+        decline, and ``fuse`` runs on the converted arrays; so do lengths other than ``names``'
+        (``fuse`` raises its errors) and the reference mode of ``core.kernels``.
         Raises:
             ValueError: fewer than two non-parallel stars (``fuse``'s message).
             numpy.linalg.LinAlgError: a singular matrix (as ``fuse``).
         """
         kc = kernels.get("attitude_c")
-        if kc is not None and len(exposures) == len(self.names) and \
-                len(estimates) == len(self.names) - 1:
+        if kc is not None:                      # (it checks the lengths: else declines)
             q, c = np.empty(4), np.empty((3, 3))
             status, used, rejected = kc.fuse_matched(exposures, estimates,
                                                      self._frame_params, self.names, q, c)
@@ -656,7 +655,8 @@ _KERNEL_CONSTANTS: FloatArray = np.array([MIN_SPREAD, OUTLIER_GATE_SIGMA, CONVER
 """The module's constants in the order the kernel takes them."""
 _KERNEL_OK, _KERNEL_TOO_FEW_STARS = 0, 1
 _KERNEL_NOT_TAKEN = 3
-"""``fuse_matched``' status for inputs it does not take as they are (nothing computed)."""
+"""``fuse_matched``' status for inputs it does not take as they are (nothing computed):
+other lengths than the names', an array not C-contiguous float64 of its shape."""
 _NOISE_MODEL_CODE: dict[str, int] = {"isotropic": 0, "polar_angles": 1}
 """The kernel's code of each noise model (``model`` argument)."""
 

@@ -804,8 +804,9 @@ done:
 /* ------------------------------------------------------------------------------------------ */
 /* fuse_matched: the engine's call, on the objects and arrays as the engine holds them */
 
-/* status of fuse_matched when an array is not as it takes them (nothing computed; the
- * caller's general route then stacks and converts them) */
+/* status of fuse_matched when its inputs are not as it takes them -- not T exposures and
+ * T - 1 estimates for the T names, or an array not C-contiguous float64 of its shape (nothing
+ * computed; the caller's general route then stacks and converts them, or raises) */
 enum { ATT_NOT_TAKEN = 3 };
 
 /* attribute names read by fuse_matched (interned once at import, never changed) */
@@ -903,11 +904,14 @@ static PyObject *fuse_matched(PyObject *self, PyObject *const *args, Py_ssize_t 
     if (exps == NULL || ests == NULL || names == NULL) {
         goto done;
     }
-    const Py_ssize_t n_tr = PySequence_Fast_GET_SIZE(exps);
-    if (n_tr < 1 || PySequence_Fast_GET_SIZE(names) != n_tr
-            || PySequence_Fast_GET_SIZE(ests) != n_tr - 1) {
-        PyErr_SetString(PyExc_ValueError, "expected T >= 1 exposures and names, and T - 1 "
-                        "estimates");
+    const Py_ssize_t n_tr = PySequence_Fast_GET_SIZE(names);
+    if (n_tr < 1) {
+        PyErr_SetString(PyExc_ValueError, "expected at least one tracker name");
+        goto done;
+    }
+    if (PySequence_Fast_GET_SIZE(exps) != n_tr || PySequence_Fast_GET_SIZE(ests) != n_tr - 1) {
+        /* not this call's: the caller's general route raises its errors */
+        result = Py_BuildValue("iOO", ATT_NOT_TAKEN, Py_None, Py_None);
         goto done;
     }
     Py_ssize_t sh_params[1] = {4 + 3 * n_tr}, sh_q[1] = {4}, sh_cov[2] = {3, 3};
@@ -1068,8 +1072,8 @@ static PyMethodDef methods[] = {
      "    -> (status, stars_used {name: int}, stars_rejected {name: int})\n"
      "fuse() with weight_alignment and reject_outliers on, tracker 0 the reference (q = 1,\n"
      "theta = 0, P = 0), the stars stacked and each P symmetrised ((P + P^T) * 0.5) here.\n"
-     "status 0, 1, 2 as fuse's; 3: some array not C-contiguous float64 of its shape (nothing\n"
-     "computed; the dicts are None)."},
+     "status 0, 1, 2 as fuse's; 3: not T exposures and T - 1 estimates, or some array not\n"
+     "C-contiguous float64 of its shape (nothing computed; the dicts are None)."},
     {NULL, NULL, 0, NULL}
 };
 

@@ -183,8 +183,8 @@ class FusedAttitude:
               stars_rejected: dict[str, int]) -> FusedAttitude:
         """``FusedAttitude(...)`` of the same values (equal to it, the same objects in it),
         for :meth:`ExposureFusion.fuse_arrays`, once per exposure: the frozen dataclass's
-        ``__init__`` sets each field by ``object.__setattr__`` (~0.4 µs of the six); its
-        fields live in the instance dict (no slots), filled here at once."""
+        ``__init__`` sets the six fields by one ``object.__setattr__`` each (~0.4 µs more);
+        they live in the instance dict (no slots), filled here at once."""
         made = object.__new__(cls)
         made.__dict__.update(stamp_ns=stamp_ns, reference=reference,
                              q_ref_in_icrf_xyzw=q_ref_in_icrf_xyzw,
@@ -591,6 +591,7 @@ class ExposureFusion:
         its shape (not the engine's: the star frames' are, the estimators' are) makes it
         decline, and ``fuse`` runs on the converted arrays; so do lengths other than ``names``'
         (``fuse`` raises its errors) and the reference mode of ``core.kernels``.
+
         Raises:
             ValueError: fewer than two non-parallel stars (``fuse``'s message).
             numpy.linalg.LinAlgError: a singular matrix (as ``fuse``).

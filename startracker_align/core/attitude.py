@@ -68,7 +68,9 @@ solution repeated, until none does (a misidentified star is degrees off).
 Implementations: :func:`fuse_attitude` / :func:`fuse_exposure_reference` are the readable
 form; :func:`fuse_exposure` runs either the numpy fast path (:class:`_PreparedTrackers`) or the
 compiled kernel ``core/csrc/_attitude_c.c`` (``core.kernels``), which starts Gauss–Newton from
-Davenport's q-method instead of the SVD (same optimum; why, in the C file's header).
+Davenport's q-method instead of the SVD (same optimum; why, in the C file's header). The
+engine calls :meth:`ExposureFusion.fuse_arrays`: the same kernel computation, bit for bit, in
+one call on the exposures and estimates as it holds them (``fuse_matched``).
 
 From an estimator to ``C_t`` (:func:`estimate_covariance_rad2`): the hybrid estimator publishes
 the GLS centre, so its GLS covariance is used; every other estimator's ``shape_rad2`` is read as
@@ -174,6 +176,21 @@ class FusedAttitude:
     covariance_rad2: FloatArray
     stars_used: dict[str, int]
     stars_rejected: dict[str, int]
+
+    @classmethod
+    def _made(cls, stamp_ns: int, reference: str, q_ref_in_icrf_xyzw: FloatArray,
+              covariance_rad2: FloatArray, stars_used: dict[str, int],
+              stars_rejected: dict[str, int]) -> FusedAttitude:
+        """``FusedAttitude(...)`` of the same values (equal to it, the same objects in it),
+        for :meth:`ExposureFusion.fuse_arrays`, once per exposure: the frozen dataclass's
+        ``__init__`` sets the six fields by one ``object.__setattr__`` each (~0.4 µs more);
+        they live in the instance dict (no slots), filled here at once."""
+        made = object.__new__(cls)
+        made.__dict__.update(stamp_ns=stamp_ns, reference=reference,
+                             q_ref_in_icrf_xyzw=q_ref_in_icrf_xyzw,
+                             covariance_rad2=covariance_rad2, stars_used=stars_used,
+                             stars_rejected=stars_rejected)
+        return made
 
 
 class NoiseLike(Protocol):
@@ -475,7 +492,11 @@ class ExposureFusion:
     noise, dict(zip(names[1:], estimates)), validate=False)``, the same result: compiled, the
     same kernel call on the same inputs (the noise arrays made here, not per exposure, the
     per-tracker estimates copied into arrays kept for them, no mappings built); else that call
-    itself. One fusion at a time per instance (the engine's are its own).
+    itself. ``fuse_arrays(exposures, estimates)`` (the engine's) is ``fuse`` of the
+    :class:`AlignmentEstimate` s of ``(q_rel, θ̂, P)`` triples, ``P`` an estimator's
+    ``estimate_covariance_rad2`` as it is, bit for bit, in one kernel call
+    (``attitude_c.fuse_matched``) on those arrays and the trackers' star arrays as they are.
+    One fusion at a time per instance (the engine's are its own).
 
     Args:
         reference: ``<ref>``, the first of ``names``.
@@ -499,6 +520,11 @@ class ExposureFusion:
         self._noise_arrays = _noise_arrays([m.sigma_rad for m in models],
                                            [m.model for m in models],
                                            [m.bound_rad for m in models])
+        #: ``fuse_matched``' parameters ``(4 + 3 T,)``: the constants, then σ, bound and model
+        #: code per tracker (the values of ``_noise_arrays``, one buffer instead of four)
+        sigma, model, bound = self._noise_arrays
+        self._frame_params = np.concatenate([_KERNEL_CONSTANTS, sigma, bound, model],
+                                            dtype=np.float64)
         n_tr = len(self.names)
         self._q_rel, self._theta = np.zeros((n_tr, 4)), np.zeros((n_tr, 3))    # (T, 4), (T, 3)
         self._cov = np.zeros((n_tr, 3, 3))                                      # (T, 3, 3)
@@ -549,6 +575,44 @@ class ExposureFusion:
         rejected = {name: m - used[name] for name, m in zip(self.names, counts)}
         return FusedAttitude(int(exposures[0].stamp_ns), self.reference, q, c, used, rejected)
 
+    def fuse_arrays(self, exposures: Sequence[TrackerExposure],
+                    estimates: Sequence[tuple[FloatArray, FloatArray, FloatArray]]
+                    ) -> FusedAttitude:
+        """``fuse(exposures, [AlignmentEstimate(q, θ, _sym(P)) for q, θ, P in estimates])``,
+        the same result bit for bit, with less work per exposure: ``exposures`` in the order of
+        ``names``, per aligned tracker (``names[1:]``) a tuple ``(q̂_rel (4,), θ̂ (3,), P
+        (3, 3))``, ``P`` the estimator's ``estimate_covariance_rad2`` before
+        :func:`estimate_covariance_rad2`'s symmetrisation (done in the kernel, the same
+        operations).
+
+        Compiled, one call of ``attitude_c.fuse_matched`` takes the exposures' star arrays
+        and the estimates as they are (no stacking, no :class:`AlignmentEstimate`), and gives
+        the ``stars_used`` / ``stars_rejected`` dicts. An array that is not C-contiguous float64 of
+        its shape (not the engine's: the star frames' are, the estimators' are) makes it
+        decline, and ``fuse`` runs on the converted arrays; so do lengths other than ``names``'
+        (``fuse`` raises its errors) and the reference mode of ``core.kernels``.
+
+        Raises:
+            ValueError: fewer than two non-parallel stars (``fuse``'s message).
+            numpy.linalg.LinAlgError: a singular matrix (as ``fuse``).
+        """
+        kc = kernels.get("attitude_c")
+        if kc is not None:                      # (it checks the lengths: else declines)
+            q, c = np.empty(4), np.empty((3, 3))
+            status, used, rejected = kc.fuse_matched(exposures, estimates,
+                                                     self._frame_params, self.names, q, c)
+            if status == _KERNEL_OK:
+                return FusedAttitude._made(int(exposures[0].stamp_ns), self.reference, q, c,
+                                           used, rejected)
+            if status == _KERNEL_TOO_FEW_STARS:
+                raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, "
+                                 f"got {sum(used.values())} ({used})")
+            if status != _KERNEL_NOT_TAKEN:     # what np.linalg.inv raises in the reference
+                raise np.linalg.LinAlgError("Singular matrix")
+        return self.fuse(exposures, [AlignmentEstimate(q_rel, theta,
+                                                       _sym(np.asarray(p, dtype=np.float64)))
+                                     for q_rel, theta, p in estimates])
+
 
 def _solve_exposure(inputs: Sequence[TrackerStars], bounds: Sequence[float],
                     weight_alignment: bool, reject_outliers: bool
@@ -591,6 +655,9 @@ _KERNEL_CONSTANTS: FloatArray = np.array([MIN_SPREAD, OUTLIER_GATE_SIGMA, CONVER
                                           float(MAX_ITERATIONS)])
 """The module's constants in the order the kernel takes them."""
 _KERNEL_OK, _KERNEL_TOO_FEW_STARS = 0, 1
+_KERNEL_NOT_TAKEN = 3
+"""``fuse_matched``' status for inputs it does not take as they are (nothing computed):
+other lengths than the names', an array not C-contiguous float64 of its shape."""
 _NOISE_MODEL_CODE: dict[str, int] = {"isotropic": 0, "polar_angles": 1}
 """The kernel's code of each noise model (``model`` argument)."""
 

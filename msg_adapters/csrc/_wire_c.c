@@ -154,6 +154,7 @@ static int get_quaternion_out(PyObject *obj, sta_buffer *out, Py_ssize_t rows, i
 
 static PyObject *wire_quaternion(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *raw, *out_obj;
     const char *want;
     Py_ssize_t want_len;
@@ -161,19 +162,28 @@ static PyObject *wire_quaternion(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "Oy#dO:quaternion", &raw, &want, &want_len, &limit, &out_obj)) {
         return NULL;
     }
-    sta_buffer out;
-    if (get_quaternion_out(out_obj, &out, 4, 1) != 0) {
+    enum { RAW, OUT, NBUF };
+    static const char *const names[NBUF] = {"raw", "out"};
+    static const unsigned char outputs[NBUF] = {[OUT] = 1};
+    sta_buffer b[NBUF];
+    memset(b, 0, sizeof(b));
+    if (get_quaternion_out(out_obj, &b[OUT], 4, 1) != 0) {
         return NULL;
     }
-    Py_buffer view;
+    b[RAW].held = WIRE_LITTLE_ENDIAN_HOST && get_bytes(raw, &b[RAW].view);
+    if (sta_outputs_disjoint(b, outputs, names, NBUF, "quaternion") != 0) {
+        sta_release(&b[RAW]);
+        sta_release(&b[OUT]);
+        return NULL;
+    }
     long long stamp_ns = 0;
     int ok = 0;
-    if (WIRE_LITTLE_ENDIAN_HOST && get_bytes(raw, &view)) {
-        ok = read_quaternion((const unsigned char *)view.buf, (size_t)view.len, want,
-                             (size_t)want_len, limit, 0, &stamp_ns, STA_F64(out));
-        PyBuffer_Release(&view);
+    if (b[RAW].held) {
+        ok = read_quaternion((const unsigned char *)b[RAW].view.buf, (size_t)b[RAW].view.len,
+                             want, (size_t)want_len, limit, 0, &stamp_ns, STA_F64(b[OUT]));
     }
-    sta_release(&out);
+    sta_release(&b[RAW]);
+    sta_release(&b[OUT]);
     if (!ok) {
         Py_RETURN_NONE;
     }
@@ -182,6 +192,7 @@ static PyObject *wire_quaternion(PyObject *self, PyObject *args)
 
 static PyObject *wire_quaternion_batch(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *raws_obj, *out_obj;
     const char *want;
     Py_ssize_t want_len;
@@ -215,34 +226,53 @@ static PyObject *wire_quaternion_batch(PyObject *self, PyObject *args)
         size_t at = end + ((8 - ((end - 4) & 7)) & 7);
         homogeneous = at + 32 <= (size_t)length;
     }
-    PyObject *stamps = PyList_New(count);
+    /* every message's bytes taken first, and none may share a byte with out (kernel_common.h,
+     * sta_outputs_disjoint: a row written would change a message not yet read) */
+    PyObject *stamps = NULL, *result = NULL;
+    sta_buffer *views = PyMem_Calloc(count > 0 ? (size_t)count : 1, sizeof(sta_buffer));
+    if (views == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < count; i++) {
+        views[i].held = WIRE_LITTLE_ENDIAN_HOST && get_bytes(items[i], &views[i].view);
+        if (views[i].held && sta_overlap(&views[i].view, &out.view)) {
+            PyErr_Format(PyExc_ValueError, "quaternion_batch: out overlaps raws[%zd] (outputs "
+                         "must be arrays of their own)", i);
+            goto done;
+        }
+    }
+    stamps = PyList_New(count);
     if (stamps == NULL) {
-        sta_release(&out);
-        Py_DECREF(raws);
-        return NULL;
+        goto done;
     }
     double *q = STA_F64(out);
     for (Py_ssize_t i = 0; i < count; i++) {
-        Py_buffer view;
         long long stamp_ns = 0;
         int ok = 0;
-        if (WIRE_LITTLE_ENDIAN_HOST && get_bytes(items[i], &view)) {
-            ok = read_quaternion((const unsigned char *)view.buf, (size_t)view.len, want,
-                                 (size_t)want_len, limit, homogeneous, &stamp_ns, q + 4 * i);
-            PyBuffer_Release(&view);
+        if (views[i].held) {
+            ok = read_quaternion((const unsigned char *)views[i].view.buf,
+                                 (size_t)views[i].view.len, want, (size_t)want_len, limit,
+                                 homogeneous, &stamp_ns, q + 4 * i);
         }
         PyObject *value = ok ? PyLong_FromLongLong(stamp_ns) : Py_NewRef(Py_None);
         if (value == NULL) {
-            Py_DECREF(stamps);
-            sta_release(&out);
-            Py_DECREF(raws);
-            return NULL;
+            goto done;
         }
         PyList_SET_ITEM(stamps, i, value);
     }
+    result = Py_BuildValue("(NO)", PyBool_FromLong(homogeneous), stamps);
+done:
+    if (views != NULL) {
+        for (Py_ssize_t i = 0; i < count; i++) {
+            sta_release(&views[i]);
+        }
+        PyMem_Free(views);
+    }
+    Py_XDECREF(stamps);
     sta_release(&out);
     Py_DECREF(raws);
-    return Py_BuildValue("(NN)", PyBool_FromLong(homogeneous), stamps);
+    return result;
 }
 
 /* -- stars PointCloud2 --------------------------------------------------------------------- */
@@ -373,11 +403,21 @@ static int stars_proven(const unsigned char *data, size_t n_points, double limit
     return ok;
 }
 
-/* Copy the columns of the proven points into the four arrays `alloc(n)` made: returns
- * (stamp_ns, stars), or NULL with the error set. */
-static PyObject *stars_value(const unsigned char *data, size_t n_points, long long stamp_ns,
-                             PyObject *alloc)
+/* The buffers stars_value takes: the message's bytes, then the four arrays it fills. */
+enum { ST_RAW, ST_MEASURED, ST_CATALOG, ST_ID, ST_MAGNITUDE, ST_NBUF };
+
+/* Copy the columns of the proven points at b[ST_RAW]'s `data_at` into the four arrays
+ * `alloc(n)` made: returns (stamp_ns, stars), None (declined), or NULL with the error set
+ * (ValueError when an array shares a byte with the message or another array: `func` named).
+ * alloc is Python code run after the proof: a message whose bytes it could change (anything
+ * but a `bytes` object) is proven again, on the same held buffer, before the copy. */
+static PyObject *stars_value(sta_buffer *b, size_t n_points, size_t data_at, long long stamp_ns,
+                             const char *want, size_t want_len, long long max_points,
+                             double limit, PyObject *raw, PyObject *alloc, const char *func)
 {
+    static const char *const names[ST_NBUF] = {"raw", "measured", "catalog", "star_id",
+                                               "magnitude"};
+    static const unsigned char outputs[ST_NBUF] = {0, 1, 1, 1, 1};
     Py_ssize_t n = (Py_ssize_t)n_points;
     PyObject *made = PyObject_CallFunction(alloc, "n", n);
     if (made == NULL) {
@@ -389,65 +429,85 @@ static PyObject *stars_value(const unsigned char *data, size_t n_points, long lo
         Py_DECREF(made);
         return NULL;
     }
-    sta_buffer measured = {.held = 0}, catalog = {.held = 0}, star_id = {.held = 0},
-               magnitude = {.held = 0};
     Py_ssize_t shape_m[2] = {n, 3}, shape_c[2] = {n, 3}, shape_i[1] = {n}, shape_g[1] = {n};
     PyObject *result = NULL;
-    if (sta_get_f64(PyTuple_GET_ITEM(made, 1), &measured, "measured", 2, shape_m, 1) == 0 &&
-        sta_get_f64(PyTuple_GET_ITEM(made, 2), &catalog, "catalog", 2, shape_c, 1) == 0 &&
-        sta_get(PyTuple_GET_ITEM(made, 3), &star_id, "star_id", "I", 4, 1, shape_i, 1) == 0 &&
-        sta_get(PyTuple_GET_ITEM(made, 4), &magnitude, "magnitude", "f", 4, 1, shape_g, 1)
-            == 0) {
-        unsigned char *m = measured.view.buf, *c = catalog.view.buf;
-        unsigned char *i_out = star_id.view.buf, *g = magnitude.view.buf;
-        for (size_t i = 0; i < n_points; i++) {
-            const unsigned char *p = data + i * WIRE_POINT_STEP;
-            memcpy(m + 24 * i, p, 24);
-            memcpy(c + 24 * i, p + 24, 24);
-            memcpy(i_out + 4 * i, p + 48, 4);
-            memcpy(g + 4 * i, p + 52, 4);
+    if (sta_get_f64(PyTuple_GET_ITEM(made, 1), &b[ST_MEASURED], "measured", 2, shape_m, 1) == 0
+        && sta_get_f64(PyTuple_GET_ITEM(made, 2), &b[ST_CATALOG], "catalog", 2, shape_c, 1) == 0
+        && sta_get(PyTuple_GET_ITEM(made, 3), &b[ST_ID], "star_id", "I", 4, 1, shape_i, 1) == 0
+        && sta_get(PyTuple_GET_ITEM(made, 4), &b[ST_MAGNITUDE], "magnitude", "f", 4, 1, shape_g,
+                   1) == 0
+        && sta_outputs_disjoint(b, outputs, names, ST_NBUF, func) == 0) {
+        const unsigned char *raw_b = b[ST_RAW].view.buf;
+        int proven = 1;
+        if (!PyBytes_CheckExact(raw)) {
+            long long stamp_again;
+            size_t n_again, at_again;
+            proven = read_cloud_head(raw_b, (size_t)b[ST_RAW].view.len, want, want_len,
+                                     max_points, &stamp_again, &n_again, &at_again)
+                     && stamp_again == stamp_ns && n_again == n_points && at_again == data_at;
+            proven = proven ? stars_proven(raw_b + data_at, n_points, limit) : 0;
         }
-        result = Py_BuildValue("(LO)", stamp_ns, PyTuple_GET_ITEM(made, 0));
+        if (proven < 0) {
+            result = NULL;
+        } else if (!proven) {
+            result = Py_NewRef(Py_None);
+        } else {
+            const unsigned char *data = raw_b + data_at;
+            unsigned char *m = b[ST_MEASURED].view.buf, *c = b[ST_CATALOG].view.buf;
+            unsigned char *i_out = b[ST_ID].view.buf, *g = b[ST_MAGNITUDE].view.buf;
+            for (size_t i = 0; i < n_points; i++) {
+                const unsigned char *p = data + i * WIRE_POINT_STEP;
+                memcpy(m + 24 * i, p, 24);
+                memcpy(c + 24 * i, p + 24, 24);
+                memcpy(i_out + 4 * i, p + 48, 4);
+                memcpy(g + 4 * i, p + 52, 4);
+            }
+            result = Py_BuildValue("(LO)", stamp_ns, PyTuple_GET_ITEM(made, 0));
+        }
     }
-    sta_release(&measured);
-    sta_release(&catalog);
-    sta_release(&star_id);
-    sta_release(&magnitude);
+    for (int q = ST_MEASURED; q < ST_NBUF; q++) {
+        sta_release(&b[q]);
+    }
     Py_DECREF(made);
     return result;
 }
 
 /* One cloud: (stamp_ns, stars), None (declined), or NULL with an error set. */
 static PyObject *read_stars(PyObject *raw, const char *want, size_t want_len,
-                            long long max_points, double limit, PyObject *alloc)
+                            long long max_points, double limit, PyObject *alloc,
+                            const char *func)
 {
-    Py_buffer view;
-    if (!WIRE_LITTLE_ENDIAN_HOST || !get_bytes(raw, &view)) {
+    sta_buffer b[ST_NBUF];
+    memset(b, 0, sizeof(b));
+    if (!WIRE_LITTLE_ENDIAN_HOST || !get_bytes(raw, &b[ST_RAW].view)) {
         Py_RETURN_NONE;
     }
-    const unsigned char *b = view.buf;
+    b[ST_RAW].held = 1;
+    const unsigned char *data = b[ST_RAW].view.buf;
     long long stamp_ns;
     size_t n_points, data_at;
     PyObject *result;
-    if (!read_cloud_head(b, (size_t)view.len, want, want_len, max_points, &stamp_ns,
-                         &n_points, &data_at)) {
+    if (!read_cloud_head(data, (size_t)b[ST_RAW].view.len, want, want_len, max_points,
+                         &stamp_ns, &n_points, &data_at)) {
         result = Py_NewRef(Py_None);
     } else {
-        int proven = stars_proven(b + data_at, n_points, limit);
+        int proven = stars_proven(data + data_at, n_points, limit);
         if (proven < 0) {
             result = NULL;
         } else if (!proven) {
             result = Py_NewRef(Py_None);
         } else {
-            result = stars_value(b + data_at, n_points, stamp_ns, alloc);
+            result = stars_value(b, n_points, data_at, stamp_ns, want, want_len, max_points,
+                                 limit, raw, alloc, func);
         }
     }
-    PyBuffer_Release(&view);
+    sta_release(&b[ST_RAW]);
     return result;
 }
 
 static PyObject *wire_stars(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *raw, *alloc;
     const char *want;
     Py_ssize_t want_len;
@@ -457,11 +517,12 @@ static PyObject *wire_stars(PyObject *self, PyObject *args)
                           &alloc)) {
         return NULL;
     }
-    return read_stars(raw, want, (size_t)want_len, max_points, limit, alloc);
+    return read_stars(raw, want, (size_t)want_len, max_points, limit, alloc, "stars");
 }
 
 static PyObject *wire_stars_batch(PyObject *self, PyObject *args)
 {
+    (void)self;
     PyObject *raws_obj, *alloc;
     const char *want;
     Py_ssize_t want_len;
@@ -483,7 +544,8 @@ static PyObject *wire_stars_batch(PyObject *self, PyObject *args)
     }
     for (Py_ssize_t i = 0; i < count; i++) {
         PyObject *value = read_stars(PySequence_Fast_GET_ITEM(raws, i), want,
-                                     (size_t)want_len, max_points, limit, alloc);
+                                     (size_t)want_len, max_points, limit, alloc,
+                                     "stars_batch");
         if (value == NULL) {
             Py_DECREF(out);
             Py_DECREF(raws);
@@ -520,7 +582,7 @@ static PyMethodDef wire_methods[] = {
 static struct PyModuleDef wire_module = {
     PyModuleDef_HEAD_INIT, "_wire_c",
     "Compiled one-step reader of serialized tracker messages (see msg_adapters.wire).", -1,
-    wire_methods,
+    wire_methods, NULL, NULL, NULL, NULL,
 };
 
 PyMODINIT_FUNC PyInit__wire_c(void)

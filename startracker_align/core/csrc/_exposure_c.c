@@ -27,14 +27,13 @@
  *
  * Arrays come through the buffer protocol (kernel_common.h); every shape is checked exactly,
  * every star index range-checked before use, the constants checked (finite, the iteration
- * counts integers >= 1), and no output may share memory with another argument (ValueError). Scratch: malloc'ed once per call, freed on every
+ * counts integers >= 1), and no output may share memory with another argument (ValueError,
+ * kernel_common.h's sta_outputs_disjoint). Scratch: malloc'ed once per call, freed on every
  * path. No global mutable state.
  */
 #include "pairs_impl.h"
 #include "polytope_impl.h"
 #include "mvee_impl.h"
-
-#include <stdint.h>
 
 /* hybrid_step's status */
 #define EXPOSURE_CHANGED 0      /* the set was cut: outputs (m', N') rows of the out_* arrays */
@@ -68,38 +67,6 @@ static int exp_indices_ok(const long long *idx, Py_ssize_t n, Py_ssize_t m, cons
             PyErr_Format(PyExc_ValueError, "%s[%zd] = %lld is not a star index in [0, %zd)",
                          name, l, idx[l], m);
             return 0;
-        }
-    }
-    return 1;
-}
-
-/* Whether no output (out[p] != 0) shares a byte with any other buffer taken (else ValueError):
- * an output that aliases an input (or another output) would change it under the kernels
- * between the checks and the reads -- a star index, a source row -- and make them read out of
- * bounds. */
-static int exp_disjoint(const sta_buffer *b, const unsigned char *out, const char *const *names,
-                        int count)
-{
-    /* the byte ranges as integers (comparing pointers into different objects is undefined) */
-    uintptr_t lo[64], hi[64];
-    int idx[64], nb = 0;
-    for (int q = 0; q < count && q < 64; q++) {
-        if (b[q].held && b[q].view.len > 0) {
-            lo[nb] = (uintptr_t)b[q].view.buf;
-            hi[nb] = lo[nb] + (uintptr_t)b[q].view.len;
-            idx[nb++] = q;
-        }
-    }
-    for (int p = 0; p < nb; p++) {
-        if (!out[idx[p]]) {
-            continue;
-        }
-        for (int q = 0; q < nb; q++) {
-            if (q != p && !(out[idx[q]] && q < p) && lo[p] < hi[q] && lo[q] < hi[p]) {
-                PyErr_Format(PyExc_ValueError, "hybrid_step: %s overlaps %s (outputs must be "
-                             "arrays of their own)", names[idx[p]], names[idx[q]]);
-                return 0;
-            }
         }
     }
     return 1;
@@ -202,7 +169,6 @@ static const char *const exp_names[] = {
 /* one name an argument (C99 has no _Static_assert: a negative array size fails the build) */
 typedef char exp_names_cover_the_arguments[
     sizeof(exp_names) / sizeof(exp_names[0]) == A_COUNT ? 1 : -1];
-typedef char exp_disjoint_takes_them_all[A_COUNT <= 64 ? 1 : -1];     /* its arrays of 64 */
 
 static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
@@ -275,7 +241,10 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
         [A_OUT_A] = 1, [A_OUT_B] = 1, [A_OUT_V] = 1, [A_OUT_SRC] = 1, [A_INFO] = 1, [A_VEC] = 1,
         [A_OUT_LAM] = 1, [A_OUT_ETA] = 1, [A_OUT_THETA] = 1, [A_OUT_COV] = 1,
         [A_OUT_GSHAPE] = 1, [A_OUT_W] = 1, [A_OUT_CENTER] = 1, [A_OUT_SHAPE] = 1};
-    if (!exp_disjoint(b, outputs, exp_names, A_COUNT)) goto fail;
+    /* an output aliasing an input (or another output) would change it under the kernels
+     * between the checks and the reads -- a star index, a source row -- and make them read out
+     * of bounds (kernel_common.h) */
+    if (sta_outputs_disjoint(b, outputs, exp_names, A_COUNT, "hybrid_step") != 0) goto fail;
     const Py_ssize_t m1 = s_rm[0], m2 = s_om[0], m = s_a[0], nv0 = s_v[0];
     const long long *ri = STA_I64(b[A_RIDX]), *oi = STA_I64(b[A_OIDX]);
     if (!exp_indices_ok(ri, n, m1, "ref_index") || !exp_indices_ok(oi, n, m2, "other_index")) {

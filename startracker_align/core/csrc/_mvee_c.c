@@ -1,6 +1,7 @@
 /*
  * _mvee_c.c -- compiled kernel of core/mvee.py: the Python entry points (argument parsing and
- * exact shape checks through the buffer protocol); the fit itself, and how it follows the numpy
+ * exact shape checks through the buffer protocol; no output may share memory with another
+ * argument: ValueError, before any work); the fit itself, and how it follows the numpy
  * reference, is in mvee_impl.h (shared with _exposure_c.c).
  */
 #include "mvee_impl.h"
@@ -34,8 +35,12 @@ static PyObject *mv_fit(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "max_iterations and resync_period must be >= 1");
         return NULL;
     }
-    sta_buffer b_points = {0}, b_center = {0}, b_weights = {0};
-    sta_buffer b_uw = {0}, b_uc = {0}, b_us = {0};
+    enum { POINTS, CENTER, WEIGHTS, OUT_W, OUT_C, OUT_S, NBUF };
+    static const char *const names[NBUF] = {"points", "center", "weights", "out_weights",
+                                            "out_center", "out_shape"};
+    static const unsigned char outputs[NBUF] = {[OUT_W] = 1, [OUT_C] = 1, [OUT_S] = 1};
+    sta_buffer b[NBUF];
+    memset(b, 0, sizeof(b));
     PyObject *result = NULL;
     int status = MV_USE_REFERENCE;
     Py_ssize_t iterations = 0;
@@ -44,24 +49,27 @@ static PyObject *mv_fit(PyObject *self, PyObject *args)
     const int centered = o_center != Py_None;
 
     Py_ssize_t sh_points[2] = {-1, MV_DIM};
-    if (sta_get_f64(o_points, &b_points, "points", 2, sh_points, 0) != 0) {
+    if (sta_get_f64(o_points, &b[POINTS], "points", 2, sh_points, 0) != 0) {
         goto done;
     }
     const Py_ssize_t npts = sh_points[0];
     Py_ssize_t sh_c[1] = {MV_DIM};
-    if (centered && sta_get_f64(o_center, &b_center, "center", 1, sh_c, 0) != 0) {
+    if (centered && sta_get_f64(o_center, &b[CENTER], "center", 1, sh_c, 0) != 0) {
         goto done;
     }
     Py_ssize_t sh_w[1] = {npts};
-    if (o_weights != Py_None && sta_get_f64(o_weights, &b_weights, "weights", 1, sh_w, 0) != 0) {
+    if (o_weights != Py_None && sta_get_f64(o_weights, &b[WEIGHTS], "weights", 1, sh_w, 0) != 0) {
         goto done;
     }
     Py_ssize_t sh_uw[1] = {npts};
     Py_ssize_t sh_uc[1] = {MV_DIM};
     Py_ssize_t sh_us[2] = {MV_DIM, MV_DIM};
-    if (sta_get_f64(o_uw, &b_uw, "out_weights", 1, sh_uw, 1) != 0 ||
-        sta_get_f64(o_uc, &b_uc, "out_center", 1, sh_uc, 1) != 0 ||
-        sta_get_f64(o_us, &b_us, "out_shape", 2, sh_us, 1) != 0) {
+    if (sta_get_f64(o_uw, &b[OUT_W], "out_weights", 1, sh_uw, 1) != 0 ||
+        sta_get_f64(o_uc, &b[OUT_C], "out_center", 1, sh_uc, 1) != 0 ||
+        sta_get_f64(o_us, &b[OUT_S], "out_shape", 2, sh_us, 1) != 0) {
+        goto done;
+    }
+    if (sta_outputs_disjoint(b, outputs, names, NBUF, "fit") != 0) {
         goto done;
     }
     if (npts < (centered ? MV_DIM : MV_DIM + 1)) {
@@ -69,23 +77,20 @@ static PyObject *mv_fit(PyObject *self, PyObject *args)
                      centered ? MV_DIM : MV_DIM + 1, npts);
         goto done;
     }
-    const double *v = STA_F64(b_points);
-    const double *w = o_weights != Py_None ? STA_F64(b_weights) : NULL;
-    double *u = STA_F64(b_uw);
-    double *center_out = STA_F64(b_uc);
-    double *shape_out = STA_F64(b_us);
-    if (mv_fit_core(v, npts, centered ? STA_F64(b_center) : NULL, w, &prm, u, center_out,
+    const double *v = STA_F64(b[POINTS]);
+    const double *w = o_weights != Py_None ? STA_F64(b[WEIGHTS]) : NULL;
+    double *u = STA_F64(b[OUT_W]);
+    double *center_out = STA_F64(b[OUT_C]);
+    double *shape_out = STA_F64(b[OUT_S]);
+    if (mv_fit_core(v, npts, centered ? STA_F64(b[CENTER]) : NULL, w, &prm, u, center_out,
                     shape_out, &status, &iterations, &ratio, &margin) != 0) {
         goto done;
     }
     result = Py_BuildValue("(indd)", status, iterations, ratio, margin);
 done:
-    sta_release(&b_points);
-    sta_release(&b_center);
-    sta_release(&b_weights);
-    sta_release(&b_uw);
-    sta_release(&b_uc);
-    sta_release(&b_us);
+    for (int q = 0; q < NBUF; q++) {
+        sta_release(&b[q]);
+    }
     return result;
 }
 

@@ -1,7 +1,8 @@
 /*
  * _pairs_c.c -- compiled kernel of the per-exposure pair numerics (issue 11): the Python entry
  * points (argument parsing, exact shape and star-index checks through the buffer protocol of
- * kernel_common.h); the computations are pairs_impl.h's (shared with _exposure_c.c), where the
+ * kernel_common.h, no output sharing memory with another argument: ValueError, before any
+ * work); the computations are pairs_impl.h's (shared with _exposure_c.c), where the
  * numpy references each follows are listed.
  *
  *   build()           pairs_build_core        measurement.build_pair_measurements
@@ -56,6 +57,11 @@ static PyObject *pairs_build(PyObject *self, PyObject *args)
     }
     enum { REF_MEAS, REF_CAT, OTH_MEAS, OTH_CAT, QNOM, THETA, I_IDX, J_IDX, INNOV, H, NOISE,
            COSCAT, RMEAS, SHAT, LINEAR, NBUF };
+    static const char *const names[NBUF] = {
+        "ref_meas", "ref_cat", "other_meas", "other_cat", "q_nom", "theta", "i", "j",
+        "innovation", "h", "noise_bound", "cos_cat", "r_meas", "s_hat", "linear"};
+    static const unsigned char outputs[NBUF] = {
+        [INNOV] = 1, [H] = 1, [NOISE] = 1, [COSCAT] = 1, [RMEAS] = 1, [SHAT] = 1, [LINEAR] = 1};
     sta_buffer b[NBUF];
     memset(b, 0, sizeof(b));
     Py_ssize_t s_rm[2] = {-1, 3}, s_om[2] = {-1, 3}, s_q[1] = {4}, s_t[1] = {3}, s_i[1] = {-1};
@@ -80,6 +86,7 @@ static PyObject *pairs_build(PyObject *self, PyObject *args)
     if (sta_get_f64(o[SHAT], &b[SHAT], "s_hat", 2, s_n3, 1) != 0) goto fail;
     const int want_linear = o[LINEAR] != Py_None;
     if (want_linear && sta_get_f64(o[LINEAR], &b[LINEAR], "linear", 1, s_n, 1) != 0) goto fail;
+    if (sta_outputs_disjoint(b, outputs, names, NBUF, "build") != 0) goto fail;
     const Py_ssize_t m1 = s_rm[0], m2 = s_om[0];
     const long long *ii = STA_I64(b[I_IDX]), *jj = STA_I64(b[J_IDX]);
     if (check_indices(ii, n, m1, "i") != 0 || check_indices(jj, n, m2, "j") != 0) goto fail;
@@ -123,6 +130,10 @@ static PyObject *pairs_information(PyObject *self, PyObject *args)
         return NULL;
     }
     enum { REF_MEAS, OTH_MEAS, QNOM, THETA, RIDX, OIDX, RMEAS, SHAT, H, Y, INFO, VEC, NBUF };
+    static const char *const names[NBUF] = {
+        "ref_meas", "other_meas", "q_nom", "theta", "ref_index", "other_index", "r_meas",
+        "s_hat", "h", "y", "info", "vec"};
+    static const unsigned char outputs[NBUF] = {[INFO] = 1, [VEC] = 1};
     sta_buffer b[NBUF];
     memset(b, 0, sizeof(b));
     Py_ssize_t s_rm[2] = {-1, 3}, s_om[2] = {-1, 3}, s_q[1] = {4}, s_t[1] = {3}, s_i[1] = {-1};
@@ -141,6 +152,7 @@ static PyObject *pairs_information(PyObject *self, PyObject *args)
     if (sta_get_f64(o[Y], &b[Y], "y", 1, s_n, 0) != 0) goto fail;
     if (sta_get_f64(o[INFO], &b[INFO], "info", 2, s_33, 1) != 0) goto fail;
     if (sta_get_f64(o[VEC], &b[VEC], "vec", 1, s_3, 1) != 0) goto fail;
+    if (sta_outputs_disjoint(b, outputs, names, NBUF, "information") != 0) goto fail;
     const Py_ssize_t m1 = s_rm[0], m2 = s_om[0];
     const long long *ri = STA_I64(b[RIDX]), *oi = STA_I64(b[OIDX]);
     if (check_indices(ri, n, m1, "ref_index") != 0 ||
@@ -176,6 +188,9 @@ static PyObject *pairs_strips(PyObject *self, PyObject *args)
         return NULL;
     }
     enum { H, Y, NOISE, LO, HI, DELTA, BAD, ROWS, OFFS, NBUF };
+    static const char *const names[NBUF] = {"h", "y", "noise_bound", "lo", "hi", "delta", "bad",
+                                            "rows", "offsets"};
+    static const unsigned char outputs[NBUF] = {[DELTA] = 1, [BAD] = 1, [ROWS] = 1, [OFFS] = 1};
     sta_buffer b[NBUF];
     memset(b, 0, sizeof(b));
     Py_ssize_t s_h[2] = {-1, 3};
@@ -190,6 +205,7 @@ static PyObject *pairs_strips(PyObject *self, PyObject *args)
     if (sta_get(o[BAD], &b[BAD], "bad", "?", 1, 1, s_n, 1) != 0) goto fail;
     if (sta_get_f64(o[ROWS], &b[ROWS], "rows", 2, s_2n3, 1) != 0) goto fail;
     if (sta_get_f64(o[OFFS], &b[OFFS], "offsets", 1, s_2n, 1) != 0) goto fail;
+    if (sta_outputs_disjoint(b, outputs, names, NBUF, "strips") != 0) goto fail;
     Py_ssize_t n_bad = pairs_strips_core(STA_F64(b[H]), STA_F64(b[Y]), STA_F64(b[NOISE]),
                                          STA_F64(b[LO]), STA_F64(b[HI]), n, lin_term, rtol,
                                          STA_F64(b[DELTA]), (unsigned char *)b[BAD].view.buf,
@@ -221,10 +237,12 @@ static PyObject *pairs_gls_assimilate(PyObject *self, PyObject *args)
         return NULL;
     }
     enum { LAM, ETA, INFO, VEC, OLAM, OETA, OTH, OCOV, OSH, NBUF };
-    static const char *names[NBUF] = {"information", "info_vector", "info", "vec",
-                                      "out_information", "out_vector", "out_theta",
-                                      "out_covariance", "out_shape"};
+    static const char *const names[NBUF] = {"information", "info_vector", "info", "vec",
+                                            "out_information", "out_vector", "out_theta",
+                                            "out_covariance", "out_shape"};
     static const int is_matrix[NBUF] = {1, 0, 1, 0, 1, 0, 0, 1, 1};
+    static const unsigned char outputs[NBUF] = {[OLAM] = 1, [OETA] = 1, [OTH] = 1, [OCOV] = 1,
+                                                [OSH] = 1};
     sta_buffer b[NBUF];
     memset(b, 0, sizeof(b));
     for (int k = 0; k < NBUF; k++) {
@@ -234,6 +252,7 @@ static PyObject *pairs_gls_assimilate(PyObject *self, PyObject *args)
             goto fail;
         }
     }
+    if (sta_outputs_disjoint(b, outputs, names, NBUF, "gls_assimilate") != 0) goto fail;
     int status = pairs_gls_core(STA_F64(b[LAM]), STA_F64(b[ETA]), STA_F64(b[INFO]),
                                 STA_F64(b[VEC]), scale, STA_F64(b[OLAM]), STA_F64(b[OETA]),
                                 STA_F64(b[OTH]), STA_F64(b[OCOV]), STA_F64(b[OSH]));

@@ -1,6 +1,7 @@
 /*
  * _polytope_c.c -- compiled kernel of core/polytope.py (FeasiblePolytope): the Python entry
- * points (argument parsing and exact shape checks through the buffer protocol); the
+ * points (argument parsing and exact shape checks through the buffer protocol; no output may
+ * share memory with another argument: ValueError, before any work); the
  * computations, and the account of how they reproduce the numpy reference bit for bit, are in
  * polytope_impl.h (shared with _exposure_c.c).
  */
@@ -50,6 +51,13 @@ static PyObject *py_intersect(PyObject *self, PyObject *args)
     Py_ssize_t sos[1] = {sov[0]};
     int want_source = o[8] != Py_None;
     if (want_source && sta_get_i64(o[8], &buf[8], "out_source", 1, sos, 1) != 0) {
+        goto fail;
+    }
+    static const char *const names[9] = {"normals", "offsets", "vertices", "rows", "beta",
+                                         "out_normals", "out_offsets", "out_vertices",
+                                         "out_source"};
+    static const unsigned char outputs[9] = {0, 0, 0, 0, 0, 1, 1, 1, 1};
+    if (sta_outputs_disjoint(buf, outputs, names, 9, "intersect") != 0) {
         goto fail;
     }
     Py_ssize_t m = sa[0], nv0 = sv[0], n = sr[0];
@@ -104,6 +112,12 @@ static PyObject *py_widened(PyObject *self, PyObject *args)
     sov[0] = sv[0];
     if (sta_get_f64(o[3], &buf[3], "out_offsets", 1, sob, 1) != 0
         || sta_get_f64(o[4], &buf[4], "out_vertices", 2, sov, 1) != 0) {
+        goto fail;
+    }
+    static const char *const names[5] = {"normals", "offsets", "vertices", "out_offsets",
+                                         "out_vertices"};
+    static const unsigned char outputs[5] = {0, 0, 0, 1, 1};
+    if (sta_outputs_disjoint(buf, outputs, names, 5, "widened") != 0) {
         goto fail;
     }
     if (sv[0] < 1) {
@@ -208,6 +222,11 @@ static PyObject *py_support_range(PyObject *self, PyObject *args)
         || sta_get_f64(o[3], &buf[3], "hi", 1, shi, 1) != 0) {
         goto fail;
     }
+    static const char *const names[4] = {"rows", "vertices", "lo", "hi"};
+    static const unsigned char outputs[4] = {0, 0, 1, 1};
+    if (sta_outputs_disjoint(buf, outputs, names, 4, "support_range") != 0) {
+        goto fail;
+    }
     if (sv[0] < 1) {
         PyErr_SetString(PyExc_ValueError, "support_range: expected at least one vertex");
         goto fail;
@@ -263,6 +282,11 @@ static PyObject *py_centroid(PyObject *self, PyObject *args)
     Py_ssize_t sv[2] = {-1, 3}, so[1] = {3};
     if (sta_get_f64(o[0], &buf[0], "vertices", 2, sv, 0) != 0
         || sta_get_f64(o[1], &buf[1], "out", 1, so, 1) != 0) {
+        goto fail;
+    }
+    static const char *const names[2] = {"vertices", "out"};
+    static const unsigned char outputs[2] = {0, 1};
+    if (sta_outputs_disjoint(buf, outputs, names, 2, "centroid") != 0) {
         goto fail;
     }
     if (sv[0] < 1) {
@@ -334,6 +358,11 @@ static PyObject *py_solve3(PyObject *self, PyObject *args)
     if (sta_get_f64(o[1], &buf[1], "rhs", 2, sr, 0) != 0
         || sta_get_f64(o[2], &buf[2], "x", 2, sx, 1) != 0
         || sta_get_f64(o[3], &buf[3], "det", 1, sd, 1) != 0) {
+        goto fail;
+    }
+    static const char *const names[4] = {"mats", "rhs", "x", "det"};
+    static const unsigned char outputs[4] = {0, 0, 1, 1};
+    if (sta_outputs_disjoint(buf, outputs, names, 4, "solve3") != 0) {
         goto fail;
     }
     for (Py_ssize_t i = 0; i < sm[0]; i++) {

@@ -7,7 +7,8 @@
  *   - inputs are C-contiguous float64 (format "d") or int64 (format "q"/"l") buffers whose
  *     shape the kernel checks exactly; a mismatch raises ValueError, never reads out of bounds;
  *   - outputs are written into caller-allocated writable buffers (no allocation per call in C,
- *     no Python objects created in the arithmetic);
+ *     no Python objects created in the arithmetic), and no output may share a byte with another
+ *     argument (sta_outputs_disjoint, called once every buffer is taken, before any work);
  *   - plain IEEE double arithmetic in the order of the numpy reference where it is cheap to do
  *     so; the build uses no -ffast-math (setup.py), so the results do not depend on the flags;
  *   - the numpy implementation stays the reference (core/kernels.py switches between them) and
@@ -18,6 +19,7 @@
 
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <stdint.h>
 #include <string.h>
 
 /* A float64 view of one argument. */
@@ -89,6 +91,50 @@ static inline int sta_get_i64(PyObject *obj, sta_buffer *b, const char *name, in
                               Py_ssize_t *shape, int writable)
 {
     return sta_get(obj, b, name, "ql", 8, ndim, shape, writable);
+}
+
+/* Whether the bytes of `a` and `b` overlap (an empty buffer overlaps nothing). The ranges are
+ * compared as integers: comparing pointers into different objects is undefined in C. */
+static inline int sta_overlap(const Py_buffer *a, const Py_buffer *b)
+{
+    if (a->len <= 0 || b->len <= 0) {
+        return 0;
+    }
+    const uintptr_t a_lo = (uintptr_t)a->buf, a_hi = a_lo + (uintptr_t)a->len;
+    const uintptr_t b_lo = (uintptr_t)b->buf, b_hi = b_lo + (uintptr_t)b->len;
+    return a_lo < b_hi && b_lo < a_hi;
+}
+
+/* Whether no output (is_output[q] != 0) among the `count` buffers b[] shares a byte with any
+ * other buffer taken (b[q].held; untaken ones, e.g. an optional argument passed as None, are
+ * skipped). 0, or -1 with ValueError "<func>: <output> overlaps <other> (outputs must be arrays
+ * of their own)" naming the first such pair (the output first; of two outputs, the earlier).
+ * Why: an output that aliases an input (or another output) changes it under the kernel
+ * between its checks and its reads -- a star index, a source row, a shape-checked count -- and
+ * can make it read out of bounds; and the computations assume C's no-aliasing of their
+ * arguments (the numpy references never write their inputs). Call it once every buffer is
+ * taken and its shape checked, before any work. Cost: count * outputs integer comparisons. */
+static inline int sta_outputs_disjoint(const sta_buffer *b, const unsigned char *is_output,
+                                       const char *const *names, int count, const char *func)
+{
+    for (int p = 0; p < count; p++) {
+        if (!is_output[p] || !b[p].held) {
+            continue;
+        }
+        for (int q = 0; q < count; q++) {
+            /* a pair of outputs is tested once, from the earlier one */
+            if (q == p || !b[q].held || (is_output[q] && q < p)) {
+                continue;
+            }
+            if (sta_overlap(&b[p].view, &b[q].view)) {
+                PyErr_Format(PyExc_ValueError,
+                             "%s: %s overlaps %s (outputs must be arrays of their own)", func,
+                             names[p], names[q]);
+                return -1;
+            }
+        }
+    }
+    return 0;
 }
 
 #define STA_F64(b) ((double *)(b).view.buf)

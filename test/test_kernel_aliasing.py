@@ -351,6 +351,27 @@ def test_inputs_sharing_memory_and_empty_outputs_are_taken():
     assert YC.support_range(*out.values()) is None
 
 
+def test_adjacent_buffers_are_taken_and_one_shared_item_is_not():
+    """The ranges' edges: an output starting at an input's end (or another output's) shares
+    no byte; one element less and it shares one."""
+    v = _c(_ball().vertices)
+    n = v.size
+    base = np.zeros(n + 4)
+    base[:n] = v.reshape(-1)
+    vertices = base[:n].reshape(-1, 3)
+    YC.centroid(vertices, base[n:n + 3])
+    want = np.empty(3)
+    YC.centroid(v, want)
+    assert base[n:n + 3].tobytes() == want.tobytes()
+    with pytest.raises(ValueError, match=r"^centroid: out overlaps vertices \("):
+        YC.centroid(vertices, base[n - 1:n + 2])
+    rows = np.random.default_rng(SEED + 5).normal(size=(4, 3))
+    both = np.empty(8)
+    YC.support_range(rows, v, both[:4], both[4:])
+    with pytest.raises(ValueError, match=r"^support_range: lo overlaps hi \("):
+        YC.support_range(rows, v, both[:4], both[3:7])
+
+
 # -- msg_adapters._wire_c: its outputs (out, and the arrays of alloc) against the message ------
 def _quaternion_raw() -> np.ndarray:
     """A serialized QuaternionStamped as a writable, 8-aligned uint8 array."""

@@ -405,6 +405,15 @@ def test_wire_quaternion_out_overlapping_the_message_raises():
         wc.quaternion_batch(raws, b"icrf\0", WIRE_LIMIT, big[:64].view(np.float64)
                             .reshape(2, 4))
     assert raws[1].tobytes() == before
+    many = [raw.copy() for _ in range(40)]             # more messages than the stack holds
+    q_many = np.empty((40, 4))
+    assert wc.quaternion_batch(many, b"icrf\0", WIRE_LIMIT, q_many)[1] == [stamp] * 40
+    shared = np.zeros(40 * 32, np.uint8)
+    shared[-raw.size:] = raw
+    many[37] = shared[-raw.size:]
+    with pytest.raises(ValueError, match=r"^quaternion_batch: out overlaps raws\[37\] \("):
+        wc.quaternion_batch(many, b"icrf\0", WIRE_LIMIT, shared.view(np.float64)
+                            .reshape(40, 4))
 
 
 def _cloud_raw() -> np.ndarray:

@@ -46,6 +46,8 @@
 #define WIRE_POINT_STEP 56
 /* Star ids sorted on the stack up to this many points, malloc above. */
 #define WIRE_STACK_IDS 256
+/* quaternion_batch holds its messages' buffers on the stack up to this many, PyMem above. */
+#define WIRE_STACK_VIEWS 32
 
 static uint32_t rd_u32(const unsigned char *p)
 {
@@ -229,10 +231,16 @@ static PyObject *wire_quaternion_batch(PyObject *self, PyObject *args)
     /* every message's bytes taken first, and none may share a byte with out (kernel_common.h,
      * sta_outputs_disjoint: a row written would change a message not yet read) */
     PyObject *stamps = NULL, *result = NULL;
-    sta_buffer *views = PyMem_Calloc(count > 0 ? (size_t)count : 1, sizeof(sta_buffer));
-    if (views == NULL) {
-        PyErr_NoMemory();
-        goto done;
+    sta_buffer stack_views[WIRE_STACK_VIEWS];
+    sta_buffer *views = stack_views;
+    if (count > WIRE_STACK_VIEWS) {
+        views = PyMem_Calloc((size_t)count, sizeof(sta_buffer));
+        if (views == NULL) {
+            PyErr_NoMemory();
+            goto done;
+        }
+    } else {
+        memset(stack_views, 0, sizeof(stack_views));
     }
     for (Py_ssize_t i = 0; i < count; i++) {
         views[i].held = WIRE_LITTLE_ENDIAN_HOST && get_bytes(items[i], &views[i].view);
@@ -267,7 +275,9 @@ done:
         for (Py_ssize_t i = 0; i < count; i++) {
             sta_release(&views[i]);
         }
-        PyMem_Free(views);
+        if (views != stack_views) {
+            PyMem_Free(views);
+        }
     }
     Py_XDECREF(stamps);
     sta_release(&out);

@@ -24,7 +24,10 @@
  *
  * Untrusted bytes: every read is bounded by a length test against the buffer size first
  * (sizes in 64-bit, products of 32-bit values cannot overflow), no global state, every buffer
- * and reference released on every path. A little-endian host is required for the byte copies;
+ * and reference released on every path. The arrays written (quaternion's `out`, the arrays
+ * stars' `alloc` makes) may share no byte with a message or with each other (ValueError,
+ * kernel_common.h's sta_outputs_disjoint / sta_overlap, before any read): a row written would
+ * otherwise change a message proven but not yet copied. A little-endian host is required for the byte copies;
  * elsewhere every function declines.
  */
 #include "kernel_common.h"
@@ -572,18 +575,22 @@ static PyMethodDef wire_methods[] = {
      "quaternion(raw, frame_bytes, limit, out) -> stamp_ns | None\n\n"
      "A serialized QuaternionStamped (plain CDR_LE): the stamp, and the quaternion written to\n"
      "out ((4,) float64), when the header has sec >= 0, nanosec < 1e9, frame_id bytes (NUL\n"
-     "included) == frame_bytes and |sqrt(((x*x + y*y) + z*z) + w*w) - 1| <= limit; else None."},
+     "included) == frame_bytes and |sqrt(((x*x + y*y) + z*z) + w*w) - 1| <= limit; else None.\n"
+     "ValueError (nothing read) when out shares memory with raw."},
     {"quaternion_batch", wire_quaternion_batch, METH_VARARGS,
      "quaternion_batch(raws, frame_bytes, limit, out) -> (homogeneous, [stamp_ns | None])\n\n"
      "quaternion() of every message, row i of out ((N, 4) float64) for message i; the norm\n"
      "in numpy einsum's order when `homogeneous` (every message bytes of one length holding\n"
-     "the frame and the quaternion: msg_adapters.wire's record decode), else as quaternion()."},
+     "the frame and the quaternion: msg_adapters.wire's record decode), else as quaternion().\n"
+     "ValueError (nothing read) when out shares memory with a message."},
     {"stars", wire_stars, METH_VARARGS,
      "stars(raw, frame_bytes, max_points, limit, alloc) -> (stamp_ns, stars) | None\n\n"
      "A serialized stars PointCloud2 of exactly the contract's layout with every value check\n"
      "of msg_adapters.batch._stars_proven passing; alloc(n) -> (stars, measured (n, 3) f8,\n"
      "catalog (n, 3) f8, star_id (n,) u4, magnitude (n,) f4) makes the arrays filled here.\n"
-     "max_points < 0: no bound. Anything else: None."},
+     "max_points < 0: no bound. Anything else: None. ValueError when one of alloc's arrays\n"
+     "shares memory with the message or another of them; a message alloc could change (not\n"
+     "bytes) is proven again after alloc."},
     {"stars_batch", wire_stars_batch, METH_VARARGS,
      "stars_batch(raws, frame_bytes, max_points, limit, alloc) -> [(stamp_ns, stars) | None]"},
     {NULL, NULL, 0, NULL},

@@ -2,8 +2,8 @@
  * _pairs_c.c -- compiled kernel of the per-exposure pair numerics (issue 11): the Python entry
  * points (argument parsing, exact shape and star-index checks through the buffer protocol of
  * kernel_common.h, no output sharing memory with another argument: ValueError, before any
- * work); the computations are pairs_impl.h's (shared with _exposure_c.c), where the
- * numpy references each follows are listed.
+ * work); the computations are pairs_impl.h's (shared with _exposure_c.c), where the numpy
+ * references each follows are listed.
  *
  *   build()           pairs_build_core        measurement.build_pair_measurements
  *   information()     pairs_information_core  estimators._pair_information

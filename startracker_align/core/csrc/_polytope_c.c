@@ -1,9 +1,9 @@
 /*
  * _polytope_c.c -- compiled kernel of core/polytope.py (FeasiblePolytope): the Python entry
  * points (argument parsing and exact shape checks through the buffer protocol; no output may
- * share memory with another argument: ValueError, before any work); the
- * computations, and the account of how they reproduce the numpy reference bit for bit, are in
- * polytope_impl.h (shared with _exposure_c.c).
+ * share memory with another argument: ValueError, before any work); the computations, and the
+ * account of how they reproduce the numpy reference bit for bit, are in polytope_impl.h
+ * (shared with _exposure_c.c).
  */
 #include "polytope_impl.h"
 

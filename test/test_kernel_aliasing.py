@@ -324,8 +324,8 @@ def test_the_same_call_with_fresh_arrays_works(entry):
 
 @pytest.mark.parametrize("entry", sorted(OUTPUTS))
 def test_every_output_of_every_entry_is_checked(entry):
-    """Each output the entry takes, made a view of its first array argument (another output
-    for the first output of build, say), raises naming the two."""
+    """Each output the entry takes (OUTPUTS: every one, not only the table's), made a view of
+    the entry's first other non-empty array argument, raises naming the two."""
     fn, make = ENTRIES[entry]
     for name in sorted(OUTPUTS[entry]):
         args = make()

@@ -736,6 +736,18 @@ static PyObject *fuse(PyObject *self, PyObject *args)
                            sh_33c, 1) != 0) {
         goto done;
     }
+    {
+        static const char *const names[N_ARGS] = {
+            "measured", "catalog", "start", "q_rel", "theta", "cov", "sigma", "model", "bound",
+            "constants", "keep", "used", "q_out", "cov_out", "cov_stars_out", "cov_align_out"};
+        static const unsigned char outputs[N_ARGS] = {
+            [A_KEEP] = 1, [A_USED] = 1, [A_Q_OUT] = 1, [A_COV_OUT] = 1, [A_COV_STARS_OUT] = 1,
+            [A_COV_ALIGN_OUT] = 1};
+        /* `used` is filled by start's rows of `keep`: neither may be a view of `start` */
+        if (sta_outputs_disjoint(buf, outputs, names, N_ARGS, "fuse") != 0) {
+            goto done;
+        }
+    }
     const long long *start = STA_I64(buf[A_START]);
     if (start[0] != 0 || start[n_tr] != n) {
         PyErr_SetString(PyExc_ValueError, "start must run from 0 to the number of stars");
@@ -773,9 +785,9 @@ static PyObject *fuse(PyObject *self, PyObject *args)
     att_solution sol;
     long long n_rejected = 0;
     int status;
-    Py_BEGIN_ALLOW_THREADS
+    /* with the GIL held: the arithmetic reads the caller's buffers (start, keep), which
+     * another thread could change while it ran, after their checks (a few µs: nothing gained) */
     status = fuse_inputs(&in, weight_alignment, reject_outliers, &k_, keep, &sol, &n_rejected);
-    Py_END_ALLOW_THREADS
     if (status < 0) {
         PyErr_NoMemory();
         goto done;
@@ -920,6 +932,16 @@ static PyObject *fuse_matched(PyObject *self, PyObject *const *args, Py_ssize_t 
             || sta_get_f64(args[F_COV_OUT], &b_cov, "cov_out", 2, sh_cov, 1) != 0) {
         goto done;
     }
+    {
+        /* the outputs apart from the parameters and each other (the stars and estimates are
+         * copied before any work, so an output sharing their memory changes nothing read) */
+        const sta_buffer taken[3] = {b_params, b_q, b_cov};
+        static const char *const names3[3] = {"params", "q_out", "cov_out"};
+        static const unsigned char outputs3[3] = {0, 1, 1};
+        if (sta_outputs_disjoint(taken, outputs3, names3, 3, "fuse_matched") != 0) {
+            goto done;
+        }
+    }
     /* params: the constants (4, as fuse's), sigma (T), bound (T), model code (T) */
     const double *prm = STA_F64(b_params);
     if (!(prm[3] >= 1.0 && prm[3] <= 1000.0)) {
@@ -1019,9 +1041,8 @@ static PyObject *fuse_matched(PyObject *self, PyObject *const *args, Py_ssize_t 
     att_solution sol;
     long long n_rejected = 0;
     int status;
-    Py_BEGIN_ALLOW_THREADS
+    /* with the GIL held, as fuse (the parameters are the caller's buffer) */
     status = fuse_inputs(&in, 1, 1, &k_, keep, &sol, &n_rejected);
-    Py_END_ALLOW_THREADS
     if (status < 0) {
         PyErr_NoMemory();
         goto done;

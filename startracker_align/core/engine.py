@@ -40,12 +40,20 @@ from .ellipsoid import is_spd, semi_axes_rad, semi_axes_rad_many
 from .estimators import (ExposureContext, ExposureReport, NoiseModel, make_estimator)
 from .reasons import DropReason, InfoCount
 from .rotations import (ARCSEC_PER_RAD, arcsec_to_rad, quat_canonical, quat_conjugate,
-                        quat_multiply, rotvec_compose_canonical, validate_unit_quat)
-from .types import UNIT_VECTOR_TOLERANCE, FloatArray, StarFrame, TrackerExposure
+                        quat_multiply, rotvec_compose_canonical,
+                        rotvec_compose_canonical_floats, validate_unit_quat)
+from .types import (UNIT_VECTOR_TOLERANCE, FloatArray, StarFrame, TrackerExposure,
+                    record_maker)
 
 #: q_nom before it is known (never written).
 _IDENTITY_XYZW: FloatArray = np.array([0.0, 0.0, 0.0, 1.0])
 _IDENTITY_XYZW.setflags(write=False)
+_F64 = np.dtype(np.float64)
+#: ``TrackerExposure(*values)`` and ``ExposureContext(*values)`` with every field given, built
+#: per exposure without the frozen ``__init__``'s per-field ``object.__setattr__``
+#: (:func:`~startracker_align.core.types.record_maker`: the same records)
+_exposure = record_maker(TrackerExposure)
+_context = record_maker(ExposureContext)
 
 STATE_FORMAT = "startracker_align.state"
 STATE_VERSION = 1
@@ -106,6 +114,11 @@ class PairUpdate:
         return axes
 
 
+#: ``PairUpdate(*values)`` with every field given (:func:`record_maker`: the same record; the
+#: engine builds one per update)
+_pair_update = record_maker(PairUpdate)
+
+
 def fill_semi_axes(updates: Sequence[PairUpdate]) -> None:
     """Compute :attr:`PairUpdate.semi_axes_arcsec` of every update not yet asked for it, with
     one stacked eigenvalue call (the values of the property, bit for bit:
@@ -160,13 +173,12 @@ class PairAligner:
             self.q_nom = quat_canonical(quat_multiply(quat_conjugate(ref.attitude_xyzw),
                                                       other.attitude_xyzw))
         dt_s = 0.0 if self.last_stamp_ns is None else (other.stamp_ns - self.last_stamp_ns) * 1e-9
-        ctx = ExposureContext(ref, other, self.q_nom, self.noise_ref, self.noise_other,
-                              self.cfg.pairing, dt_s)
+        ctx = _context(ref, other, self.q_nom, self.noise_ref, self.noise_other,
+                       self.cfg.pairing, dt_s)
         est = self.estimator
         before = est.snapshot()
         report = est.update(ctx)
-        if not (all(map(math.isfinite, np.asarray(est.theta_rad).ravel().tolist()))
-                and is_spd(est.shape_rad2)):
+        if not (_all_finite(est.theta_rad) and is_spd(est.shape_rad2)):
             # never publish NaN or a broken P: roll back this exposure (counted by the caller)
             est.restore(before)
             raise FloatingPointError("estimator produced a non-finite or non-SPD state")
@@ -200,10 +212,15 @@ class PairAligner:
         cached = self._relative_cache
         if cached is not None and cached[0] == key:
             return cached[1]
-        theta = theta.copy()
-        # quat_canonical(rotvec_to_quat(θ)) and quat_canonical(quat_multiply(q_err, q_nom))
-        q_err, q_rel = rotvec_compose_canonical(theta, q_nom)
-        value = (theta, q_err, q_rel)
+        # quat_canonical(rotvec_to_quat(θ)) and quat_canonical(quat_multiply(q_err, q_nom)):
+        # on the plain floats when the shapes are those rotvec_compose_canonical takes (its own
+        # body; anything else goes to it, which says what is wrong)
+        if theta.shape == (3,) and q_nom.shape == (4,) and q_nom.dtype == _F64:
+            e, r = rotvec_compose_canonical_floats(theta.tolist(), q_nom.tolist())
+            q_err, q_rel = np.array(e), np.array(r)
+        else:
+            q_err, q_rel = rotvec_compose_canonical(theta, q_nom)
+        value = (theta.copy(), q_err, q_rel)
         self._relative_cache = (key, value)
         return value
 
@@ -211,11 +228,11 @@ class PairAligner:
         """The current estimate as a :class:`PairUpdate`."""
         theta, q_err, q_rel = self.relative_attitude()
         est, r = self.estimator, self.last_report
-        return PairUpdate(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta,
-                          est.shape_rad2.copy(), self.frames, r.pairs_used,
-                          r.pairs_rejected, r.stars_rejected, r.ellipsoid_consistent,
-                          r.inflations, bool(est.guaranteed),
-                          est.feasible_set_vertices_rad.copy())
+        return _pair_update(self.name, self.reference, int(stamp_ns), q_rel, q_err, theta,
+                            est.shape_rad2.copy(), self.frames, r.pairs_used,
+                            r.pairs_rejected, r.stars_rejected, r.ellipsoid_consistent,
+                            r.inflations, bool(est.guaranteed),
+                            est.feasible_set_vertices_rad.copy())
 
     def state_dict(self) -> dict[str, Any]:
         """JSON-able state of this pair."""
@@ -270,6 +287,9 @@ class AlignmentEngine:
         self.info_counts: defaultdict[str, Counter[InfoCount]] = defaultdict(Counter)
         self._pending: dict[str, dict[int, _Pending]] = {t: {} for t in cfg.all_trackers}
         self._newest_ns: int | None = None
+        #: None: nothing pending; else a stamp <= every pending one (``_evict``'s screen: a
+        #: slot's stamp lowers it, the pops leave it a lower bound, ``_evict`` makes it exact)
+        self._pending_low_ns: int | None = None
         self._tol_ns = int(round(cfg.sync_tolerance_s * 1e9))
         self._timeout_ns = int(round(cfg.sync_timeout_s * 1e9))
         # the receive-time limits of _slot, as it compares them (float ns; the cfg is frozen)
@@ -322,7 +342,7 @@ class AlignmentEngine:
         if slot is None:
             return []
         slot.attitude = q
-        return self._try_complete(tracker, stamp_ns)
+        return self._try_complete(tracker, stamp_ns, slot)
 
     def add_stars(self, tracker: str, stamp_ns: int, stars: StarFrame,
                   receive_ns: int | None = None, *,
@@ -345,7 +365,7 @@ class AlignmentEngine:
         if slot is None:
             return []
         slot.stars = stars
-        return self._try_complete(tracker, stamp_ns)
+        return self._try_complete(tracker, stamp_ns, slot)
 
     def _slot(self, tracker: str, stamp_ns: int, receive_ns: int | None,
               kind: str) -> _Pending | None:
@@ -376,6 +396,9 @@ class AlignmentEngine:
         slot = pend.get(stamp_ns)
         if slot is None:
             slot = pend[stamp_ns] = _Pending()
+            low = self._pending_low_ns
+            if low is None or stamp_ns < low:
+                self._pending_low_ns = stamp_ns
         elif getattr(slot, kind) is not None:
             self.reject(tracker, DropReason.DUPLICATE_MESSAGE)
             return None
@@ -398,8 +421,9 @@ class AlignmentEngine:
             return floor
         return self.pairs[tracker].last_stamp_ns
 
-    def _try_complete(self, tracker: str, stamp_ns: int) -> list[PairUpdate]:
-        slot = self._pending[tracker][stamp_ns]
+    def _try_complete(self, tracker: str, stamp_ns: int, slot: _Pending) -> list[PairUpdate]:
+        """The updates the exposure ``stamp_ns`` of ``tracker`` completes; ``slot``: its pending
+        slot (``_slot`` has just returned it)."""
         if slot.attitude is None or slot.stars is None:
             return []
         out: list[PairUpdate] = []
@@ -474,6 +498,8 @@ class AlignmentEngine:
         slot = pend.get(stamp_ns)
         if slot is not None:        # the identical stamp: the only candidate (no sort of one)
             return stamp_ns if slot.attitude is not None and slot.stars is not None else None
+        if not pend:                # nothing pending: no candidate (no list, no sort)
+            return None
         cands = [s for s in pend if abs(s - stamp_ns) <= self._tol_ns]
         for s in sorted(cands, key=lambda s: abs(s - stamp_ns)):
             slot = pend[s]
@@ -492,8 +518,8 @@ class AlignmentEngine:
             return []
         rs.used_by.add(name)
         os_.used_by.add("done")
-        e1 = TrackerExposure(ref, ref_stamp, rs.attitude, rs.stars)  # type: ignore[arg-type]
-        e2 = TrackerExposure(name, other_stamp, os_.attitude, os_.stars)  # type: ignore[arg-type]
+        e1 = _exposure(ref, ref_stamp, rs.attitude, rs.stars)
+        e2 = _exposure(name, other_stamp, os_.attitude, os_.stars)
         if rs.matched is not None:
             rs.matched[ref] = e1
             rs.matched[name] = e2
@@ -523,11 +549,17 @@ class AlignmentEngine:
         """Drop the aligned tracker's exposures up to the one used, and reference exposures that
         every pair has passed."""
         pend = self._pending[name]
-        for s in [s for s in pend if s <= other_stamp]:
-            slot = pend.pop(s)
-            if s != other_stamp:
-                self.reject(name, DropReason.UNMATCHED_EXPOSURE if slot.stars is not None and
-                            slot.attitude is not None else DropReason.INCOMPLETE_EXPOSURE)
+        if len(pend) == 1:
+            # the usual case: the one pending exposure is the one used (``_update_pair`` read
+            # its slot, nothing has popped it since), which the loop below pops uncounted
+            pend.clear()
+        else:
+            for s in [s for s in pend if s <= other_stamp]:
+                slot = pend.pop(s)
+                if s != other_stamp:
+                    self.reject(name, DropReason.UNMATCHED_EXPOSURE if slot.stars is not None
+                                and slot.attitude is not None
+                                else DropReason.INCOMPLETE_EXPOSURE)
         floor = self._last_stamp_for(ref)
         if floor is not None:
             rp = self._pending[ref]
@@ -540,6 +572,11 @@ class AlignmentEngine:
     def _evict(self) -> None:
         assert self._newest_ns is not None
         limit = self._newest_ns - self._timeout_ns
+        low = self._pending_low_ns
+        if low is None or low >= limit:
+            # every pending stamp is >= low >= limit (or none is pending): the loop below would
+            # pop nothing
+            return
         for tracker, pend in self._pending.items():
             for s in [s for s in pend if s < limit]:
                 slot = pend.pop(s)
@@ -549,6 +586,9 @@ class AlignmentEngine:
                     continue
                 self.reject(tracker, DropReason.UNMATCHED_EXPOSURE if slot.stars is not None and
                             slot.attitude is not None else DropReason.INCOMPLETE_EXPOSURE)
+        # the bound exact again (None when nothing is left)
+        self._pending_low_ns = min((s for pend in self._pending.values() for s in pend),
+                                   default=None)
 
     # -- control ------------------------------------------------------------------------
     def reset(self) -> None:
@@ -557,6 +597,7 @@ class AlignmentEngine:
             p.reset()
         for pend in self._pending.values():
             pend.clear()
+        self._pending_low_ns = None
         self._newest_ns = None
         self._fused.clear()
 
@@ -603,6 +644,15 @@ class AlignmentEngine:
                 else:
                     p.reset()
             raise
+
+
+def _all_finite(x: FloatArray) -> bool:
+    """Whether every entry of the array ``x`` is finite: ``np.isfinite(x).all()``'s verdict on
+    the plain floats (a ``(3,)`` float64 array, the estimate, read as it is; anything else
+    through ``np.asarray(x).ravel()``)."""
+    if not (type(x) is np.ndarray and x.ndim == 1 and x.dtype == _F64):
+        x = np.asarray(x).ravel()
+    return all(map(math.isfinite, x.tolist()))
 
 
 #: Frames of at most this many stars are first screened by :func:`_plainly_unit` (plain

@@ -145,13 +145,23 @@ def rotvec_compose_canonical(theta_rad: ArrayLike, q_xyzw: ArrayLike
     b = _as_array(q_xyzw, 4, "q_xyzw")
     if t.shape != (3,) or b.shape != (4,):
         raise ValueError(f"Expected theta_rad (3,) and q_xyzw (4,), got {t.shape}, {b.shape}.")
-    e = _rotvec_floats(*t.tolist())
+    e, r = rotvec_compose_canonical_floats(t.tolist(), b.tolist())
+    return np.array(e), np.array(r)
+
+
+def rotvec_compose_canonical_floats(theta_rad: Sequence[float], q_xyzw: Sequence[float]
+                                    ) -> tuple[tuple[float, float, float, float],
+                                               tuple[float, float, float, float]]:
+    """:func:`rotvec_compose_canonical` of the plain floats of one ``θ`` (3 values, rad) and one
+    ``q`` (4 values, x y z w), as tuples: the same operations (it is that function's body),
+    for a caller that holds the floats already (the engine, once per update)."""
+    e = _rotvec_floats(*theta_rad)
     if _flips_sign(*e):
         e = (-e[0], -e[1], -e[2], -e[3])
-    r = _multiply_floats(e, b.tolist())
+    r = _multiply_floats(e, q_xyzw)
     if _flips_sign(*r):
         r = (-r[0], -r[1], -r[2], -r[3])
-    return np.array(e), np.array(r)
+    return e, r
 
 
 def quat_conjugate(q: ArrayLike) -> FloatArray:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,6 +18,39 @@ UNIT_VECTOR_TOLERANCE: float = 1e-6
 
 
 _F64, _U32, _F32 = np.dtype(np.float64), np.dtype(np.uint32), np.dtype(np.float32)
+
+_Record = TypeVar("_Record")
+
+
+def record_maker(cls: type[_Record]) -> Callable[..., _Record]:
+    """``make(*values)``: the instance ``cls(*values)`` of the frozen dataclass ``cls``, every
+    field given, in field order, without the generated ``__init__``.
+
+    A frozen dataclass's ``__init__`` sets each field through ``object.__setattr__`` (about
+    0.1 µs a field, the most of building a 15-field record); what it leaves is the instance
+    dict holding the fields in their order, which ``make`` writes in one ``dict.update``. The
+    field names are read from ``dataclasses.fields(cls)`` (no second list of them). Only for
+    classes where that is all ``__init__`` does, checked here once: a dataclass, no
+    ``__post_init__``, no ``__slots__``, every field an ``__init__`` argument; ``make`` refuses
+    any other number of values (``TypeError``, as ``cls`` would: no default is filled in).
+    """
+    if not dataclasses.is_dataclass(cls) or hasattr(cls, "__post_init__") or \
+            "__slots__" in vars(cls) or not all(f.init for f in dataclasses.fields(cls)):
+        raise TypeError(f"{cls.__name__}: not a plain dataclass record")
+    names = tuple(f.name for f in dataclasses.fields(cls))
+    count = len(names)
+    new = object.__new__
+
+    def make(*values: Any) -> _Record:
+        if len(values) != count:
+            raise TypeError(f"{cls.__name__} takes {count} values, got {len(values)}")
+        record: _Record = new(cls)
+        # (a frozen dataclass refuses setattr; its fields live in the instance dict)
+        record.__dict__.update(zip(names, values))
+        return record
+
+    make.__doc__ = f"``{cls.__name__}(*values)`` with every field given (:func:`record_maker`)."
+    return make
 
 
 def _is_array(x: object, dtype: np.dtype[Any], ndim: int) -> bool:

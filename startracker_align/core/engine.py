@@ -342,6 +342,8 @@ class AlignmentEngine:
         if slot is None:
             return []
         slot.attitude = q
+        if slot.stars is None:          # (most attitudes come first: nothing to complete)
+            return []
         return self._try_complete(tracker, stamp_ns, slot)
 
     def add_stars(self, tracker: str, stamp_ns: int, stars: StarFrame,
@@ -372,10 +374,14 @@ class AlignmentEngine:
         if tracker not in self._pending:
             self.reject(tracker, DropReason.UNKNOWN_TRACKER)
             return None
-        if not isinstance(stamp_ns, (int, np.integer)) or stamp_ns < 0:
+        if type(stamp_ns) is not int:       # (a plain int: nothing to test or convert)
+            if not isinstance(stamp_ns, (int, np.integer)) or stamp_ns < 0:
+                self.reject(tracker, DropReason.BAD_STAMP)
+                return None
+            stamp_ns = int(stamp_ns)
+        elif stamp_ns < 0:
             self.reject(tracker, DropReason.BAD_STAMP)
             return None
-        stamp_ns = int(stamp_ns)
         if receive_ns is not None:
             self.last_receive_ns[tracker] = int(receive_ns)
             if stamp_ns - receive_ns > self._future_tol_ns:

@@ -406,7 +406,8 @@ def _stream(rng, exposures, knobs):
         elif v < knobs["odd"] / 2:
             stamp = -stamp                          # bad stamp
         elif v < 3 * knobs["odd"] / 4:
-            stamp = np.int64(stamp)                 # numpy stamp (accepted)
+            # a numpy stamp (accepted), a float one (refused), a bool (an int: accepted)
+            stamp = [np.int64(stamp), float(stamp), np.uint64(stamp), True][int(v * 1e6) % 4]
         elif v < knobs["odd"]:
             receive = None                          # no receive time
         odd.append((kind, tracker, stamp, payload, receive))

@@ -557,7 +557,7 @@ class AlignmentEngine:
         pend = self._pending[name]
         if len(pend) == 1:
             # the usual case: the one pending exposure is the one used (``_update_pair`` read
-            # its slot, nothing has popped it since), which the loop below pops uncounted
+            # its slot, nothing has popped it since), which the loop below would pop uncounted
             pend.clear()
         else:
             for s in [s for s in pend if s <= other_stamp]:
@@ -653,9 +653,9 @@ class AlignmentEngine:
 
 
 def _all_finite(x: FloatArray) -> bool:
-    """Whether every entry of the array ``x`` is finite: ``np.isfinite(x).all()``'s verdict on
-    the plain floats (a ``(3,)`` float64 array, the estimate, read as it is; anything else
-    through ``np.asarray(x).ravel()``)."""
+    """Whether every entry of ``np.asarray(x).ravel()`` passes ``math.isfinite`` (the engine's
+    test of the estimate): a 1-D float64 array, the usual ``θ̂``, is read as it is (the same
+    floats in the same order), anything else through that conversion."""
     if not (type(x) is np.ndarray and x.ndim == 1 and x.dtype == _F64):
         x = np.asarray(x).ravel()
     return all(map(math.isfinite, x.tolist()))

@@ -370,7 +370,8 @@ class AlignmentEngine:
 
     def _slot(self, tracker: str, stamp_ns: int, receive_ns: int | None,
               kind: str) -> _Pending | None:
-        if tracker not in self._pending:
+        pend = self._pending.get(tracker)
+        if pend is None:
             self.reject(tracker, DropReason.UNKNOWN_TRACKER)
             return None
         if type(stamp_ns) is not int:       # (a plain int: nothing to test or convert)
@@ -397,7 +398,6 @@ class AlignmentEngine:
         if self._newest_ns is not None and stamp_ns < self._newest_ns - self._timeout_ns:
             self.reject(tracker, DropReason.STAMP_STALE)
             return None
-        pend = self._pending[tracker]
         slot = pend.get(stamp_ns)
         if slot is None:
             slot = pend[stamp_ns] = _Pending()

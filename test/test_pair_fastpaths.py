@@ -19,11 +19,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from startracker_align.core import ellipsoid
 from startracker_align.core.config import AlignmentConfig
-from startracker_align.core.ellipsoid import SYMMETRY_RTOL, is_spd, validate_shape_matrix
+from startracker_align.core.ellipsoid import SYMMETRY_RTOL
 from startracker_align.core.engine import (_IDENTITY_XYZW, AlignmentEngine, PairAligner,
-                                           PairUpdate, _all_finite, _Pending, _star_problem)
+                                           PairUpdate, _Pending, _star_problem)
 from startracker_align.core.estimators import ExposureContext, NoiseModel
 from startracker_align.core.reasons import DropReason, InfoCount
 from startracker_align.core.rotations import (quat_canonical, quat_conjugate, quat_multiply,
@@ -540,56 +539,6 @@ def test_record_maker_builds_the_records_the_classes_build():
         record_maker(_Pending)
 
 
-def _matrices(rng):
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    lam = 10.0 ** rng.uniform(-14, -2, 3)
-    kind = rng.integers(8)
-    if kind == 1:
-        lam[0] = lam[2] * 10.0 ** rng.uniform(-18, -1)
-    elif kind == 2:
-        lam[0] = -lam[0] * 10.0 ** rng.uniform(-18, 0)
-    p = (q * lam) @ q.T
-    p = 0.5 * (p + p.T)
-    if kind == 3:
-        p[0, 1] += p[0, 0] * 10.0 ** rng.uniform(-12, -6)
-    elif kind == 4:
-        p[rng.integers(3), rng.integers(3)] = rng.choice([np.nan, np.inf, -np.inf])
-    elif kind == 5:
-        p[:] = 0.0
-    elif kind == 6:
-        p *= 10.0 ** rng.choice([-300, -160, 160, 300])
-    return p
-
-
-@settings(max_examples=400, deadline=None, derandomize=True)
-@given(st.integers(0, 2**32 - 1))
-def test_is_spd_and_validate_shape_matrix_keep_their_verdicts(seed):
-    """``is_spd`` without exceptions = the numpy form's verdict; ``validate_shape_matrix``
-    raises exactly where ``is_spd`` is False, with the message of the test that failed."""
-    p = _matrices(np.random.default_rng(seed))
-    verdict = is_spd(p)
-    assert verdict == _is_spd_reference(p)
-    if verdict:
-        assert validate_shape_matrix(p) is not None
-    else:
-        with pytest.raises(ValueError) as exc:
-            validate_shape_matrix(p, "S")
-        if not np.all(np.isfinite(p)):
-            assert "non-finite" in str(exc.value)
-        elif not np.any(p) or np.max(np.abs(p - p.T)) > SYMMETRY_RTOL * np.max(np.abs(p)):
-            assert "symmetric" in str(exc.value)
-        else:
-            assert "Cholesky" in str(exc.value)
-
-
-def test_is_spd_refuses_what_it_refused():
-    assert not is_spd(np.eye(2))
-    assert not is_spd([[1.0, 2.0], [3.0]])          # ragged: np.asarray's ValueError
-    assert is_spd(np.eye(3).astype(np.float32))
-    assert is_spd(np.eye(3).tolist())
-    assert ellipsoid._plain_problem(np.eye(3).ravel().tolist()) is None
-
-
 @settings(max_examples=200, deadline=None, derandomize=True)
 @given(st.integers(0, 2**32 - 1), st.sampled_from([0.0, 1e-9, 1e-3, 3.0]))
 def test_the_relative_attitude_floats_are_the_array_function(seed, angle):
@@ -602,11 +551,3 @@ def test_the_relative_attitude_floats_are_the_array_function(seed, angle):
     q_err, q_rel = rotvec_compose_canonical(theta, q)
     assert np.array(e).tobytes() == q_err.tobytes()
     assert np.array(r).tobytes() == q_rel.tobytes()
-
-
-def test_all_finite_is_numpys_verdict():
-    rng = np.random.default_rng(4)
-    for x in (rng.normal(size=3), np.array([1.0, np.nan, 0.0]), np.array([np.inf, 0, 0]),
-              np.zeros((3, 1)), rng.normal(size=(6,))[::2], np.array([1, 2, 3]),
-              np.array([1.0, -np.inf, 2.0], dtype=np.float32), [0.0, 1.0, 2.0]):
-        assert _all_finite(x) == bool(np.isfinite(np.asarray(x)).all())

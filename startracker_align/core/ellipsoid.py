@@ -28,25 +28,10 @@ def symmetrize(p: FloatArray) -> FloatArray:
 
 
 def is_spd(p: FloatArray) -> bool:
-    """True when ``P`` is finite, symmetric (to :data:`SYMMETRY_RTOL`) and Cholesky succeeds.
-
-    The verdict of :func:`validate_shape_matrix` (False where it raises ``ValueError``) without
-    raising: the same tests (:func:`_plain_problem`, then numpy's Cholesky when that leaves it
-    open), the engine's check of every update."""
+    """True when ``P`` is finite, symmetric (to :data:`SYMMETRY_RTOL`) and Cholesky succeeds."""
     try:
-        a = np.asarray(p, dtype=np.float64)
+        validate_shape_matrix(p)
     except ValueError:
-        return False
-    if a.shape != (3, 3):
-        return False
-    problem = _plain_problem(a.ravel().tolist())
-    if problem is None:
-        return True
-    if problem != _ASK_LAPACK:
-        return False
-    try:
-        np.linalg.cholesky(a)
-    except np.linalg.LinAlgError:
         return False
     return True
 
@@ -56,41 +41,23 @@ def validate_shape_matrix(p: FloatArray, name: str = "P") -> FloatArray:
     a = np.asarray(p, dtype=np.float64)
     if a.shape != (3, 3):
         raise ValueError(f"Expected `{name}` to have shape (3, 3), got {a.shape}.")
-    problem = _plain_problem(a.ravel().tolist())
-    if problem is None:
-        return a
-    if problem == _NON_FINITE:
+    # the entry checks on the nine plain floats (the engine runs this once per exposure: numpy's
+    # per-call overhead on a 3 x 3 array is most of the cost); the same tests, the same values
+    v = a.ravel().tolist()
+    if not all(map(math.isfinite, v)):
         raise ValueError(f"`{name}` has non-finite entries.")
-    if problem == _ASYMMETRIC:
+    scale = max(map(abs, v))
+    # max |P − Pᵀ|: zero on the diagonal, the same for (i, j) and (j, i)
+    asymmetry = max(abs(v[1] - v[3]), abs(v[2] - v[6]), abs(v[5] - v[7]))
+    if scale == 0.0 or asymmetry > SYMMETRY_RTOL * scale:
         raise ValueError(f"`{name}` is not symmetric (or is zero).")
+    if _SCALE_RANGE[0] < scale < _SCALE_RANGE[1] and _cholesky_certain(v):
+        return a
     try:
         np.linalg.cholesky(a)
     except np.linalg.LinAlgError:
         raise ValueError(f"`{name}` is not positive definite (Cholesky failed).") from None
     return a
-
-
-#: :func:`_plain_problem`'s verdicts other than ``None`` (certainly SPD).
-_NON_FINITE, _ASYMMETRIC, _ASK_LAPACK = "non-finite", "asymmetric", ""
-
-
-def _plain_problem(v: list[float]) -> str | None:
-    """The entry tests of :func:`validate_shape_matrix` on the row-major ``(3, 3)`` plain
-    floats ``v``: :data:`_NON_FINITE` or :data:`_ASYMMETRIC` (refused), ``None`` (certainly
-    SPD: :func:`_cholesky_certain`), :data:`_ASK_LAPACK` (numpy's Cholesky decides).
-
-    On nine plain floats: the engine runs this once per exposure, and numpy's per-call overhead
-    on a 3 x 3 array is most of the cost; the same tests, the same values."""
-    if not all(map(math.isfinite, v)):
-        return _NON_FINITE
-    scale = max(map(abs, v))
-    # max |P − Pᵀ|: zero on the diagonal, the same for (i, j) and (j, i)
-    asymmetry = max(abs(v[1] - v[3]), abs(v[2] - v[6]), abs(v[5] - v[7]))
-    if scale == 0.0 or asymmetry > SYMMETRY_RTOL * scale:
-        return _ASYMMETRIC
-    if _SCALE_RANGE[0] < scale < _SCALE_RANGE[1] and _cholesky_certain(v):
-        return None
-    return _ASK_LAPACK
 
 
 def _cholesky_certain(v: list[float]) -> bool:

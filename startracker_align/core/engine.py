@@ -177,7 +177,8 @@ class PairAligner:
         est = self.estimator
         before = est.snapshot()
         report = est.update(ctx)
-        if not (_all_finite(est.theta_rad) and is_spd(est.shape_rad2)):
+        if not (all(map(math.isfinite, np.asarray(est.theta_rad).ravel().tolist()))
+                and is_spd(est.shape_rad2)):
             # never publish NaN or a broken P: roll back this exposure (counted by the caller)
             est.restore(before)
             raise FloatingPointError("estimator produced a non-finite or non-SPD state")
@@ -649,15 +650,6 @@ class AlignmentEngine:
                 else:
                     p.reset()
             raise
-
-
-def _all_finite(x: FloatArray) -> bool:
-    """Whether every entry of ``np.asarray(x).ravel()`` passes ``math.isfinite`` (the engine's
-    test of the estimate): a 1-D float64 array, the usual ``θ̂``, is read as it is (the same
-    floats in the same order), anything else through that conversion."""
-    if not (type(x) is np.ndarray and x.ndim == 1 and x.dtype == _F64):
-        x = np.asarray(x).ravel()
-    return all(map(math.isfinite, x.tolist()))
 
 
 #: Frames of at most this many stars are first screened by :func:`_plainly_unit` (plain

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import event, given, settings, strategies as st
 
 from startracker_align.benchmarks.attitude import engine_config
-from startracker_align.core import kernels
+from startracker_align.core import attitude, kernels
 from startracker_align.core.attitude import (AlignmentEstimate, ExposureFusion, FusedAttitude,
                                              estimate_covariance_rad2, fuse_exposure)
 from startracker_align.core.engine import AlignmentEngine
@@ -223,11 +223,11 @@ def test_the_reference_mode_runs_the_numpy_path():
 
 
 def test_fused_attitude_made_equals_the_constructor():
-    """``FusedAttitude._made`` is ``FusedAttitude(...)`` of the same values: equal, the same
-    objects in the fields, frozen."""
+    """``attitude._make_fused_attitude`` is ``FusedAttitude(...)`` of the same values: equal,
+    the same objects in the fields, frozen."""
     q, c = np.array([0.0, 0.0, 0.6, 0.8]), np.eye(3)
     args = (5, "st1", q, c, {"st1": 3}, {"st1": 0})
-    made, built = FusedAttitude._made(*args), FusedAttitude(*args)
+    made, built = attitude._make_fused_attitude(*args), FusedAttitude(*args)
     assert all(getattr(made, f.name) is a for f, a in zip(fields(FusedAttitude), args))
     assert repr(made) == repr(built)
     with pytest.raises(AttributeError):

@@ -94,7 +94,7 @@ from .measurement import NOISE_MODELS, tangent_covariances
 from .rotations import (left_jacobian, matrix_to_quat, quat_conjugate,
                         quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_matrix, skew,
                         validate_unit_quat)
-from .types import UNIT_VECTOR_TOLERANCE, FloatArray, TrackerExposure
+from .types import UNIT_VECTOR_TOLERANCE, FloatArray, TrackerExposure, record_maker
 
 MIN_SPREAD: float = 1e-12
 """Smallest eigenvalue of ``Σ_i (I − b_i b_iᵀ)`` (the used stars, unweighted) below which the
@@ -177,20 +177,11 @@ class FusedAttitude:
     stars_used: dict[str, int]
     stars_rejected: dict[str, int]
 
-    @classmethod
-    def _made(cls, stamp_ns: int, reference: str, q_ref_in_icrf_xyzw: FloatArray,
-              covariance_rad2: FloatArray, stars_used: dict[str, int],
-              stars_rejected: dict[str, int]) -> FusedAttitude:
-        """``FusedAttitude(...)`` of the same values (equal to it, the same objects in it),
-        for :meth:`ExposureFusion.fuse_arrays`, once per exposure: the frozen dataclass's
-        ``__init__`` sets the six fields by one ``object.__setattr__`` each (~0.4 µs more);
-        they live in the instance dict (no slots), filled here at once."""
-        made = object.__new__(cls)
-        made.__dict__.update(stamp_ns=stamp_ns, reference=reference,
-                             q_ref_in_icrf_xyzw=q_ref_in_icrf_xyzw,
-                             covariance_rad2=covariance_rad2, stars_used=stars_used,
-                             stars_rejected=stars_rejected)
-        return made
+
+#: ``FusedAttitude(...)`` of every field, in order, without the frozen dataclass's ``__init__``
+#: (:func:`~startracker_align.core.types.record_maker`; ~0.4 µs less, once per exposure in
+#: :meth:`ExposureFusion.fuse_arrays`): equal to it, the same objects in it.
+_make_fused_attitude = record_maker(FusedAttitude)
 
 
 class NoiseLike(Protocol):
@@ -602,8 +593,8 @@ class ExposureFusion:
             status, used, rejected = kc.fuse_matched(exposures, estimates,
                                                      self._frame_params, self.names, q, c)
             if status == _KERNEL_OK:
-                return FusedAttitude._made(int(exposures[0].stamp_ns), self.reference, q, c,
-                                           used, rejected)
+                return _make_fused_attitude(int(exposures[0].stamp_ns), self.reference, q, c,
+                                            used, rejected)
             if status == _KERNEL_TOO_FEW_STARS:
                 raise ValueError(f"the attitude needs at least 2 non-parallel stars in total, "
                                  f"got {sum(used.values())} ({used})")

@@ -17,6 +17,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from startracker_align.benchmarks.common import assumed_noise
 from startracker_align.core import estimators, kernels, mvee
+from startracker_align.core.ellipsoid import CERTIFICATE_CONSTANTS
 from startracker_align.core.estimators import ExposureContext, HybridEstimator, make_estimator
 from startracker_align.core.measurement import LINEARIZATION_CONSTANT
 from startracker_align.core.observers import CONSISTENCY_RTOL
@@ -160,10 +161,11 @@ def test_the_constants_are_the_sources_in_the_calls_order():
                            MAX_FACETS, estimators.COVARIANCE_ELLIPSOID_SCALE,
                            estimators.WARM_START_MIN_WEIGHT]
     assert k[6] == mvee.DIM * (1.0 + mvee.VOLUME_RTOL) ** (2.0 / mvee.DIM)
-    assert list(k[7:]) == [mvee.MAX_ITERATIONS, mvee.RESYNC_PERIOD,
-                           mvee.WARM_START_MIN_CONDITION, mvee.CERTIFIED_MIN_CONDITION,
-                           mvee.CERTIFIED_RTOL, mvee.CONTAINMENT_MARGIN,
-                           mvee.CONTAINMENT_MARGIN_MAX]
+    assert list(k[7:14]) == [mvee.MAX_ITERATIONS, mvee.RESYNC_PERIOD,
+                             mvee.WARM_START_MIN_CONDITION, mvee.CERTIFIED_MIN_CONDITION,
+                             mvee.CERTIFIED_RTOL, mvee.CONTAINMENT_MARGIN,
+                             mvee.CONTAINMENT_MARGIN_MAX]
+    assert tuple(k[14:]) == CERTIFICATE_CONSTANTS      # the certificate's (ellipsoid.py)
 
 
 @needs_kernel

@@ -408,7 +408,7 @@ def test_a_fit_whose_check_fails_is_left_to_combine(rec):
     poly = FeasiblePolytope(unit.normals, unit.offsets * 1e170, unit.vertices * 1e170)
     fast, ref = _pair(_with_set(poly))
     _lockstep([ctx], fast, ref)
-    status, _, _, fitted = rec.results[0]
+    status, _, _, fitted, _ = rec.results[0]
     assert status == EC.UNCHANGED and fitted == 0
     # the fit kernel itself takes this fit (status 0) and the check cannot factor its shape
     args, k = rec.calls[0], estimators._EXPOSURE_CONSTANTS
@@ -445,7 +445,7 @@ def _call(args):
 
 def test_the_valid_arguments_are_taken():
     args = _valid_args()
-    status, m, nv, fitted = _call(args)
+    status, m, nv, fitted, _ = _call(args)
     assert status in (EC.CHANGED, EC.UNCHANGED) and fitted == 1
     assert 0 < m <= args[A_OUT_A].shape[0] and 0 < nv <= args[A_OUT_V].shape[0]
 
@@ -565,12 +565,12 @@ def test_zero_pairs_and_tiny_sets_decline():
         args = list(base)
         for i, v in change.items():
             args[i] = v
-        assert _call(args) == (EC.DECLINED, 0, 0, 0), name
+        assert _call(args) == (EC.DECLINED, 0, 0, 0, 0), name
     k = base[A_CONSTANTS].copy()
     k[2] = 3.0                                       # the kernels' row limit below the set's
     args = list(base)
     args[A_CONSTANTS] = k
-    assert _call(args) == (EC.DECLINED, 0, 0, 0)
+    assert _call(args) == (EC.DECLINED, 0, 0, 0, 0)
 
 
 @pytest.mark.parametrize("what", ["nan star", "inf star", "nan catalog", "nan theta",
@@ -602,7 +602,7 @@ def test_non_finite_inputs_never_crash(what):
         args[A_WEIGHTS] = w
     else:
         args[23] = np.full((3, 3), math.nan)
-    status, m, nv, fitted = _call(args)
+    status, m, nv, fitted, _ = _call(args)
     assert status in (EC.CHANGED, EC.UNCHANGED, EC.DECLINED) and fitted in (0, 1)
     assert 0 <= m <= args[A_OUT_A].shape[0] and 0 <= nv <= args[A_OUT_V].shape[0]
 

@@ -18,6 +18,12 @@ SYMMETRY_RTOL: float = 1e-9
 #: range of ``max |P_ij|`` it takes (no overflow or subnormal in its products).
 _PIVOT_MARGIN: float = 1e-3
 _SCALE_RANGE: tuple[float, float] = (1e-150, 1e150)
+#: :func:`validate_shape_matrix`'s plain-float acceptance test has a compiled twin
+#: (``_exposure_c``'s ``exp_state_certified``: the same float operations in the same order, so
+#: the same verdict; it only ever lets the engine skip a check that would pass). Its constants,
+#: in its order: SYMMETRY_RTOL, the pivot margin, the scale range.
+CERTIFICATE_CONSTANTS: tuple[float, float, float, float] = (
+    SYMMETRY_RTOL, _PIVOT_MARGIN, _SCALE_RANGE[0], _SCALE_RANGE[1])
 #: Entries below this can be doubled without overflow (``P + Pᵀ`` stays finite).
 _NO_OVERFLOW: float = 1e300
 

@@ -176,8 +176,14 @@ class PairAligner:
         est = self.estimator
         before = est.snapshot()
         report = est.update(ctx)
-        if not (all(map(math.isfinite, np.asarray(est.theta_rad).ravel().tolist()))
-                and is_spd(est.shape_rad2)):
+        # an update may certify the very arrays it published (Estimator.certified_state: the
+        # compiled call ran these same tests); read once, then cleared, and used only for them
+        cert = est.certified_state
+        if cert is not None:
+            est.certified_state = None
+        if not ((cert is not None and cert[0] is est.theta_rad and cert[1] is est.shape_rad2)
+                or (all(map(math.isfinite, np.asarray(est.theta_rad).ravel().tolist()))
+                    and is_spd(est.shape_rad2))):
             # never publish NaN or a broken P: roll back this exposure (counted by the caller)
             est.restore(before)
             raise FloatingPointError("estimator produced a non-finite or non-SPD state")

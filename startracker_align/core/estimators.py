@@ -63,7 +63,8 @@ from numpy.typing import NDArray
 
 from . import kernels
 from . import observers as obs
-from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
+from .ellipsoid import (CERTIFICATE_CONSTANTS, minkowski_sum_ball, symmetrize,
+                        validate_shape_matrix)
 from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements,
                           as_index_array, as_kernel_array, build_pair_measurements,
                           pair_indices, pair_noise_factor, tangent_covariances, tangent_factors)
@@ -214,6 +215,12 @@ class Estimator:
     kind: ClassVar[str] = "point"
     guaranteed: ClassVar[bool] = False
     uses_pairs: ClassVar[bool] = True
+    #: ``(theta_rad, shape_rad2)``: the very arrays of an update's published state when the
+    #: update proved them to pass the engine's checks (finite θ̂, ``validate_shape_matrix``'s
+    #: plain-float acceptance of P: the hybrid's compiled call, ``_exposure_c``); ``None``
+    #: otherwise. The engine reads it once (and clears it), and skips its checks only when
+    #: both are the arrays published (identity): any other path or estimator is checked.
+    certified_state: tuple[FloatArray, FloatArray] | None = None
 
     @property
     def estimate_covariance_rad2(self) -> FloatArray:
@@ -1069,7 +1076,7 @@ _EXPOSURE_CONSTANTS: FloatArray = np.array(
      _mvee.DIM * (1.0 + _mvee.VOLUME_RTOL) ** (2.0 / _mvee.DIM),   # as mvee._fit_compiled's
      _mvee.MAX_ITERATIONS, _mvee.RESYNC_PERIOD, _mvee.WARM_START_MIN_CONDITION,
      _mvee.CERTIFIED_MIN_CONDITION, _mvee.CERTIFIED_RTOL, _mvee.CONTAINMENT_MARGIN,
-     _mvee.CONTAINMENT_MARGIN_MAX], dtype=np.float64)
+     _mvee.CONTAINMENT_MARGIN_MAX, *CERTIFICATE_CONSTANTS], dtype=np.float64)
 """The constants ``_exposure_c.hybrid_step`` takes, in its order (one source each: the
 modules that define them)."""
 _EXPOSURE_CONSTANTS.flags.writeable = False
@@ -1265,7 +1272,7 @@ class HybridEstimator(_PolytopeEstimator):
         warm = c64(prev_w, dtype=np.float64) if (
             start.vertices is self.fit_vertices and len(prev_w) == verts.shape[0]
             and kernels.get("mvee_c") is not None) else None
-        status, m, nv, fitted = ec.hybrid_step(
+        status, m, nv, fitted, certified = ec.hybrid_step(
             ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
             c64(other.catalog_unit, dtype=np.float64), q_nom, theta, b.ref_index64,
             b.other_index64, a0, b0, verts, d, float(ctx.noise_ref.sigma_rad),
@@ -1287,7 +1294,10 @@ class HybridEstimator(_PolytopeEstimator):
         if fitted:
             self.fit_vertices, self.fit_weights = self.feasible.polytope.vertices, weights[:nv]
             self.theta_rad, self.shape_rad2 = center, shape
+            # the call's certificate of exactly these two new arrays (see certified_state)
+            self.certified_state = (center, shape) if certified else None
         else:
+            self.certified_state = None
             self._combine()
         return ExposureReport(pairs_total=b.n, pairs_used=b.n)
 

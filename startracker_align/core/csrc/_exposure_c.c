@@ -56,6 +56,10 @@ enum {
     K_CERTIFIED_RTOL,       /* mvee.CERTIFIED_RTOL */
     K_CONTAINMENT_MARGIN,   /* mvee.CONTAINMENT_MARGIN */
     K_CONTAINMENT_MARGIN_MAX,   /* mvee.CONTAINMENT_MARGIN_MAX */
+    K_SYMMETRY_RTOL,        /* ellipsoid.SYMMETRY_RTOL */
+    K_PIVOT_MARGIN,         /* ellipsoid._PIVOT_MARGIN */
+    K_SCALE_LOW,            /* ellipsoid._SCALE_RANGE[0] */
+    K_SCALE_HIGH,           /* ellipsoid._SCALE_RANGE[1] */
     K_COUNT
 };
 
@@ -99,6 +103,91 @@ static int exp_constants_ok(const double *k, Py_ssize_t count)
     return 1;
 }
 
+/* Whether the published state (c (3,), p (3, 3) row-major) certainly passes the engine's
+ * checks: c finite, and p accepted by ellipsoid.validate_shape_matrix without numpy's Cholesky,
+ * i.e. its plain-float test and _cholesky_certain, ported here operation for operation in the
+ * same order (IEEE double, no contraction at -std=c99, sqrt correctly rounded in both), so the
+ * verdict is Python's bit for bit. 0 = not known: the caller runs the Python checks. */
+static int exp_state_certified(const double *c, const double *p, const double *k)
+{
+    for (int i = 0; i < 3; i++) {
+        if (!isfinite(c[i])) {
+            return 0;
+        }
+    }
+    for (int i = 0; i < 9; i++) {                   /* all(map(math.isfinite, v)) */
+        if (!isfinite(p[i])) {
+            return 0;
+        }
+    }
+    double scale = fabs(p[0]);                      /* max(map(abs, v)) */
+    for (int i = 1; i < 9; i++) {
+        const double a = fabs(p[i]);
+        if (a > scale) {
+            scale = a;
+        }
+    }
+    double asymmetry = fabs(p[1] - p[3]);           /* max(|v1-v3|, |v2-v6|, |v5-v7|) */
+    const double a26 = fabs(p[2] - p[6]), a57 = fabs(p[5] - p[7]);
+    if (a26 > asymmetry) {
+        asymmetry = a26;
+    }
+    if (a57 > asymmetry) {
+        asymmetry = a57;
+    }
+    if (scale == 0.0 || asymmetry > k[K_SYMMETRY_RTOL] * scale) {
+        return 0;
+    }
+    if (!(k[K_SCALE_LOW] < scale && scale < k[K_SCALE_HIGH])) {
+        return 0;
+    }
+    /* _cholesky_certain */
+    const double a00 = p[0], a10 = p[3], a11 = p[4], a20 = p[6], a21 = p[7], a22 = p[8];
+    if (!(a00 > 0.0)) {
+        return 0;
+    }
+    const double l00 = sqrt(a00);
+    const double l10 = a10 / l00, l20 = a20 / l00;
+    const double d1 = a11 - l10 * l10;
+    if (!(d1 > k[K_PIVOT_MARGIN] * a11)) {
+        return 0;
+    }
+    const double l21 = (a21 - l20 * l10) / sqrt(d1);
+    const double d2 = a22 - l20 * l20 - l21 * l21;
+    return d2 > k[K_PIVOT_MARGIN] * a22;
+}
+
+PyDoc_STRVAR(state_certified_doc,
+"state_certified(center, shape, constants) -> bool\n\n"
+"hybrid_step's certificate on its own: whether center (3,) is finite and shape (3, 3) passes\n"
+"ellipsoid.validate_shape_matrix's plain-float acceptance (_cholesky_certain); False = not\n"
+"known. constants: estimators._EXPOSURE_CONSTANTS. For the equivalence tests.");
+
+static PyObject *exposure_state_certified(PyObject *self, PyObject *const *args,
+                                          Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 3) {
+        PyErr_Format(PyExc_TypeError, "state_certified expects 3 arguments, got %zd", nargs);
+        return NULL;
+    }
+    sta_buffer b[3];
+    memset(b, 0, sizeof(b));
+    PyObject *result = NULL;
+    Py_ssize_t s_c[1] = {3}, s_p[2] = {3, 3}, s_k[1] = {K_COUNT};
+    if (sta_get_f64(args[0], &b[0], "center", 1, s_c, 0) != 0
+        || sta_get_f64(args[1], &b[1], "shape", 2, s_p, 0) != 0
+        || sta_get_f64(args[2], &b[2], "constants", 1, s_k, 0) != 0) {
+        goto fail;
+    }
+    result = PyBool_FromLong(exp_state_certified(STA_F64(b[0]), STA_F64(b[1]), STA_F64(b[2])));
+fail:
+    for (int q = 0; q < 3; q++) {
+        sta_release(&b[q]);
+    }
+    return result;
+}
+
 /* A Python float (or int) argument; -1 with the exception set. */
 static int exp_double(PyObject *o, const char *name, double *out)
 {
@@ -132,7 +221,7 @@ PyDoc_STRVAR(hybrid_step_doc,
 "            model_other, constants, out_normals, out_offsets, out_vertices, out_source,\n"
 "            info, vec, information, info_vector, out_information, out_vector, out_theta,\n"
 "            out_covariance, out_gls_shape, weights, out_weights, out_center, out_shape)\n"
-"            -> (status, m, n, fitted)\n\n"
+"            -> (status, m, n, fitted, certified)\n\n"
 "HybridEstimator._update_compiled's steps for one exposure, from the pair measurements to the\n"
 "published ellipsoid. ref_* (m1, 3), other_* (m2, 3), q_nom (4,), theta (3,) the\n"
 "linearisation point (the GLS estimate), ref_index, other_index (n,) int64 the pairs; the\n"
@@ -147,6 +236,9 @@ PyDoc_STRVAR(hybrid_step_doc,
 "status 0: the set was cut; 1: it is unchanged (m, n: its own counts); 2: declined (not the\n"
 "usual exposure: nothing to keep, run the general steps). fitted 1: the fit's outputs hold\n"
 "the published ellipsoid; 0: the caller fits (everything before the fit is done).\n"
+"certified 1 (only when fitted): out_center is finite and out_shape passes\n"
+"ellipsoid.validate_shape_matrix's plain-float test (_cholesky_certain), the same verdict bit\n"
+"for bit: the engine's checks of this state would pass; 0: not known, run them.\n"
 "ValueError/TypeError: a shape, dtype, contiguity or writability off, a star index out of\n"
 "range, a constant not finite (or an iteration count not an integer >= 1), an output sharing\n"
 "memory with another argument; nothing is computed then.");
@@ -252,7 +344,7 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
     }
     const double *k = STA_F64(b[A_CONSTANTS]);
     const double max_rows = k[K_MAX_ROWS];
-    int status = EXPOSURE_DECLINED, fitted = 0;
+    int status = EXPOSURE_DECLINED, fitted = 0, certified = 0;
     Py_ssize_t m_out = 0, n_out = 0;
     /* the kernels' range (_update_compiled's and FeasiblePolytope._intersect_compiled's tests:
      * 2 <= N <= KERNEL_MAX_ROWS, m + 2n <= KERNEL_MAX_ROWS), and at least one pair */
@@ -379,12 +471,13 @@ static PyObject *exposure_hybrid_step(PyObject *self, PyObject *const *args, Py_
         goto fail;
     }
     fitted = rc == 0 && m_max <= 1.0 + margin;
+    certified = fitted && exp_state_certified(c_out, p_out, k);
 done:
     if (status == EXPOSURE_DECLINED) {
         m_out = 0;
         n_out = 0;
     }
-    result = Py_BuildValue("(inni)", status, m_out, n_out, fitted);
+    result = Py_BuildValue("(innii)", status, m_out, n_out, fitted, certified);
 fail:
     free(scratch);
     free(weights);
@@ -397,6 +490,8 @@ fail:
 static PyMethodDef exposure_methods[] = {
     {"hybrid_step", (PyCFunction)(void (*)(void))exposure_hybrid_step, METH_FASTCALL,
      hybrid_step_doc},
+    {"state_certified", (PyCFunction)(void (*)(void))exposure_state_certified, METH_FASTCALL,
+     state_certified_doc},
     {NULL, NULL, 0, NULL},
 };
 

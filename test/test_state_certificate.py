@@ -227,3 +227,49 @@ def test_a_broken_state_after_a_certified_call_is_still_caught(monkeypatch, brok
     assert any(certified)
     assert eng.counters["st2"]["numerical_failure"] == 1
     assert eng.state_dict() == clean.state_dict()
+
+
+def _kept_arrays(est):
+    """Every array the hybrid's state holds after an update (the set, its vertex source rows,
+    the fit's weights, the published and the GLS state)."""
+    poly = est.feasible.polytope
+    kept = [poly.normals, poly.offsets, poly.vertices, est.fit_weights, est.theta_rad,
+            est.shape_rad2, est.point.information, est.point.info_vector, est.point.theta_rad,
+            est.point.shape_rad2]
+    if poly.source is not None:
+        kept.append(poly.source[1])
+    return [a for a in kept if isinstance(a, np.ndarray)]
+
+
+@needs_kernel
+def test_reused_set_outputs_never_write_a_kept_array(monkeypatch):
+    """``_update_one_call`` hands the set outputs of a call that did not cut the set to the
+    next call: the spare buffers are met (the same ``out_normals`` passed twice), and no array
+    any state kept after any exposure changes afterwards (each compared with its copy), no
+    output handed to a call shares memory with the state, and a call that cut the set leaves
+    no spare."""
+    passed, statuses = [], []
+    step = EC.hybrid_step
+
+    def recorded(*args):
+        kept = _kept_arrays(est)
+        for out in args[17:21]:                 # out_normals .. out_source: never kept now
+            assert not any(np.shares_memory(out, a) for a in kept)
+        passed.append(args[17])
+        result = step(*args)
+        statuses.append(result[0])
+        return result
+
+    monkeypatch.setattr(EC, "hybrid_step", recorded)
+    cfg, scn = _cfg(estimator="hybrid")
+    eng = engine_mod.AlignmentEngine(cfg)
+    est = eng.pairs["st2"].estimator
+    history = []
+    for k in range(40):
+        _feed(eng, scn, [k])
+        history.extend((a, a.copy()) for a in _kept_arrays(est))
+        # a cut set keeps views of the outputs: no spare then
+        assert (est._spare_set is None) == (statuses[-1] == EC.CHANGED)
+    assert len({id(a) for a in passed}) < len(passed)          # a spare was reused
+    for a, copy in history:
+        assert a.tobytes() == copy.tobytes()

@@ -1133,6 +1133,11 @@ class HybridEstimator(_PolytopeEstimator):
         super().reset()
         self.point = GlsEstimator(self.initial_radius_rad, self.process_rate_rad_s)
         self._scratch: dict[tuple[int, int, str], _PairBuffers] = {}
+        # _update_one_call's set outputs (out_normals, out_offsets, out_vertices, out_source)
+        # of a call that did not cut the set: nothing keeps them, the next call of the same
+        # sizes writes them again (a cut set keeps views of them: never reused then)
+        self._spare_set: tuple[FloatArray, FloatArray, FloatArray, NDArray[np.intp]] | None \
+            = None
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
@@ -1262,8 +1267,12 @@ class HybridEstimator(_PolytopeEstimator):
         a0, b0 = c64(start.normals, dtype=np.float64), c64(start.offsets, dtype=np.float64)
         cap_f = a0.shape[0] + 2 * b.n
         cap_v = 2 * cap_f + verts.shape[0] + 16      # as _intersect_compiled sizes them
-        out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))
-        out_src = np.empty(cap_v, dtype=np.intp)
+        spare = self._spare_set
+        if spare is not None and spare[1].shape[0] == cap_f and spare[3].shape[0] == cap_v:
+            out_a, out_b, out_v, out_src = spare        # exactly these sizes (the kernel's path)
+        else:
+            out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))
+            out_src = np.empty(cap_v, dtype=np.intp)
         # every output the state keeps is a new array (an update replaces, never writes)
         lam, eta, gls_theta = np.empty((3, 3)), np.empty(3), np.empty(3)
         cov, gls_shape = np.empty((3, 3)), np.empty((3, 3))
@@ -1281,6 +1290,8 @@ class HybridEstimator(_PolytopeEstimator):
             out_src, b.info, b.vec, c64(point.information, dtype=np.float64),
             c64(point.info_vector, dtype=np.float64), lam, eta, gls_theta, cov, gls_shape,
             warm, weights, center, shape)
+        # the set outputs are kept (as views) only by a cut set
+        self._spare_set = None if status == ec.CHANGED else (out_a, out_b, out_v, out_src)
         if status == ec.DECLINED:
             return None
         # the state in the general steps' order: the set, the GLS, the fit

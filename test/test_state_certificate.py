@@ -273,3 +273,30 @@ def test_reused_set_outputs_never_write_a_kept_array(monkeypatch):
     assert len({id(a) for a in passed}) < len(passed)          # a spare was reused
     for a, copy in history:
         assert a.tobytes() == copy.tobytes()
+
+
+@needs_kernel
+def test_state_arrays_not_made_by_the_call_are_still_converted():
+    """``_update_one_call`` skips the conversion only for the set and GLS arrays it made
+    itself (identity): a state whose set and GLS arrays are Fortran-ordered or strided (as a
+    user or a loaded state may leave them) gives the reference path's numbers."""
+    import dataclasses
+
+    cfg, scn = _cfg(estimator="hybrid")
+    eng, ref = engine_mod.AlignmentEngine(cfg), engine_mod.AlignmentEngine(cfg)
+    _feed(eng, scn, range(8))
+    with kernels.reference_only("exposure_c"):
+        _feed(ref, scn, range(8))
+    for e in (eng, ref):
+        est = e.pairs["st2"].estimator
+        poly = est.feasible.polytope
+        est.feasible.polytope = dataclasses.replace(
+            poly, normals=np.asfortranarray(poly.normals),
+            offsets=np.repeat(poly.offsets, 2)[::2])
+        est.point.information = np.asfortranarray(est.point.information + 0.0)
+        est.point.info_vector = np.repeat(est.point.info_vector, 2)[::2]
+        assert not est.point.info_vector.flags.c_contiguous
+    _feed(eng, scn, range(8, 14))
+    with kernels.reference_only("exposure_c"):
+        _feed(ref, scn, range(8, 14))
+    assert eng.state_dict() == ref.state_dict()

@@ -1082,6 +1082,10 @@ modules that define them)."""
 _EXPOSURE_CONSTANTS.flags.writeable = False
 
 
+#: :func:`_noise_model_code` of each known model, for the one-call path's lookup
+_NOISE_CODES: dict[str, int] = {model: code for code, model in enumerate(NOISE_MODELS)}
+
+
 class _PairBuffers:
     """The pairs of one exposure geometry (:func:`~.measurement.pair_indices`, ``(n,)`` each, as
     given and as the kernels' int64) and the work arrays of
@@ -1138,6 +1142,8 @@ class HybridEstimator(_PolytopeEstimator):
         # sizes writes them again (a cut set keeps views of them: never reused then)
         self._spare_set: tuple[FloatArray, FloatArray, FloatArray, NDArray[np.intp]] | None \
             = None
+        # _update_one_call's last set and GLS information, information vector (its own arrays)
+        self._own_arrays: tuple[FeasiblePolytope, FloatArray, FloatArray] | None = None
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
@@ -1264,7 +1270,21 @@ class HybridEstimator(_PolytopeEstimator):
         start, point = self.feasible.polytope, self.point
         ref, other = ctx.ref.stars, ctx.other.stars
         c64 = np.ascontiguousarray
-        a0, b0 = c64(start.normals, dtype=np.float64), c64(start.offsets, dtype=np.float64)
+        # the set and the GLS state this path made (C-contiguous float64 arrays, only ever
+        # replaced, so still so when they are the very objects): no conversion for them
+        own = self._own_arrays
+        if own is not None and own[0] is start:
+            a0, b0 = start.normals, start.offsets
+        else:
+            a0, b0 = c64(start.normals, dtype=np.float64), c64(start.offsets, dtype=np.float64)
+        lam0, eta0 = point.information, point.info_vector
+        if own is None or own[1] is not lam0 or own[2] is not eta0:
+            lam0, eta0 = c64(lam0, dtype=np.float64), c64(eta0, dtype=np.float64)
+        codes = _NOISE_CODES
+        model_ref, model_other = codes.get(ctx.noise_ref.model), codes.get(ctx.noise_other.model)
+        if model_ref is None or model_other is None:       # _noise_model_code's ValueError
+            model_ref = _noise_model_code(ctx.noise_ref.model)
+            model_other = _noise_model_code(ctx.noise_other.model)
         cap_f = a0.shape[0] + 2 * b.n
         cap_v = 2 * cap_f + verts.shape[0] + 16      # as _intersect_compiled sizes them
         spare = self._spare_set
@@ -1284,11 +1304,9 @@ class HybridEstimator(_PolytopeEstimator):
         status, m, nv, fitted, certified = ec.hybrid_step(
             ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
             c64(other.catalog_unit, dtype=np.float64), q_nom, theta, b.ref_index64,
-            b.other_index64, a0, b0, verts, d, float(ctx.noise_ref.sigma_rad),
-            _noise_model_code(ctx.noise_ref.model), float(ctx.noise_other.sigma_rad),
-            _noise_model_code(ctx.noise_other.model), _EXPOSURE_CONSTANTS, out_a, out_b, out_v,
-            out_src, b.info, b.vec, c64(point.information, dtype=np.float64),
-            c64(point.info_vector, dtype=np.float64), lam, eta, gls_theta, cov, gls_shape,
+            b.other_index64, a0, b0, verts, d, float(ctx.noise_ref.sigma_rad), model_ref,
+            float(ctx.noise_other.sigma_rad), model_other, _EXPOSURE_CONSTANTS, out_a, out_b,
+            out_v, out_src, b.info, b.vec, lam0, eta0, lam, eta, gls_theta, cov, gls_shape,
             warm, weights, center, shape)
         # the set outputs are kept (as views) only by a cut set
         self._spare_set = None if status == ec.CHANGED else (out_a, out_b, out_v, out_src)
@@ -1299,6 +1317,7 @@ class HybridEstimator(_PolytopeEstimator):
             # _finish of a clip that passed Euler's check and the cap: the clipped set itself
             self.feasible.polytope = FeasiblePolytope(out_a[:m], out_b[:m], out_v[:nv],
                                                       (start.vertices, out_src[:nv]))
+        self._own_arrays = (self.feasible.polytope, lam, eta)
         point.information, point.info_vector, point.theta_rad = lam, eta, gls_theta
         point._covariance_of = (lam, cov)
         point.shape_rad2 = gls_shape

@@ -63,7 +63,8 @@ from numpy.typing import NDArray
 
 from . import kernels
 from . import observers as obs
-from .ellipsoid import minkowski_sum_ball, symmetrize, validate_shape_matrix
+from .ellipsoid import (CERTIFICATE_CONSTANTS, minkowski_sum_ball, symmetrize,
+                        validate_shape_matrix)
 from .measurement import (LINEARIZATION_CONSTANT, NOISE_MODELS, PairMeasurements,
                           as_index_array, as_kernel_array, build_pair_measurements,
                           pair_indices, pair_noise_factor, tangent_covariances, tangent_factors)
@@ -214,6 +215,12 @@ class Estimator:
     kind: ClassVar[str] = "point"
     guaranteed: ClassVar[bool] = False
     uses_pairs: ClassVar[bool] = True
+    #: ``(theta_rad, shape_rad2)``: the very arrays of an update's published state when the
+    #: update proved them to pass the engine's checks (finite θ̂, ``validate_shape_matrix``'s
+    #: plain-float acceptance of P: the hybrid's compiled call, ``_exposure_c``); ``None``
+    #: otherwise. The engine reads it once (and clears it), and skips its checks only when
+    #: both are the arrays published (identity): any other path or estimator is checked.
+    certified_state: tuple[FloatArray, FloatArray] | None = None
 
     @property
     def estimate_covariance_rad2(self) -> FloatArray:
@@ -1069,10 +1076,14 @@ _EXPOSURE_CONSTANTS: FloatArray = np.array(
      _mvee.DIM * (1.0 + _mvee.VOLUME_RTOL) ** (2.0 / _mvee.DIM),   # as mvee._fit_compiled's
      _mvee.MAX_ITERATIONS, _mvee.RESYNC_PERIOD, _mvee.WARM_START_MIN_CONDITION,
      _mvee.CERTIFIED_MIN_CONDITION, _mvee.CERTIFIED_RTOL, _mvee.CONTAINMENT_MARGIN,
-     _mvee.CONTAINMENT_MARGIN_MAX], dtype=np.float64)
+     _mvee.CONTAINMENT_MARGIN_MAX, *CERTIFICATE_CONSTANTS], dtype=np.float64)
 """The constants ``_exposure_c.hybrid_step`` takes, in its order (one source each: the
 modules that define them)."""
 _EXPOSURE_CONSTANTS.flags.writeable = False
+
+
+#: :func:`_noise_model_code` of each known model, for the one-call path's lookup
+_NOISE_CODES: dict[str, int] = {model: code for code, model in enumerate(NOISE_MODELS)}
 
 
 class _PairBuffers:
@@ -1126,6 +1137,13 @@ class HybridEstimator(_PolytopeEstimator):
         super().reset()
         self.point = GlsEstimator(self.initial_radius_rad, self.process_rate_rad_s)
         self._scratch: dict[tuple[int, int, str], _PairBuffers] = {}
+        # _update_one_call's set outputs (out_normals, out_offsets, out_vertices, out_source)
+        # of a call that did not cut the set: nothing keeps them, the next call of the same
+        # sizes writes them again (a cut set keeps views of them: never reused then)
+        self._spare_set: tuple[FloatArray, FloatArray, FloatArray, NDArray[np.intp]] | None \
+            = None
+        # _update_one_call's last set and GLS information, information vector (its own arrays)
+        self._own_arrays: tuple[FeasiblePolytope, FloatArray, FloatArray] | None = None
 
     def update(self, ctx: ExposureContext) -> ExposureReport:
         before = (self.feasible.polytope, self.fit_vertices, self.fit_weights,
@@ -1252,11 +1270,29 @@ class HybridEstimator(_PolytopeEstimator):
         start, point = self.feasible.polytope, self.point
         ref, other = ctx.ref.stars, ctx.other.stars
         c64 = np.ascontiguousarray
-        a0, b0 = c64(start.normals, dtype=np.float64), c64(start.offsets, dtype=np.float64)
+        # the set and the GLS state this path made (C-contiguous float64 arrays, only ever
+        # replaced, so still so when they are the very objects): no conversion for them
+        own = self._own_arrays
+        if own is not None and own[0] is start:
+            a0, b0 = start.normals, start.offsets
+        else:
+            a0, b0 = c64(start.normals, dtype=np.float64), c64(start.offsets, dtype=np.float64)
+        lam0, eta0 = point.information, point.info_vector
+        if own is None or own[1] is not lam0 or own[2] is not eta0:
+            lam0, eta0 = c64(lam0, dtype=np.float64), c64(eta0, dtype=np.float64)
+        codes = _NOISE_CODES
+        model_ref, model_other = codes.get(ctx.noise_ref.model), codes.get(ctx.noise_other.model)
+        if model_ref is None or model_other is None:       # _noise_model_code's ValueError
+            model_ref = _noise_model_code(ctx.noise_ref.model)
+            model_other = _noise_model_code(ctx.noise_other.model)
         cap_f = a0.shape[0] + 2 * b.n
         cap_v = 2 * cap_f + verts.shape[0] + 16      # as _intersect_compiled sizes them
-        out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))
-        out_src = np.empty(cap_v, dtype=np.intp)
+        spare = self._spare_set
+        if spare is not None and spare[1].shape[0] == cap_f and spare[3].shape[0] == cap_v:
+            out_a, out_b, out_v, out_src = spare        # exactly these sizes (the kernel's path)
+        else:
+            out_a, out_b, out_v = np.empty((cap_f, 3)), np.empty(cap_f), np.empty((cap_v, 3))
+            out_src = np.empty(cap_v, dtype=np.intp)
         # every output the state keeps is a new array (an update replaces, never writes)
         lam, eta, gls_theta = np.empty((3, 3)), np.empty(3), np.empty(3)
         cov, gls_shape = np.empty((3, 3)), np.empty((3, 3))
@@ -1265,15 +1301,15 @@ class HybridEstimator(_PolytopeEstimator):
         warm = c64(prev_w, dtype=np.float64) if (
             start.vertices is self.fit_vertices and len(prev_w) == verts.shape[0]
             and kernels.get("mvee_c") is not None) else None
-        status, m, nv, fitted = ec.hybrid_step(
+        status, m, nv, fitted, certified = ec.hybrid_step(
             ref_m, c64(ref.catalog_unit, dtype=np.float64), other_m,
             c64(other.catalog_unit, dtype=np.float64), q_nom, theta, b.ref_index64,
-            b.other_index64, a0, b0, verts, d, float(ctx.noise_ref.sigma_rad),
-            _noise_model_code(ctx.noise_ref.model), float(ctx.noise_other.sigma_rad),
-            _noise_model_code(ctx.noise_other.model), _EXPOSURE_CONSTANTS, out_a, out_b, out_v,
-            out_src, b.info, b.vec, c64(point.information, dtype=np.float64),
-            c64(point.info_vector, dtype=np.float64), lam, eta, gls_theta, cov, gls_shape,
+            b.other_index64, a0, b0, verts, d, float(ctx.noise_ref.sigma_rad), model_ref,
+            float(ctx.noise_other.sigma_rad), model_other, _EXPOSURE_CONSTANTS, out_a, out_b,
+            out_v, out_src, b.info, b.vec, lam0, eta0, lam, eta, gls_theta, cov, gls_shape,
             warm, weights, center, shape)
+        # the set outputs are kept (as views) only by a cut set
+        self._spare_set = None if status == ec.CHANGED else (out_a, out_b, out_v, out_src)
         if status == ec.DECLINED:
             return None
         # the state in the general steps' order: the set, the GLS, the fit
@@ -1281,13 +1317,17 @@ class HybridEstimator(_PolytopeEstimator):
             # _finish of a clip that passed Euler's check and the cap: the clipped set itself
             self.feasible.polytope = FeasiblePolytope(out_a[:m], out_b[:m], out_v[:nv],
                                                       (start.vertices, out_src[:nv]))
+        self._own_arrays = (self.feasible.polytope, lam, eta)
         point.information, point.info_vector, point.theta_rad = lam, eta, gls_theta
         point._covariance_of = (lam, cov)
         point.shape_rad2 = gls_shape
         if fitted:
             self.fit_vertices, self.fit_weights = self.feasible.polytope.vertices, weights[:nv]
             self.theta_rad, self.shape_rad2 = center, shape
+            # the call's certificate of exactly these two new arrays (see certified_state)
+            self.certified_state = (center, shape) if certified else None
         else:
+            self.certified_state = None
             self._combine()
         return ExposureReport(pairs_total=b.n, pairs_used=b.n)
 

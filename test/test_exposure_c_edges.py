@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from startracker_align.benchmarks.common import assumed_noise
 from startracker_align.core import estimators, kernels
 from startracker_align.core.estimators import ExposureContext, NoiseModel, make_estimator
 from startracker_align.core.polytope import FeasiblePolytope
 from startracker_align.core.rotations import ARCSEC_PER_RAD, rotvec_to_matrix
-from startracker_align.core.simulator import load_scenario
 from startracker_align.core.types import StarFrame, TrackerExposure
+
+from hybrid_states import assert_same_state as _assert_same_state, contexts as _contexts
 
 EC, PC, YC = kernels.get("exposure_c"), kernels.get("pairs_c"), kernels.get("polytope_c")
 MV = kernels.get("mvee_c")
@@ -31,7 +31,6 @@ pytestmark = pytest.mark.skipif(None in (EC, PC, YC, MV),
 
 R0 = math.radians(30.0 / 60.0)
 AS = 1.0 / ARCSEC_PER_RAD
-DT_S = 0.1
 Q_ID = np.array([0.0, 0.0, 0.0, 1.0])
 #: the call's argument positions (hybrid_step's docstring)
 A_RIDX, A_OIDX, A_VERTICES, A_CONSTANTS = 6, 7, 10, 16
@@ -40,37 +39,6 @@ OUTPUTS = (17, 18, 19, 20, 21, 22, 25, 26, 27, 28, 29, 31, 32, 33)
 
 
 # -- the two paths in lockstep -----------------------------------------------------------------
-def _contexts(n, seed=1, overrides=None, pairing="all"):
-    scn = load_scenario("paper", overrides={"seed": seed, **(overrides or {})})
-    s1, s2 = scn.simulator("st1"), scn.simulator("st2")
-    noise = (assumed_noise(scn.tracker("st1")), assumed_noise(scn.tracker("st2")))
-    q_nom = scn.nominal_relative_attitude_xyzw("st1", "st2")
-    return [ExposureContext(s1.exposure(k), s2.exposure(k), q_nom, noise[0], noise[1], pairing,
-                            DT_S if k else 0.0) for k in range(n)]
-
-
-def _state(est):
-    poly, gls = est.feasible.polytope, est.point
-    out = {"theta": est.theta_rad, "shape": est.shape_rad2, "normals": poly.normals,
-           "offsets": poly.offsets, "vertices": poly.vertices, "fit_vertices": est.fit_vertices,
-           "fit_weights": est.fit_weights, "gls_information": gls.information,
-           "gls_vector": gls.info_vector, "gls_theta": gls.theta_rad, "gls_shape": gls.shape_rad2}
-    try:
-        out["gls_covariance"] = gls.covariance_rad2
-    except np.linalg.LinAlgError:           # a singular information (the crafted GLS case)
-        out["gls_covariance"] = np.array([])
-    if poly.source is not None:
-        out["source_parent"], out["source_rows"] = poly.source
-    return out
-
-
-def _assert_same_state(fast, ref, where):
-    a, b = _state(fast), _state(ref)
-    assert a.keys() == b.keys(), where
-    for name in a:
-        x, y = np.asarray(a[name]), np.asarray(b[name])
-        assert x.shape == y.shape and x.dtype == y.dtype, (where, name)
-        assert x.tobytes() == y.tobytes(), (where, name)
 
 
 def _outcome(est, ctx):

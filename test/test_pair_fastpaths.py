@@ -20,7 +20,6 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from startracker_align.core.config import AlignmentConfig
-from startracker_align.core.ellipsoid import SYMMETRY_RTOL
 from startracker_align.core.engine import (_IDENTITY_XYZW, AlignmentEngine, PairAligner,
                                            PairUpdate, _Pending, _star_problem)
 from startracker_align.core.estimators import ExposureContext, NoiseModel
@@ -32,22 +31,10 @@ from startracker_align.core.rotations import (quat_canonical, quat_conjugate, qu
 from startracker_align.core.simulator import load_scenario
 from startracker_align.core.types import StarFrame, TrackerExposure, record_maker
 
+from test_engine_fastpaths import _is_spd_reference  # the numpy form of before
+
 
 # -- the code before (the references) ----------------------------------------------------------
-def _is_spd_reference(p):
-    a = np.asarray(p, dtype=np.float64)
-    if a.shape != (3, 3) or not np.all(np.isfinite(a)):
-        return False
-    scale = float(np.max(np.abs(a)))
-    if scale == 0.0 or np.max(np.abs(a - a.T)) > SYMMETRY_RTOL * scale:
-        return False
-    try:
-        np.linalg.cholesky(a)
-    except np.linalg.LinAlgError:
-        return False
-    return True
-
-
 class _ReferencePair(PairAligner):
     """:class:`PairAligner`'s update and output as they were."""
 
